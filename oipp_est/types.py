@@ -6,8 +6,9 @@ rows-in-time ``(T, n)``, batches ``(B, T, n)``, vectors 1-D ``(n,)``.
 
 from __future__ import annotations
 
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field, replace
-from typing import Iterator, Protocol, Sequence, runtime_checkable
+from typing import Protocol, runtime_checkable
 
 import numpy as np
 
@@ -104,7 +105,7 @@ class Trajectory:
         """Whether truth position, velocity and acceleration are stored."""
         return self.p_true is not None and self.v_true is not None and self.a_true is not None
 
-    def evolve(self, **changes) -> "Trajectory":
+    def evolve(self, **changes) -> Trajectory:
         """A copy with some fields replaced (validated again)."""
         return replace(self, **changes)
 
@@ -140,7 +141,7 @@ class Dataset:
             out.setdefault(tr.object_name, []).append(tr)
         return out
 
-    def select(self, objects: Sequence[str]) -> "Dataset":
+    def select(self, objects: Sequence[str]) -> Dataset:
         """The trajectories of the named objects only."""
         keep = set(objects)
         missing = keep - set(self.objects)

@@ -1,0 +1,134 @@
+"""``oipp data summary`` and ``oipp data analyze`` (paper RQ1, Fig. 3)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import warnings
+from pathlib import Path
+
+from oipp_est.data.analysis import object_stats
+from oipp_est.data.loaders import DEFAULT_PLANE_HEIGHT, FORMATS, LoadResult, load
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    """Add ``data summary`` and ``data analyze`` to the ``oipp`` parser."""
+    data = sub.add_parser("data", help="load, check and analyse trajectory datasets")
+    dsub = data.add_subparsers(dest="data_command", required=True)
+
+    summary = dsub.add_parser("summary", help="per-object throws, exclusions, flight time, travel, glitch rate")
+    summary.add_argument("dir", nargs="?", help="dataset folder (unused for --format sim)")
+    summary.add_argument("--format", required=True, choices=FORMATS)
+    summary.add_argument("--plane-height", type=float, help="catching plane, m (default per format)")
+    summary.add_argument("--up-axis", choices=("y", "z"), help="vertical axis of the files (default per format)")
+    summary.add_argument("--json", type=Path, help="also write the summary as JSON")
+    summary.set_defaults(func=run_summary)
+
+    analyze = dsub.add_parser("analyze", help="mean PDS per object (RQ1), JSON and bar plot")
+    analyze.add_argument("dirs", nargs="+", help="one or more dataset folders")
+    analyze.add_argument("--format", required=True, action="append", choices=FORMATS,
+                         help="format of each folder, given once per folder (or once for all)")
+    analyze.add_argument("--plane-height", type=float,
+                         help="exclude throws that never cross this plane, m (default: keep all throws)")
+    analyze.add_argument("--json", type=Path, required=True, help="output JSON")
+    analyze.add_argument("--plot", type=Path, help="output PNG bar plot of mean PDS per object")
+    analyze.set_defaults(func=run_analyze)
+
+
+def _load(path: str | None, fmt: str, plane_height: float | None, up_axis: str | None = None) -> LoadResult:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # exclusions are reported in the summary instead
+        return load(path, fmt, up_axis=up_axis, plane_height=plane_height)
+
+
+def _stats(result: LoadResult) -> dict[str, dict]:
+    excluded: dict[str, int] = {}
+    for label, _ in result.excluded:
+        name = label.split("#")[0]
+        excluded[name] = excluded.get(name, 0) + 1
+    groups = result.dataset.by_object()
+    names = list(dict.fromkeys(list(groups) + list(excluded)))
+    return {o: object_stats(groups[o], excluded.get(o, 0)).as_dict() if o in groups
+            else {"throws": 0, "excluded": excluded[o]} for o in names}
+
+
+def run_summary(args: argparse.Namespace) -> int:
+    """Print (and optionally write) the per-object summary of one dataset."""
+    h = DEFAULT_PLANE_HEIGHT[args.format] if args.plane_height is None else args.plane_height
+    result = _load(args.dir, args.format, h, args.up_axis)
+    stats = _stats(result)
+    print(f"{'object':<18}{'throws':>7}{'excl':>6}{'flight s':>10}{'travel m':>10}{'glitch':>8}{'PDS m':>8}")
+    for name, s in stats.items():
+        if s["throws"]:
+            print(f"{name:<18}{s['throws']:>7}{s['excluded']:>6}{s['flight_time']:>10.3f}{s['travel']:>10.3f}"
+                  f"{s['glitch_rate']:>8.3f}{s['pds_mean']:>8.3f}")
+        else:
+            print(f"{name:<18}{0:>7}{s['excluded']:>6}")
+    for label, reason in result.excluded:
+        print(f"excluded {label}: {reason}")
+    print(f"{len(result.dataset)} throws kept, {len(result.excluded)} excluded, {len(result.gaps)} time gaps")
+    for gap in result.gaps[:20]:
+        print(f"gap in {gap.label} at index {gap.index}: step {gap.step:.4f} s")
+    if args.json:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps({"objects": stats, "excluded": result.excluded,
+                                         "gaps": [g.__dict__ for g in result.gaps]}, indent=1))
+    return 0
+
+
+def run_analyze(args: argparse.Namespace) -> int:
+    """Mean PDS per object of one or more datasets: JSON and a Fig.-3-like bar plot."""
+    formats = args.format * len(args.dirs) if len(args.format) == 1 else args.format
+    if len(formats) != len(args.dirs):
+        raise SystemExit(f"give --format once, or once per folder ({len(args.dirs)} folders, {len(formats)} formats)")
+    objects: dict[str, dict] = {}
+    groups: list[tuple[str, list[str]]] = []
+    for path, fmt in zip(args.dirs, formats, strict=True):
+        stats = _stats(_load(path, fmt, args.plane_height))
+        for name, s in stats.items():
+            objects[name] = {**s, "dataset": Path(path).name, "format": fmt}
+        groups.append((Path(path).name, list(stats)))
+    out = {"objects": objects, "config": {"dirs": args.dirs, "formats": formats, "plane_height": args.plane_height}}
+    args.json.parent.mkdir(parents=True, exist_ok=True)
+    args.json.write_text(json.dumps(out, indent=1))
+    if args.plot:
+        plot_pds(objects, groups, args.plot)
+    for name, s in objects.items():
+        print(f"{s['dataset']:<14}{name:<18}PDS {s.get('pds_mean', float('nan')):.3f} m  "
+              f"throws {s['throws']}  excluded {s['excluded']}")
+    return 0
+
+
+def plot_pds(objects: dict[str, dict], groups: list[tuple[str, list[str]]], path: Path) -> None:
+    """Bar plot of mean PDS (+- std) per object, one colour per dataset (paper Fig. 3)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(max(6.0, 0.45 * len(objects)), 3.8))
+    positions = bar_positions(groups, objects)
+    for i, (dataset, _) in enumerate(groups):
+        mine = [(x, n) for x, n, d in positions if d == dataset]
+        ax.bar([x for x, _ in mine], [objects[n]["pds_mean"] for _, n in mine],
+               yerr=[objects[n]["pds_std"] for _, n in mine], color=f"C{i}", label=dataset, capsize=2)
+    ax.set_xticks([x for x, _, _ in positions], [n for _, n, _ in positions], rotation=60, ha="right")
+    ax.set_ylabel("mean PDS (m)")
+    ax.set_title("Parabola deviation score per object")
+    ax.legend()
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def bar_positions(groups: list[tuple[str, list[str]]], objects: dict[str, dict]) -> list[tuple[int, str, str]]:
+    """(position, object, dataset) of each bar, with one empty slot between datasets."""
+    out, x = [], 0
+    for dataset, names in groups:
+        for n in names:
+            if objects[n]["throws"]:
+                out.append((x, n, dataset))
+                x += 1
+        x += 1
+    return out

@@ -1,0 +1,296 @@
+"""Data model, loaders, project format, splits, augmentation and PDS."""
+
+from __future__ import annotations
+
+import json
+import warnings
+
+import numpy as np
+import pytest
+
+from oipp_est.data.analysis import glitch_rate, parabola_residuals, pds
+from oipp_est.data.loaders import load, y_up_to_z_up
+from oipp_est.data.split import augment, make_split, rigid_copy, subset
+from oipp_est.data.store import load_dataset, save_dataset
+from oipp_est.impact import path_impact, steps_to_impact
+from oipp_est.types import DT, GRAVITY, DataError, Dataset, Trajectory
+
+
+def parabola(n=120, p0=(0.0, 0.0, 1.5), v0=(3.0, 0.5, 3.0), dt=DT):
+    t = np.arange(n) * dt
+    p = np.asarray(p0) + np.outer(t, v0) + 0.5 * np.outer(t**2, GRAVITY)
+    v = np.asarray(v0) + np.outer(t, GRAVITY)
+    return t, p, v
+
+
+def make_traj(obj="ball", throw=0, **kw) -> Trajectory:
+    t, p, v = parabola(**kw)
+    return Trajectory(t, p, obj, throw, 0, "test", p_true=p, v_true=v, a_true=np.tile(GRAVITY, (t.size, 1)))
+
+
+def write_csv(path, t, p_yup, header=False):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    lines = (["t,x,y,z"] if header else []) + [f"{a},{b},{c},{d}" for a, (b, c, d) in zip(t, p_yup, strict=True)]
+    path.write_text("\n".join(lines) + "\n")
+
+
+def yup(p):
+    """Inverse of the loader's conversion: z-up (x, y, z) -> y-up (x, z, -y)."""
+    return np.stack([p[:, 0], p[:, 2], -p[:, 1]], axis=1)
+
+
+# --- impact -------------------------------------------------------------------------------
+
+def test_impact_interpolation_matches_closed_form_parabola():
+    t, p, _ = parabola(n=200)
+    h = 0.63
+    imp = path_impact(t, p, h)
+    # closed form: 1.5 + 3 t - 4.905 t^2 = h, descending root
+    a, b, c = -0.5 * 9.81, 3.0, 1.5 - h
+    t_hit = (-b - np.sqrt(b * b - 4 * a * c)) / (2 * a)
+    assert imp.time == pytest.approx(t_hit, abs=2e-4)  # linear interpolation of a smooth curve
+    assert imp.point[:2] == pytest.approx([3.0 * t_hit, 0.5 * t_hit], abs=1e-3)
+    assert imp.point[2] == h
+    assert p[imp.index, 2] <= h < p[imp.index - 1, 2]
+    assert steps_to_impact(imp, imp.index - 10) == 10
+
+
+def test_impact_ignores_ascending_crossing_and_reports_none():
+    t, p, _ = parabola(n=200, p0=(0, 0, 0.3))
+    imp = path_impact(t, p, 0.63)
+    assert p[imp.index - 1, 2] > p[imp.index, 2]  # the descending one, not the rise at the start
+    assert path_impact(t[:30], p[:30], 0.63) is None
+
+
+# --- types --------------------------------------------------------------------------------
+
+def test_trajectory_rejects_bad_shapes_and_times():
+    t, p, _ = parabola()
+    with pytest.raises(DataError, match="shape"):
+        Trajectory(t, p[:, :2], "ball", 0)
+    t2 = t.copy()
+    t2[5] = t2[4]
+    with pytest.raises(DataError, match="index 5"):
+        Trajectory(t2, p, "ball", 0)
+    p2 = p.copy()
+    p2[7, 1] = np.nan
+    with pytest.raises(DataError, match="index 7"):
+        Trajectory(t, p2, "ball", 0)
+
+
+# --- OIPP CSV loader ----------------------------------------------------------------------
+
+def test_csv_loader_converts_y_up_and_accepts_header(tmp_path):
+    t, p, _ = parabola()
+    write_csv(tmp_path / "ball" / "ball_0.csv", t, yup(p))
+    write_csv(tmp_path / "ball" / "ball_1.csv", t, yup(p), header=True)
+    res = load(tmp_path, "oipp-csv", plane_height=0.63)
+    assert len(res.dataset) == 2 and not res.excluded
+    for tr in res.dataset:
+        np.testing.assert_allclose(tr.p, p, atol=1e-12)
+    assert [tr.throw_id for tr in res.dataset] == [0, 1]
+
+
+def test_y_up_conversion_is_right_handed():
+    p = np.array([[1.0, 2.0, 3.0]])
+    np.testing.assert_array_equal(y_up_to_z_up(p), [[1.0, -3.0, 2.0]])
+    ex, ey = np.array([1.0, 0, 0]), np.array([0, 1.0, 0])
+    ez = np.array([0, 0, 1.0])
+    m = np.stack([y_up_to_z_up(e[None])[0] for e in (ex, ey, ez)], axis=1)
+    assert np.linalg.det(m) == pytest.approx(1.0)  # a rotation, not a reflection
+
+
+@pytest.mark.parametrize(("row", "match"), [
+    ("0.1,1.0,2.0", "row 3: expected 4 columns"),
+    ("0.1,1.0,abc,2.0", "row 3: non-numeric"),
+    ("0.1,1.0,nan,2.0", "row 3: NaN"),
+    ("0.0,1.0,2.0,2.0", "row 3: non-monotonic"),
+    ("0.0166666666666667,1.0,2.0,2.0", "row 3: duplicated"),
+])
+def test_csv_loader_names_file_and_row(tmp_path, row, match):
+    t, p, _ = parabola()
+    write_csv(tmp_path / "ball" / "ball_0.csv", t, yup(p))
+    f = tmp_path / "ball" / "ball_0.csv"
+    lines = f.read_text().splitlines()
+    lines[3] = row
+    lines[2] = "0.0166666666666667," + lines[2].split(",", 1)[1]
+    f.write_text("\n".join(lines) + "\n")
+    with pytest.raises(DataError, match=match) as info:
+        load(tmp_path, "oipp-csv")
+    assert "ball_0.csv" in str(info.value)
+
+
+def test_csv_loader_rejects_short_file_and_reports_gaps_and_exclusions(tmp_path):
+    t, p, _ = parabola()
+    write_csv(tmp_path / "can" / "can_0.csv", t[:10], yup(p[:10]))
+    with pytest.raises(DataError, match="fewer than one history"):
+        load(tmp_path, "oipp-csv")
+    (tmp_path / "can" / "can_0.csv").unlink()
+    keep = np.r_[0:40, 42:120]  # two missing frames -> one gap
+    write_csv(tmp_path / "can" / "can_0.csv", t[keep], yup(p[keep]))
+    write_csv(tmp_path / "can" / "can_1.csv", t[:40], yup(p[:40]))  # never reaches the plane
+    with pytest.warns(UserWarning, match=r"excluded can#1\.0"):
+        res = load(tmp_path, "oipp-csv", plane_height=0.63)
+    assert [tr.throw_id for tr in res.dataset] == [0]
+    assert res.excluded[0][0] == "can#1.0"
+    assert len(res.gaps) == 1 and res.gaps[0].index == 40 and res.gaps[0].step == pytest.approx(3 * DT)
+
+
+# --- NAE npz loader -----------------------------------------------------------------------
+
+def test_nae_loader_and_its_errors(tmp_path):
+    t, p, _ = parabola()
+    folder = tmp_path / "trimmed_Bottle_2"
+    folder.mkdir()
+    np.savez(folder / "trimmed_Bottle_0.npz", time_step=(t + 5.0).astype(np.float32),
+             position=yup(p).astype(np.float32), frame_num=np.arange(t.size))
+    res = load(tmp_path, "nae-npz")
+    tr = res.dataset[0]
+    assert tr.object_name == "Bottle" and tr.throw_id == 0 and tr.t[0] == 0.0
+    np.testing.assert_allclose(tr.p, p, atol=1e-5)
+    np.savez(folder / "trimmed_Bottle_1.npz", time_step=t, pos=p)
+    with pytest.raises(DataError, match=r"trimmed_Bottle_1.npz: missing field 'position'"):
+        load(tmp_path, "nae-npz")
+    bad = yup(p)
+    bad[9, 0] = np.nan
+    np.savez(folder / "trimmed_Bottle_1.npz", time_step=t, position=bad)
+    with pytest.raises(DataError, match="row 9"):
+        load(tmp_path, "nae-npz")
+
+
+def test_unknown_format_and_missing_folder(tmp_path):
+    with pytest.raises(DataError, match="unknown format"):
+        load(tmp_path, "hdf5")
+    with pytest.raises(DataError, match="not a folder"):
+        load(tmp_path / "nope", "oipp-csv")
+
+
+# --- project format -----------------------------------------------------------------------
+
+def test_project_format_round_trips_exactly_and_deterministically(tmp_path):
+    ds = augment(Dataset((make_traj("ball", 0), make_traj("ball", 1), make_traj("disc", 0, n=90))), rng=3)
+    save_dataset(ds, tmp_path / "a", meta={"seed": 3})
+    save_dataset(ds, tmp_path / "b", meta={"seed": 3})
+    back = load_dataset(tmp_path / "a")
+    assert len(back) == len(ds)
+    for x, y in zip(ds, back, strict=True):
+        assert (x.object_name, x.throw_id, x.copy_id, x.source) == (y.object_name, y.throw_id, y.copy_id, y.source)
+        for key in ("t", "p", "p_true", "v_true", "a_true"):
+            np.testing.assert_array_equal(getattr(x, key), getattr(y, key))
+    for f in ("manifest.json", "ball.npz", "disc.npz"):
+        assert (tmp_path / "a" / f).read_bytes() == (tmp_path / "b" / f).read_bytes()
+    res = load(tmp_path / "a", "oipp")
+    assert len(res.dataset) == len(ds)
+
+
+def test_project_format_rejects_corruption(tmp_path):
+    save_dataset(Dataset((make_traj(),)), tmp_path)
+    manifest = json.loads((tmp_path / "manifest.json").read_text())
+    manifest["objects"]["ball"]["trajectories"][0][2] = 119
+    (tmp_path / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(DataError, match="manifest says 119"):
+        load_dataset(tmp_path)
+    manifest["version"] = 99
+    (tmp_path / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(DataError, match="version 99"):
+        load_dataset(tmp_path)
+
+
+# --- splits and augmentation --------------------------------------------------------------
+
+def test_augmentation_is_rigid_motion(rng):
+    tr = make_traj()
+    cp = rigid_copy(tr, np.array([0.2, -0.3]), np.deg2rad(8.0), 1)
+    speed = np.linalg.norm(np.diff(tr.p, axis=0), axis=1)
+    np.testing.assert_allclose(np.linalg.norm(np.diff(cp.p, axis=0), axis=1), speed, atol=1e-12)
+    np.testing.assert_allclose(cp.p[:, 2], tr.p[:, 2], atol=1e-12)
+    np.testing.assert_allclose(np.linalg.norm(cp.v_true, axis=1), np.linalg.norm(tr.v_true, axis=1))
+    np.testing.assert_allclose(cp.p[0, :2] - tr.p[0, :2], [0.2, -0.3])  # pivot is the first sample
+    heading = np.arctan2(*(cp.p[-1, :2] - cp.p[0, :2])[::-1]) - np.arctan2(*(tr.p[-1, :2] - tr.p[0, :2])[::-1])
+    assert heading == pytest.approx(np.deg2rad(8.0))
+    ds = augment(Dataset((tr,)), copies=3, rng=rng)
+    assert [c.copy_id for c in ds] == [0, 1, 2, 3]
+    for c in ds.trajectories[1:]:
+        shift = c.p[0, :2] - tr.p[0, :2]
+        assert np.all(np.abs(shift) <= 0.3)
+        assert not np.allclose(c.p, tr.p)
+
+
+def test_split_is_disjoint_by_throw_and_copies_follow_their_throw():
+    originals = [make_traj(o, i) for o in ("a", "b", "c") for i in range(20)]
+    ds = augment(Dataset(tuple(originals)), rng=1)
+    split = make_split(ds, seen=("a", "b"), unseen=("c",), seed=4)
+    parts = {part: subset(ds, split, part) for part in ("train", "val", "test")}
+    owner: dict[tuple[str, int], str] = {}
+    for part, sub in parts.items():
+        for tr in sub:
+            key = (tr.object_name, tr.throw_id)
+            assert owner.setdefault(key, part) == part, f"{key} in {owner[key]} and {part}"
+    assert sum(len(s) for s in parts.values()) == len(ds)
+    assert len(split.train["a"]) == 16 and len(split.val["a"]) == 2 and len(split.test["a"]) == 2
+    assert split.test["c"] == tuple(range(20)) and not split.train["c"]
+    assert {tr.copy_id for tr in parts["train"]} == {0, 1, 2, 3}
+    assert make_split(ds, ("a", "b"), ("c",), seed=4) == split
+    assert make_split(ds, ("a", "b"), ("c",), seed=5) != split
+    with pytest.raises(DataError, match="not in dataset"):
+        make_split(ds, seen=("a", "zzz"), unseen=())
+    assert make_split(ds, seen=("a",), unseen=("all",)).unseen == ("b", "c")
+    assert make_split(ds, seen=("a",), unseen=()).unseen == ()
+
+
+# --- PDS ----------------------------------------------------------------------------------
+
+def test_pds_zero_for_exact_parabola_and_hand_value_for_perturbed():
+    tr = make_traj()
+    assert pds(tr) == pytest.approx(0.0, abs=1e-12)
+    # three samples, exact parabola plus a bump of d on the middle sample's x
+    t = np.array([0.0, 0.1, 0.2])
+    _, p, _ = parabola(n=3, dt=0.1)
+    d = 0.01
+    p[1, 0] += d
+    # least squares v0x shifts by t1 d / (t1^2 + t2^2) = 0.1 d / 0.05 = 2 d
+    # residuals on x: sample 1: d - 0.1*2d = 0.8 d; sample 2: -0.2*2d = -0.4 d
+    res = parabola_residuals(t, p)
+    np.testing.assert_allclose(res[:, 0], [0.0, 0.8 * d, -0.4 * d], atol=1e-12)
+    assert pds(Trajectory(t, p, "x", 0)) == pytest.approx((0.8 * d + 0.4 * d) / 2)
+
+
+def test_glitch_rate_counts_off_stamp_samples():
+    _, p, _ = parabola(n=121, v0=(4.0, 0.0, 0.0), p0=(0, 0, 10))
+    assert glitch_rate(p) == pytest.approx(0.0)
+    g = p.copy()
+    g[50] = 0.5 * (p[49] + p[50])  # sample taken half a step early: one short step, one long step
+    assert glitch_rate(g) == pytest.approx(2 / 118)
+
+
+# --- the real recordings ------------------------------------------------------------------
+
+REAL_PDS = {"ball": 0.092, "basket": 0.205, "big_sized_plane": 0.594, "boomerang": 0.566, "cardboard": 0.132,
+            "carpet": 0.405, "chip_star": 0.123, "empty_bottle": 0.080, "rain_visor": 0.133, "sand_can": 0.073,
+            "soft_frisbee": 0.256, "styrofoam": 0.144}
+
+
+@pytest.mark.real
+def test_real_oipp_recordings_load_and_match_reference_pds(oipp_real):
+    res = load(oipp_real, "oipp-csv")
+    groups = res.dataset.by_object()
+    assert set(groups) == set(REAL_PDS)
+    for obj, ref in REAL_PDS.items():
+        assert len(groups[obj]) == 100
+        assert np.mean([pds(tr) for tr in groups[obj]]) == pytest.approx(ref, rel=0.03), obj
+    tr = groups["ball"][0]
+    assert tr.p[0, 2] > 1.4 and tr.t[0] == 0.0  # y-up heights became z
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        crossed = load(oipp_real, "oipp-csv", plane_height=0.63)
+    assert 0 < len(crossed.excluded) < 20
+    assert any(label.startswith("empty_bottle") for label, _ in crossed.excluded)
+
+
+@pytest.mark.real
+def test_real_nae_recordings_are_near_parabolic(nae_real):
+    res = load(nae_real, "nae-npz")
+    groups = res.dataset.by_object()
+    assert {o: len(v) for o, v in groups.items()} == {"Bamboo": 168, "Bottle": 115, "Green": 139}
+    for obj, ref in {"Bamboo": 0.081, "Bottle": 0.052, "Green": 0.160}.items():
+        assert np.mean([pds(tr) for tr in groups[obj]]) == pytest.approx(ref, rel=0.03)
