@@ -259,8 +259,9 @@ def test_glitch_rate_counts_off_stamp_samples():
     _, p, _ = parabola(n=121, v0=(4.0, 0.0, 0.0), p0=(0, 0, 10))
     assert glitch_rate(p) == pytest.approx(0.0)
     g = p.copy()
-    g[50] = 0.5 * (p[49] + p[50])  # sample taken half a step early: one short step, one long step
-    assert glitch_rate(g) == pytest.approx(2 / 118)
+    g[50] = 0.5 * (p[49] + p[50])  # sample taken half a step early: steps 1, 0.5, 1.5, 1
+    # 120 steps give 119 comparisons; 0.5 vs 1, 1.5 vs 0.5 and 1 vs 1.5 all differ by > 25 %
+    assert glitch_rate(g) == pytest.approx(3 / 119)
 
 
 # --- the real recordings ------------------------------------------------------------------
