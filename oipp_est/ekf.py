@@ -1,0 +1,366 @@
+"""Drag-plus-lift extended Kalman filter on filterpy: causal states s_t = [p, v, a] of a throw.
+
+The filter tracks the augmented state ``x = [p, v, k_d, c]`` of :mod:`oipp_est.dynamics`
+from position measurements. It is built on :class:`filterpy.kalman.ExtendedKalmanFilter`
+with its linear ``predict`` overridden by the RK4 model (``F`` set to the exact RK4
+Jacobian each step) and filterpy's own ``update`` (Joseph form); filterpy's
+``predict_update`` is never used (DESIGN section 4).
+
+.. math::
+
+    x_k^- = \\Phi(x_{k-1}^+), \\quad P_k^- = F P_{k-1}^+ F^T + Q, \\qquad
+    y_k = z_k - p_k^-, \\quad S_k = P_{pp,k}^- + R_k, \\quad
+    \\epsilon_k = y_k^T S_k^{-1} y_k .
+
+Choices the paper leaves open (all fields of :class:`EKFConfig`):
+
+- process noise: piecewise-constant white acceleration on [p, v]
+  (``Q_discrete_white_noise``) plus random walks on k_d and c;
+- measurement noise ``R = sigma_p^2 I + sigma_t^2 v v^T``: white position noise plus a
+  *timing* term along the predicted velocity. The real recordings carry uniform stamps but
+  samples taken off their stamps (``../shared/data/README.md``); a sample taken ``dt``
+  late sits ``v dt`` along the path, so this term absorbs the glitches instead of reading
+  them as drag;
+- initialisation from the first sample: p at the first measurement, a diffuse velocity
+  prior (so the state after the second sample is essentially the two-point difference),
+  k_d and c at their prior means; this keeps every output causal;
+- outliers: an update whose NIS exceeds the chi-square quantile ``gate_prob`` (3 dof) is
+  skipped, except after ``max_rejects`` skipped updates in a row (re-locks a lost track);
+- missing frames (NaN rows) skip the update; time gaps are bridged by several RK4 substeps
+  of at most ``dt``.
+
+The output acceleration is the model's at the posterior state, and the covariance of
+``s = [p, v, a]`` is ``J P J^T`` with ``J = ds/dx`` (:func:`oipp_est.dynamics.output_state`).
+:func:`observe_many` runs an equivalent filter vectorised over throws in numpy
+(:mod:`oipp_est.ekf_batch`), equal to the online one to round-off.
+"""
+
+from __future__ import annotations
+
+import tomllib
+from collections.abc import Sequence
+from dataclasses import dataclass, fields
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+from filterpy.common import Q_discrete_white_noise
+from filterpy.kalman import ExtendedKalmanFilter
+from scipy.stats import chi2
+
+from oipp_est import dynamics as dyn
+from oipp_est.types import DT, DataError, Observation, Trajectory
+
+PRESET_FILE = "ekf.toml"
+"""Packaged TOML (``oipp_est/configs/``) holding the named presets, one table each."""
+
+
+@dataclass(frozen=True)
+class EKFConfig:
+    """Noise and initialisation parameters of the drag-plus-lift EKF.
+
+    Defaults are the ``"real"`` preset (tuned on the OIPP recordings, see
+    ``docs/estimation.md``); ``EKFConfig.preset("sim")`` gives the simulator's tuning.
+    """
+
+    dt: float = DT
+    """Longest RK4 step, s; a time gap is bridged by ``ceil(gap / dt)`` substeps."""
+    pos_std: float = 0.004
+    """White position measurement noise per axis, m."""
+    timing_std: float = 0.0025
+    """Std of a sample's timing offset, s; gives measurement noise ``timing_std * |v|`` along v."""
+    accel_std: float = 2.0
+    """Std of the piecewise-constant white acceleration per step (process noise), m/s^2."""
+    drag_rw_std: float = 0.1
+    """Random-walk intensity of the drag coefficient, 1/m per sqrt(s)."""
+    lift_rw_std: float = 0.1
+    """Random-walk intensity of each lift-vector component, 1/m per sqrt(s)."""
+    init_pos_std: float = 0.05
+    """Prior position std at the first sample (before its update), m."""
+    init_vel_std: float = 6.0
+    """Prior velocity std at the first sample (diffuse), m/s."""
+    init_drag: float = 0.05
+    """Prior mean of the drag coefficient, 1/m."""
+    init_drag_std: float = 0.2
+    """Prior std of the drag coefficient, 1/m."""
+    init_lift_std: float = 0.2
+    """Prior std of each lift-vector component, 1/m."""
+    gate_prob: float = 0.999
+    """NIS gate: updates with NIS above this chi-square (3 dof) quantile are skipped."""
+    max_rejects: int = 3
+    """After this many gated updates in a row the next one is accepted regardless."""
+
+    def __post_init__(self) -> None:
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.name in ("init_drag",):
+                continue
+            if not np.isfinite(value) or value < 0:
+                raise ValueError(f"EKFConfig.{f.name} must be finite and >= 0, got {value!r}")
+        if self.dt <= 0 or self.init_vel_std <= 0 or self.init_pos_std <= 0:
+            raise ValueError("EKFConfig: dt, init_pos_std and init_vel_std must be > 0")
+        if not 0.0 < self.gate_prob <= 1.0:
+            raise ValueError(f"EKFConfig.gate_prob must be in (0, 1], got {self.gate_prob!r}")
+
+    @classmethod
+    def from_dict(cls, values: dict, where: str = "EKFConfig") -> EKFConfig:
+        """Build from a mapping of field names; unknown keys raise ``ValueError`` naming them."""
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise ValueError(f"{where}: unknown EKF parameter(s) {unknown}; known: {sorted(known)}")
+        return cls(**values)
+
+    @classmethod
+    def from_toml(cls, path: str | Path, preset: str | None = None) -> EKFConfig:
+        """Read a TOML file: its top-level keys, or the table ``[preset]`` when given."""
+        path = Path(path)
+        with path.open("rb") as fh:
+            data = tomllib.load(fh)
+        if preset is not None:
+            if preset not in data or not isinstance(data[preset], dict):
+                tables = sorted(k for k, v in data.items() if isinstance(v, dict))
+                raise ValueError(f"{path}: no preset table [{preset}]; tables: {tables}")
+            data = data[preset]
+        return cls.from_dict(data, where=str(path))
+
+    @classmethod
+    def preset(cls, name: str) -> EKFConfig:
+        """A named, tuned preset (``"real"`` or ``"sim"``) from the packaged ``ekf.toml``."""
+        ref = resources.files("oipp_est").joinpath("configs", PRESET_FILE)
+        with resources.as_file(ref) as path:
+            return cls.from_toml(path, preset=name)
+
+    @property
+    def gate(self) -> float:
+        """NIS threshold, the ``gate_prob`` quantile of chi-square with 3 dof."""
+        return float(np.inf if self.gate_prob >= 1.0 else chi2.ppf(self.gate_prob, 3))
+
+
+def process_noise(config: EKFConfig, h: float) -> np.ndarray:
+    """Process noise covariance Q (10, 10) of one step of length ``h`` seconds."""
+    Q = np.zeros((dyn.AUG_DIM, dyn.AUG_DIM))
+    Q[:6, :6] = Q_discrete_white_noise(2, dt=h, var=config.accel_std**2, block_size=3, order_by_dim=False)
+    Q[dyn.DRAG, dyn.DRAG] = config.drag_rw_std**2 * h
+    Q[dyn.LIFT, dyn.LIFT] = config.lift_rw_std**2 * h
+    return Q
+
+
+def measurement_noise(config: EKFConfig, v: np.ndarray) -> np.ndarray:
+    """Measurement noise ``R = pos_std^2 I + timing_std^2 v v^T``, (..., 3, 3), for velocity v (..., 3)."""
+    outer = v[..., :, None] * v[..., None, :]
+    return config.pos_std**2 * np.eye(3) + config.timing_std**2 * outer
+
+
+def initial_prior(z0: np.ndarray, config: EKFConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Prior mean (10,) and covariance (10, 10) at the first sample ``z0`` (3,)."""
+    x0 = np.zeros(dyn.AUG_DIM)
+    x0[dyn.POS] = z0
+    x0[dyn.DRAG] = config.init_drag
+    std = np.concatenate(
+        [
+            np.full(3, config.init_pos_std),
+            np.full(3, config.init_vel_std),
+            [config.init_drag_std],
+            np.full(3, config.init_lift_std),
+        ]
+    )
+    return x0, np.diag(std**2)
+
+
+def substeps(gap: float, config: EKFConfig) -> tuple[int, float]:
+    """Number of RK4 substeps and their length for a time gap (s)."""
+    n = max(1, int(np.ceil(gap / config.dt - 1e-6)))
+    return n, gap / n
+
+
+def _hx(x: np.ndarray) -> np.ndarray:
+    return x[dyn.POS]
+
+
+_H = np.hstack([np.eye(3), np.zeros((3, dyn.AUG_DIM - 3))])
+
+
+def _hjac(x: np.ndarray) -> np.ndarray:
+    return _H
+
+
+class ObjectEKF(ExtendedKalmanFilter):
+    """filterpy EKF with the drag-plus-lift model; ``x`` stays 1-D (10,).
+
+    Parameters
+    ----------
+    config : EKFConfig
+        Noise parameters.
+    x0 : (10,) float
+        Prior mean at the first sample.
+    P0 : (10, 10) float
+        Prior covariance.
+    """
+
+    def __init__(self, config: EKFConfig, x0: np.ndarray, P0: np.ndarray) -> None:
+        super().__init__(dim_x=dyn.AUG_DIM, dim_z=3)
+        self.config = config
+        self.x = np.array(x0, dtype=float)
+        self.P = np.array(P0, dtype=float)
+        self.rejects = 0
+
+    def predict(self, u: float = DT) -> None:
+        """Propagate over ``u`` seconds (RK4 substeps); sets ``F`` to the step's Jacobian."""
+        n, h = substeps(float(u), self.config)
+        F_total = np.eye(dyn.AUG_DIM)
+        Q = process_noise(self.config, h)
+        for _ in range(n):
+            self.x, F = dyn.rk4_step_jacobian(self.x, h)
+            self.P = F @ self.P @ F.T + Q
+            F_total = F @ F_total
+        self.F = F_total
+        self.x_prior = self.x.copy()
+        self.P_prior = self.P.copy()
+
+    def gated_update(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, bool]:
+        """Update with measurement ``z`` (3,) unless it is missing (NaN) or gated out.
+
+        Returns
+        -------
+        y : (3,) float
+            Prior innovation, m (NaN when missing).
+        S : (3, 3) float
+            Innovation covariance, m^2.
+        nis : float
+            Normalised innovation squared (NaN when missing).
+        accepted : bool
+            Whether the update was applied.
+        """
+        R = measurement_noise(self.config, self.x[dyn.VEL])
+        S = self.P[dyn.POS, dyn.POS] + R
+        if not np.isfinite(z).all():
+            self.update(None, _hjac, _hx)
+            return np.full(3, np.nan), S, float("nan"), False
+        y = z - self.x[dyn.POS]
+        nis = float(y @ np.linalg.solve(S, y))
+        if nis > self.config.gate and self.rejects < self.config.max_rejects:
+            self.rejects += 1
+            self.update(None, _hjac, _hx)
+            return y, S, nis, False
+        self.rejects = 0
+        self.update(z, _hjac, _hx, R=R)
+        return y, S, nis, True
+
+
+@dataclass(frozen=True)
+class FilterRun:
+    """Everything the filter produced on one throw of N samples.
+
+    Attributes
+    ----------
+    x, P : (N, 10), (N, 10, 10) float
+        Posterior augmented state and covariance after each sample.
+    x_prior, P_prior : (N, 10), (N, 10, 10) float
+        Prior before each sample's update (row 0: the initial prior).
+    F : (N, 10, 10) float
+        Jacobian of the transition into each sample (row 0: identity).
+    innovation : (N, 3) float
+        Prior innovations, m (NaN on missing frames).
+    S : (N, 3, 3) float
+        Innovation covariances, m^2.
+    nis : (N,) float
+        Normalised innovation squared (NaN on missing frames).
+    accepted : (N,) bool
+        Whether each update was applied.
+    """
+
+    x: np.ndarray
+    P: np.ndarray
+    x_prior: np.ndarray
+    P_prior: np.ndarray
+    F: np.ndarray
+    innovation: np.ndarray
+    S: np.ndarray
+    nis: np.ndarray
+    accepted: np.ndarray
+
+    def outputs(self) -> tuple[np.ndarray, np.ndarray]:
+        """States s = [p, v, a] (N, 9) and their covariances (N, 9, 9)."""
+        s, J = dyn.output_state(self.x)
+        return s, J @ self.P @ np.swapaxes(J, -1, -2)
+
+
+def _check_inputs(t: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    t = np.asarray(t, dtype=float)
+    z = np.asarray(z, dtype=float)
+    if t.ndim != 1 or z.shape != (t.size, 3):
+        raise DataError(f"filter input: t (N,) and z (N, 3) expected, got {t.shape} and {z.shape}")
+    if t.size == 0 or not np.isfinite(z[0]).all():
+        raise DataError("filter input: the first measurement must be present (finite)")
+    bad = np.flatnonzero(np.diff(t) <= 0)
+    if bad.size:
+        raise DataError(f"filter input: time not strictly increasing at index {bad[0] + 1}")
+    return t, z
+
+
+def run_filter(
+    t: np.ndarray,
+    z: np.ndarray,
+    config: EKFConfig | None = None,
+    prior: tuple[np.ndarray, np.ndarray] | None = None,
+) -> FilterRun:
+    """Filter one throw online (filterpy), sample by sample.
+
+    Parameters
+    ----------
+    t : (N,) float
+        Time stamps, s, strictly increasing.
+    z : (N, 3) float
+        Measured positions, m; NaN rows are missing frames (the first must be present).
+    config : EKFConfig, optional
+        Defaults to ``EKFConfig()``.
+    prior : (x0 (10,), P0 (10, 10)), optional
+        Prior at the first sample; defaults to :func:`initial_prior`.
+    """
+    config = config or EKFConfig()
+    t, z = _check_inputs(t, z)
+    x0, P0 = prior if prior is not None else initial_prior(z[0], config)
+    kf = ObjectEKF(config, x0, P0)
+    n = t.size
+    out = {
+        "x": np.empty((n, dyn.AUG_DIM)),
+        "P": np.empty((n, dyn.AUG_DIM, dyn.AUG_DIM)),
+        "x_prior": np.empty((n, dyn.AUG_DIM)),
+        "P_prior": np.empty((n, dyn.AUG_DIM, dyn.AUG_DIM)),
+        "F": np.empty((n, dyn.AUG_DIM, dyn.AUG_DIM)),
+        "innovation": np.empty((n, 3)),
+        "S": np.empty((n, 3, 3)),
+        "nis": np.empty(n),
+        "accepted": np.empty(n, dtype=bool),
+    }
+    for k in range(n):
+        if k > 0:
+            kf.predict(t[k] - t[k - 1])
+            out["F"][k] = kf.F
+        else:
+            out["F"][k] = np.eye(dyn.AUG_DIM)
+        out["x_prior"][k], out["P_prior"][k] = kf.x, kf.P
+        y, S, nis, ok = kf.gated_update(z[k])
+        out["innovation"][k], out["S"][k], out["nis"][k], out["accepted"][k] = y, S, nis, ok
+        out["x"][k], out["P"][k] = kf.x, kf.P
+    return FilterRun(**out)
+
+
+def _to_observation(traj: Trajectory, run: FilterRun) -> Observation:
+    states, cov = run.outputs()
+    return Observation(traj.t, traj.p, states, cov, traj.object_name)
+
+
+def observe(traj: Trajectory, config: EKFConfig | None = None) -> Observation:
+    """Causal EKF states [p, v, a] (N, 9) and covariances (N, 9, 9) of one throw."""
+    return _to_observation(traj, run_filter(traj.t, traj.p, config))
+
+
+def observe_many(trajs: Sequence[Trajectory], config: EKFConfig | None = None) -> list[Observation]:
+    """:func:`observe` of many throws at once, vectorised over throws (equal to the online filter)."""
+    from oipp_est.ekf_batch import run_filter_batch
+
+    trajs = list(trajs)
+    runs = run_filter_batch([tr.t for tr in trajs], [tr.p for tr in trajs], config)
+    return [_to_observation(tr, run) for tr, run in zip(trajs, runs, strict=True)]
