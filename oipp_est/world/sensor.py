@@ -9,7 +9,7 @@ almost none more than 0.5 dt. The model: each interior sample k is, with probabi
 clipped to :math:`\\pm` ``glitch_max`` dt; the stamp stays :math:`t_k`. The truth at off-stamp
 times is the cubic Hermite interpolant of the stored positions and velocities on the
 half-sample grid. The defaults (0.25, 0.22 dt) reproduce those offset fractions to about 0.02
-and give a *glitch rate* (:func:`glitch_rate`: the share of steps whose displacement differs by
+and give a *glitch rate* (:func:`oipp_est.data.analysis.glitch_rate`: the share of steps whose displacement differs by
 more than 25 % from the previous one) of about 0.25, as the real recordings (0.22-0.51 per
 object, 0.27 on average; ``oipp world calibrate`` prints both). Dropouts remove frames (the stamps of
 the remaining samples keep their gap); outliers add a displacement of random direction.
@@ -36,8 +36,6 @@ class SensorConfig:
     """Standard deviation of the off-stamp offset, in sample periods dt, -."""
     glitch_max: float = 0.5
     """Largest off-stamp offset, in sample periods dt, -."""
-    glitch_rate_threshold: float = 0.25
-    """Relative displacement change counted as a glitch by :func:`glitch_rate`, -."""
     dropout_prob: float = 0.0
     """Probability that an interior frame is missing, - (off by default)."""
     outlier_prob: float = 0.0
@@ -133,24 +131,3 @@ def measure(p_half: np.ndarray, v_half: np.ndarray, n: int, rng: np.random.Gener
     keep[[0, -1]] = True
     kept = np.flatnonzero(keep)
     return stamps[kept], p[kept], kept
-
-
-def glitch_rate(p: np.ndarray, threshold: float = 0.25) -> float:
-    """Share of steps whose displacement differs by more than ``threshold`` from the previous one.
-
-    Parameters
-    ----------
-    p : (N, 3) float
-        Positions at uniform stamps, m (N >= 3).
-    threshold : float
-        Relative change counted as a glitch, -.
-
-    Returns
-    -------
-    float
-        Glitch rate in [0, 1]: flagged steps over the N - 2 step pairs.
-    """
-    d = np.linalg.norm(np.diff(np.asarray(p, dtype=float), axis=0), axis=1)
-    if d.size < 2:
-        raise ValueError(f"glitch_rate needs at least 3 samples, got {d.size + 1}")
-    return float(np.mean(np.abs(d[1:] - d[:-1]) > threshold * d[:-1]))
