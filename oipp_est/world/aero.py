@@ -1,7 +1,8 @@
 """Force model of the simulated objects: the right-hand side of the batched flight ODE.
 
 State per throw (stored component-major, ``y (9, B)``, for speed): position p (3, m),
-velocity v (3, m/s), pitch theta (rad), pitch rate (rad/s), flutter phase (rad). With the air velocity w (OU gust), the relative
+velocity v (3, m/s), pitch theta (rad), pitch rate (rad/s), flutter phase (rad).
+With the air velocity w (OU gust), the relative
 velocity is :math:`v_r = v - w`, :math:`s = |v_r|`, :math:`\\hat v = v_r / s`, and with
 :math:`k = \\rho A / (2 m)`
 
