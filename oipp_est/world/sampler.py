@@ -35,7 +35,7 @@ class ThrowConfig:
     """Half-width of the uniform heading about +x, deg."""
     air_density: float = 1.204
     """Air density rho, kg/m^3 (20 C, sea level)."""
-    gust_std: float = 0.3
+    gust_std: float = 0.2
     """Stationary standard deviation of each gust component, m/s (0 switches the gust off)."""
     gust_time: float = 0.5
     """Correlation time of the Ornstein-Uhlenbeck gust, s."""
