@@ -75,7 +75,7 @@ class ObjectSpec:
     pitch_rate: tuple[float, float] = (0.0, 0.0)
     """Initial pitch rate (tumbling) magnitude range, rad/s; its sign is random."""
     pitch_stiffness: float = 0.0
-    """Aerodynamic pitch stiffness: d2(theta)/dt2 = -k |v|^2 (alpha - alpha_trim) - c dtheta, 1/m^2."""
+    """Pitch stiffness k: d2(theta)/dt2 = -k |v|^2 sin(alpha - alpha_trim) - c dtheta/dt, 1/m^2."""
     pitch_damping: float = 0.0
     """Pitch damping c, 1/s."""
     alpha_trim: float = 0.0
@@ -107,14 +107,14 @@ def _deg(x: float) -> float:
 _SPECS: tuple[ObjectSpec, ...] = (
     # ---- dense, near-ballistic -------------------------------------------------------------
     ObjectSpec("ball", "magnus", "Hoerner C_D 0.5 (smooth sphere); Magnus: Sawicki 2003",
-               mass=0.035, area=0.00353, length=0.067, cd0=0.5, magnus_slope=1.5, magnus_max=0.35,
-               spin_radius=0.0335, spin=(0.0, 30.0), spin_axis_spread=0.5, speed=(5.4, 6.0),
+               mass=0.025, area=0.00353, length=0.067, cd0=0.5, magnus_slope=1.5, magnus_max=0.35,
+               spin_radius=0.0335, spin=(20.0, 60.0), spin_axis_spread=0.5, speed=(5.4, 6.0),
                elevation=(28.0, 38.0), notes="tennis-sized ball, light backspin"),
     ObjectSpec("sand_can", "ballistic", "Hoerner C_D 0.9 (short cylinder)",
-               mass=0.2, area=0.008, length=0.075, cd0=1.0, speed=(5.6, 6.2), elevation=(10.0, 26.0),
+               mass=0.15, area=0.012, length=0.075, cd0=1.0, speed=(5.2, 5.8), elevation=(10.0, 26.0),
                notes="can filled with sand, thrown flat"),
     ObjectSpec("chip_star", "bluff", "Hoerner C_D 1.1 (cylinder with ribs); tuned to real chip_star",
-               mass=0.08, area=0.008, length=0.09, cd0=1.1, pitch_rate=(2.0, 8.0), cd_alpha=0.3,
+               mass=0.08, area=0.01, length=0.09, cd0=1.1, pitch_rate=(2.0, 8.0), cd_alpha=0.3,
                speed=(5.6, 6.2), elevation=(38.0, 48.0), notes="crisp tube, slow end-over-end"),
     ObjectSpec("empty_bottle", "bluff", "Hoerner C_D 0.8 (cylinder side-on 1.0, end-on 0.8); tuned",
                mass=0.03, area=0.0035, length=0.2, cd0=0.8, cd_alpha=0.6, pitch_rate=(5.0, 15.0),
@@ -125,7 +125,7 @@ _SPECS: tuple[ObjectSpec, ...] = (
                speed=(6.6, 7.4), elevation=(22.0, 30.0), notes="light plastic basket"),
     ObjectSpec("styrofoam", "drag", "Hoerner C_D 0.9 (rough block); tuned to real styrofoam",
                mass=0.03, area=0.008, length=0.12, cd0=0.9, cd_alpha=0.4, pitch_rate=(3.0, 10.0),
-               speed=(5.4, 6.2), elevation=(30.0, 38.0), notes="styrofoam block"),
+               speed=(5.2, 6.0), elevation=(30.0, 38.0), notes="styrofoam block"),
     ObjectSpec("shuttlecock", "drag", "Cohen et al. 2015: C_D 0.6, terminal speed ~6.7 m/s",
                mass=0.005, area=0.0028, length=0.066, cd0=0.6, speed=(8.0, 10.0),
                elevation=(35.0, 45.0), notes="badminton shuttle, strongly drag-dominated"),
@@ -135,13 +135,13 @@ _SPECS: tuple[ObjectSpec, ...] = (
                speed=(5.4, 6.2), elevation=(20.0, 30.0), notes="light foam ball with strong backspin"),
     # ---- plates: tumbling and fluttering -----------------------------------------------------
     ObjectSpec("cardboard", "plate", "flat plate C_L 2 sin cos, C_D 0.1 + 1.9 sin^2 (Andersen 2005); tuned",
-               mass=0.05, area=0.02, length=0.15, cd0=0.15, cd_alpha=1.1, cl_alpha=0.6,
+               mass=0.05, area=0.02, length=0.15, cd0=0.15, cd_alpha=1.5, cl_alpha=1.0,
                pitch_rate=(10.0, 25.0), pitch=(-0.3, 0.3), speed=(5.0, 5.6), elevation=(36.0, 44.0),
                notes="cardboard square, tumbling"),
     ObjectSpec("carpet", "plate", "flat plate + flutter (St 0.15); tuned to real carpet",
-               mass=0.08, area=0.06, length=0.25, cd0=0.25, cd_alpha=1.2, cl_alpha=1.0, cl0=0.1,
+               mass=0.08, area=0.06, length=0.25, cd0=0.25, cd_alpha=1.2, cl_alpha=1.6, cl0=0.3,
                pitch=(0.05, 0.25), pitch_stiffness=4.0, pitch_damping=6.0, alpha_trim=_deg(8.0),
-               flutter=0.35, strouhal=0.15, speed=(5.8, 6.6), elevation=(12.0, 22.0),
+               flutter=0.35, strouhal=0.15, speed=(4.8, 5.6), elevation=(12.0, 22.0),
                notes="small carpet tile, fluttering"),
     # ---- lifting discs ---------------------------------------------------------------------
     ObjectSpec("frisbee", "disc", "Hummel 2003: C_L0 0.15, C_La 1.4, C_D0 0.08, C_Da 2.72, a0 -4 deg",
@@ -151,15 +151,15 @@ _SPECS: tuple[ObjectSpec, ...] = (
                notes="hard 175 g disc, gyroscopically stable, slow roll"),
     ObjectSpec("soft_frisbee", "disc", "Hummel 2003 shapes, lower lift for a floppy disc; tuned",
                mass=0.06, area=0.045, length=0.24, cd0=0.12, cd_alpha=2.0, alpha0=_deg(-4.0),
-               cl0=0.1, cl_alpha=0.6, pitch=(_deg(2.0), _deg(10.0)), bank=(-0.3, 0.3),
+               cl0=0.05, cl_alpha=0.4, pitch=(_deg(2.0), _deg(10.0)), bank=(-0.3, 0.3),
                bank_rate=(0.3, 1.0), random_bank_sign=True, flutter=0.05, strouhal=0.1,
                speed=(6.0, 7.0), elevation=(12.0, 20.0), notes="soft fabric disc"),
     # ---- gliders -----------------------------------------------------------------------------
     ObjectSpec("big_sized_plane", "glider", "thin-wing C_La ~ 2 pi x 0.5 (low aspect ratio); tuned",
-               mass=0.02, area=0.05, length=0.3, cd0=0.08, cd_alpha=1.6, cl_alpha=3.0,
+               mass=0.02, area=0.05, length=0.3, cd0=0.15, cd_alpha=1.6, cl_alpha=3.0,
                pitch=(_deg(-2.0), _deg(6.0)), pitch_stiffness=12.0, pitch_damping=10.0,
                alpha_trim=_deg(6.0), bank=(-0.3, 0.3), random_bank_sign=True, bank_rate=(0.0, 0.6),
-               speed=(5.0, 6.0), elevation=(-5.0, 10.0), notes="large paper plane, phugoid"),
+               speed=(4.2, 5.0), elevation=(-5.0, 10.0), notes="large paper plane, phugoid"),
     ObjectSpec("dart_plane", "glider", "dart paper plane, C_La 2.0, C_D0 0.05; tuned",
                mass=0.006, area=0.012, length=0.25, cd0=0.05, cd_alpha=1.5, cl_alpha=2.0,
                pitch=(_deg(-2.0), _deg(4.0)), pitch_stiffness=15.0, pitch_damping=12.0,
@@ -167,25 +167,25 @@ _SPECS: tuple[ObjectSpec, ...] = (
                speed=(5.5, 6.5), elevation=(5.0, 15.0), notes="small dart plane, fast, shallow"),
     # ---- rotating objects ----------------------------------------------------------------------
     ObjectSpec("boomerang", "rotor", "spin-induced lift as constant C_L0 (Hess 1968 model); tuned",
-               mass=0.04, area=0.03, length=0.3, cd0=0.25, cd_alpha=0.5, cl0=0.9, cl_alpha=0.5,
+               mass=0.04, area=0.03, length=0.3, cd0=0.25, cd_alpha=0.5, cl0=1.0, cl_alpha=0.5,
                pitch=(_deg(0.0), _deg(10.0)), bank=(_deg(50.0), _deg(70.0)), bank_rate=(-1.6, -0.8),
-               flutter=0.15, strouhal=0.3, speed=(5.5, 6.5), elevation=(35.0, 45.0),
+               flutter=0.15, strouhal=0.3, speed=(5.5, 6.5), elevation=(32.0, 42.0),
                notes="light boomerang, lift direction precessing"),
 )
 
 _UNSEEN: tuple[ObjectSpec, ...] = (
     ObjectSpec("pinwheel", "rotor", "boomerang model with larger flutter, lower lift; tuned",
-               mass=0.03, area=0.03, length=0.2, cd0=0.35, cd_alpha=0.5, cl0=0.7, cl_alpha=0.4,
+               mass=0.03, area=0.03, length=0.2, cd0=0.35, cd_alpha=0.5, cl0=0.85, cl_alpha=0.4,
                pitch=(_deg(0.0), _deg(10.0)), bank=(_deg(40.0), _deg(65.0)), bank_rate=(-1.4, -0.6),
-               flutter=0.25, strouhal=0.35, speed=(5.5, 6.5), elevation=(35.0, 45.0),
+               flutter=0.25, strouhal=0.35, speed=(5.5, 6.5), elevation=(32.0, 42.0),
                similar_to="boomerang", notes="paper pinwheel, rotating lift direction"),
     ObjectSpec("fan", "plate", "carpet model with stronger flutter (St 0.2); tuned",
-               mass=0.05, area=0.05, length=0.22, cd0=0.25, cd_alpha=1.2, cl_alpha=0.9, cl0=0.05,
+               mass=0.05, area=0.05, length=0.22, cd0=0.25, cd_alpha=1.2, cl_alpha=1.4, cl0=0.2,
                pitch=(0.05, 0.25), pitch_stiffness=4.0, pitch_damping=6.0, alpha_trim=_deg(6.0),
-               flutter=0.45, strouhal=0.2, speed=(5.8, 6.6), elevation=(12.0, 22.0),
+               flutter=0.45, strouhal=0.2, speed=(4.8, 5.6), elevation=(12.0, 22.0),
                similar_to="carpet", notes="folding paper fan, fluttering"),
     ObjectSpec("rain_visor", "plate", "cardboard model, curved plate with some camber lift; tuned",
-               mass=0.06, area=0.02, length=0.2, cd0=0.15, cd_alpha=1.0, cl0=0.1, cl_alpha=0.5,
+               mass=0.06, area=0.02, length=0.2, cd0=0.15, cd_alpha=1.4, cl0=0.1, cl_alpha=0.9,
                pitch_rate=(8.0, 20.0), pitch=(-0.3, 0.3), speed=(5.4, 6.0), elevation=(38.0, 46.0),
                similar_to="cardboard", notes="plastic rain visor, tumbling"),
     ObjectSpec("flying_ring", "disc", "ring airfoil: Hummel shapes with C_D0 0.05 (Potts 2005); tuned",
@@ -194,10 +194,10 @@ _UNSEEN: tuple[ObjectSpec, ...] = (
                bank_rate=(0.1, 0.5), speed=(5.6, 6.4), elevation=(10.0, 18.0),
                similar_to="frisbee", notes="aerobie-like flying ring"),
     ObjectSpec("paper_plane", "glider", "big_sized_plane model, smaller wing; tuned",
-               mass=0.01, area=0.025, length=0.22, cd0=0.07, cd_alpha=1.6, cl_alpha=2.5,
+               mass=0.01, area=0.025, length=0.22, cd0=0.12, cd_alpha=1.6, cl_alpha=2.5,
                pitch=(_deg(-2.0), _deg(6.0)), pitch_stiffness=14.0, pitch_damping=10.0,
                alpha_trim=_deg(5.0), bank=(-0.3, 0.3), random_bank_sign=True, bank_rate=(0.0, 0.6),
-               speed=(5.5, 6.5), elevation=(-5.0, 12.0), similar_to="big_sized_plane",
+               speed=(4.5, 5.5), elevation=(-5.0, 12.0), similar_to="big_sized_plane",
                notes="classic paper plane"),
 )
 
