@@ -65,15 +65,15 @@ class EKFConfig:
 
     dt: float = DT
     """Longest RK4 step, s; a time gap is bridged by ``ceil(gap / dt)`` substeps."""
-    pos_std: float = 0.004
+    pos_std: float = 0.001
     """White position measurement noise per axis, m."""
-    timing_std: float = 0.0025
+    timing_std: float = 0.005
     """Std of a sample's timing offset, s; gives measurement noise ``timing_std * |v|`` along v."""
-    accel_std: float = 2.0
+    accel_std: float = 8.0
     """Std of the piecewise-constant white acceleration per step (process noise), m/s^2."""
     drag_rw_std: float = 0.1
     """Random-walk intensity of the drag coefficient, 1/m per sqrt(s)."""
-    lift_rw_std: float = 0.1
+    lift_rw_std: float = 0.05
     """Random-walk intensity of each lift-vector component, 1/m per sqrt(s)."""
     init_pos_std: float = 0.05
     """Prior position std at the first sample (before its update), m."""
@@ -81,9 +81,9 @@ class EKFConfig:
     """Prior velocity std at the first sample (diffuse), m/s."""
     init_drag: float = 0.05
     """Prior mean of the drag coefficient, 1/m."""
-    init_drag_std: float = 0.2
+    init_drag_std: float = 0.025
     """Prior std of the drag coefficient, 1/m."""
-    init_lift_std: float = 0.2
+    init_lift_std: float = 0.05
     """Prior std of each lift-vector component, 1/m."""
     gate_prob: float = 0.999
     """NIS gate: updates with NIS above this chi-square (3 dof) quantile are skipped."""
