@@ -1,0 +1,121 @@
+"""``oipp evaluate``: impact error against steps to impact for several predictors.
+
+Loads a dataset, splits it (seen objects: train/val/test by throw; unseen objects: every
+throw is a test throw), trains what needs training on the augmented training throws of the
+seen objects (SVR), evaluates every predictor on the test throws and writes the result JSON
+(with the run's configuration under ``"config"``), a Fig.-4-like plot and a Markdown table
+on stdout. Example::
+
+    oipp evaluate --data ../shared/data/oipp-real --format oipp-csv \\
+        --predictors newton,svr,ekf-physics --json ie.json --plot ie.png
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from oipp_ctrl.registry import make_predictor
+from oipp_est.data.loaders import DEFAULT_PLANE_HEIGHT, FORMATS, load
+from oipp_est.data.split import augment, make_split, subset
+from oipp_est.evaluation import DEFAULT_KS, EvalConfig, evaluate, plot, table
+
+
+def _names(text: str | None) -> tuple[str, ...] | None:
+    if text is None:
+        return None
+    return tuple(s.strip() for s in text.split(",") if s.strip())
+
+
+def parse_ks(text: str) -> tuple[int, ...]:
+    """``"60,30,10"`` or ranges ``"1:80"`` / ``"5:80:5"`` (inclusive), comma-separated."""
+    ks: list[int] = []
+    for part in text.split(","):
+        part = part.strip()
+        if ":" in part:
+            bits = [int(b) for b in part.split(":")]
+            lo, hi, step = bits[0], bits[1], bits[2] if len(bits) > 2 else 1
+            ks.extend(range(lo, hi + 1, step))
+        elif part:
+            ks.append(int(part))
+    if not ks or min(ks) < 1:
+        raise argparse.ArgumentTypeError(f"--ks needs positive steps to impact, got {text!r}")
+    return tuple(sorted(set(ks)))
+
+
+def _checkpoints(items: list[str]) -> dict[str, str]:
+    out = {}
+    for item in items:
+        name, sep, path = item.partition("=")
+        if not sep or not name or not path:
+            raise argparse.ArgumentTypeError(f"--checkpoint expects NAME=PATH, got {item!r}")
+        out[name] = path
+    return out
+
+
+def register(subparsers) -> None:
+    """Add the ``evaluate`` command."""
+    p = subparsers.add_parser("evaluate", help="impact error vs steps to impact (seen/unseen objects)",
+                              description=__doc__.splitlines()[0])
+    p.add_argument("--data", default=None, help="dataset folder (unused for --format sim)")
+    p.add_argument("--format", required=True, choices=FORMATS)
+    p.add_argument("--predictors", default="newton,svr,ekf-physics", help="comma-separated names")
+    p.add_argument("--checkpoint", action="append", default=[], metavar="NAME=PATH",
+                   help="checkpoint of a learned predictor (repeatable)")
+    p.add_argument("--plane-height", type=float, default=None,
+                   help="catching plane z = h, m (default 0.63; 1.0 for nae-npz)")
+    p.add_argument("--seen", default=None, help="seen objects A,B (default: the documented split; '' for none)")
+    p.add_argument("--unseen", default=None, help="unseen objects C,D or 'all' (all objects not seen)")
+    p.add_argument("--ks", type=parse_ks, default=DEFAULT_KS, help="steps to impact, e.g. 60,30,10 or 1:80")
+    p.add_argument("--history", type=int, default=15, help="fewest observed samples per query")
+    p.add_argument("--seed", type=int, default=0, help="seed of split, augmentation and predictors")
+    p.add_argument("--json", required=True, help="output JSON")
+    p.add_argument("--plot", required=True, help="output PNG")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Execute ``oipp evaluate``."""
+    start = time.perf_counter()
+    h = DEFAULT_PLANE_HEIGHT[args.format] if args.plane_height is None else args.plane_height
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the exclusions are printed below and kept in the JSON
+        loaded = load(args.data, args.format, plane_height=h)
+    for label, reason in loaded.excluded:
+        print(f"excluded {label}: {reason}")
+    ds = loaded.dataset
+    seen, unseen = _names(args.seen), _names(args.unseen)
+    if seen is not None and unseen is None:
+        unseen = ()
+    split = make_split(ds, seen, unseen, seed=args.seed)
+    names = _names(args.predictors) or ()
+    checkpoints = _checkpoints(args.checkpoint)
+    train = val = None
+    if "svr" in names:
+        train = augment(subset(ds, split, "train", "seen"), rng=args.seed)
+        val = subset(ds, split, "val", "seen")
+    predictors = {n: make_predictor(n, train=train, val=val, checkpoints=checkpoints, seed=args.seed)
+                  for n in names}
+    groups = {"seen": list(subset(ds, split, "test", "seen")), "unseen": list(subset(ds, split, "test", "unseen"))}
+    groups = {g: trs for g, trs in groups.items() if trs}
+    config = EvalConfig(plane_height=h, ks=tuple(args.ks), history=args.history)
+    result = evaluate(predictors, groups, config)
+    result["config"] = {
+        "data": args.data, "format": args.format, "plane_height": h, "predictors": list(names),
+        "checkpoints": checkpoints, "seen": list(split.seen), "unseen": list(split.unseen),
+        "ks": list(config.ks), "history": config.history, "seed": args.seed,
+        "test_throws": {g: len(trs) for g, trs in groups.items()},
+        "excluded": [list(e) for e in loaded.excluded], "seconds": round(time.perf_counter() - start, 1),
+    }
+    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+    with open(args.json, "w") as fh:
+        json.dump(result, fh, indent=1, default=lambda o: float(o) if isinstance(o, np.floating) else str(o))
+    plot(result, args.plot)
+    print(table(result))
+    print(f"wrote {args.json} and {args.plot} ({result['config']['seconds']} s)")
+    return 0
