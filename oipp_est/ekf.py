@@ -25,7 +25,9 @@ Choices the paper leaves open (all fields of :class:`EKFConfig`):
   prior (so the state after the second sample is essentially the two-point difference),
   k_d and c at their prior means; this keeps every output causal;
 - outliers: an update whose NIS exceeds the chi-square quantile ``gate_prob`` (3 dof) is
-  skipped, except after ``max_rejects`` skipped updates in a row (re-locks a lost track);
+  skipped, except after ``max_rejects`` skipped updates in a row: then the track is
+  re-locked (the filter restarts from the initial prior at that measurement, keeping its
+  velocity estimate) and updated;
 - missing frames (NaN rows) skip the update; time gaps are bridged by several RK4 substeps
   of at most ``dt``.
 
@@ -88,7 +90,7 @@ class EKFConfig:
     gate_prob: float = 0.999
     """NIS gate: updates with NIS above this chi-square (3 dof) quantile are skipped."""
     max_rejects: int = 3
-    """After this many gated updates in a row the next one is accepted regardless."""
+    """After this many gated updates in a row the track is re-locked at the next measurement."""
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -168,6 +170,14 @@ def initial_prior(z0: np.ndarray, config: EKFConfig) -> tuple[np.ndarray, np.nda
     return x0, np.diag(std**2)
 
 
+def relock_prior(x: np.ndarray, z: np.ndarray, config: EKFConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Prior that re-locks a lost track at measurement ``z``: :func:`initial_prior` at z with
+    the current velocity estimate kept as the mean (its covariance diffuse again)."""
+    x0, P0 = initial_prior(z, config)
+    x0[dyn.VEL] = x[dyn.VEL]
+    return x0, P0
+
+
 def substeps(gap: float, config: EKFConfig) -> tuple[int, float]:
     """Number of RK4 substeps and their length for a time gap (s)."""
     n = max(1, int(np.ceil(gap / config.dt - 1e-6)))
@@ -243,6 +253,8 @@ class ObjectEKF(ExtendedKalmanFilter):
             self.rejects += 1
             self.update(None, _hjac, _hx)
             return y, S, nis, False
+        if nis > self.config.gate:
+            self.x, self.P = relock_prior(self.x, z, self.config)
         self.rejects = 0
         self.update(z, _hjac, _hx, R=R)
         return y, S, nis, True

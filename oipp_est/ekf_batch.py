@@ -20,6 +20,7 @@ from oipp_est.ekf import (
     initial_prior,
     measurement_noise,
     process_noise,
+    relock_prior,
     substeps,
 )
 
@@ -54,7 +55,10 @@ def _predict(x: np.ndarray, P: np.ndarray, gaps: np.ndarray, config: EKFConfig):
 
 
 def run_filter_batch(
-    ts: Sequence[np.ndarray], zs: Sequence[np.ndarray], config: EKFConfig | None = None
+    ts: Sequence[np.ndarray],
+    zs: Sequence[np.ndarray],
+    config: EKFConfig | None = None,
+    priors: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
 ) -> list[FilterRun]:
     """Filter B throws at once.
 
@@ -66,6 +70,8 @@ def run_filter_batch(
         Measured positions, m (NaN rows missing; the first must be present).
     config : EKFConfig, optional
         Defaults to ``EKFConfig()``.
+    priors : sequence of (x0 (10,), P0 (10, 10)), optional
+        Prior of each throw at its first sample; defaults to :func:`oipp_est.ekf.initial_prior`.
 
     Returns
     -------
@@ -80,7 +86,8 @@ def run_filter_batch(
     B, N, D = len(checked), int(lengths.max()), dyn.AUG_DIM
     T = _pad([t for t, _ in checked], N, None)
     Z = _pad([z for _, z in checked], N, 3)
-    priors = [initial_prior(z[0], config) for _, z in checked]
+    if priors is None:
+        priors = [initial_prior(z[0], config) for _, z in checked]
     x = np.stack([p[0] for p in priors])
     P = np.stack([p[1] for p in priors])
     rejects = np.zeros(B, dtype=int)
@@ -112,19 +119,24 @@ def run_filter_batch(
         S = P[:, :3, :3] + R
         z = Z[:, k]
         present = alive & np.isfinite(z).all(axis=1)
-        y = z - x[:, :3]
+        y = innovation = z - x[:, :3]
         Sinv = np.linalg.inv(S)
         nis = np.einsum("bi,bij,bj->b", y, Sinv, y)
         gated = present & (nis > gate) & (rejects < config.max_rejects)
         accept = present & ~gated
         rejects = np.where(gated, rejects + 1, np.where(accept, 0, rejects))
+        for b in np.flatnonzero(accept & (nis > gate)):
+            x[b], P[b] = relock_prior(x[b], z[b], config)
+        R = measurement_noise(config, x[:, dyn.VEL])
+        Sinv = np.linalg.inv(P[:, :3, :3] + R)
+        y = z - x[:, :3]
         K = P[:, :, :3] @ Sinv
         x_upd = x + np.einsum("bij,bj->bi", K, np.where(present[:, None], y, 0.0))
         I_KH = eye - K @ H
         P_upd = I_KH @ P @ np.swapaxes(I_KH, -1, -2) + K @ R @ np.swapaxes(K, -1, -2)
         x = np.where(accept[:, None], x_upd, x)
         P = np.where(accept[:, None, None], P_upd, P)
-        out["innovation"][:, k] = np.where(present[:, None], y, np.nan)
+        out["innovation"][:, k] = np.where(present[:, None], innovation, np.nan)
         out["S"][:, k] = S
         out["nis"][:, k] = np.where(present, nis, np.nan)
         out["accepted"][:, k] = accept
