@@ -40,6 +40,8 @@ def parse_ks(text: str) -> tuple[int, ...]:
         if ":" in part:
             bits = [int(b) for b in part.split(":")]
             lo, hi, step = bits[0], bits[1], bits[2] if len(bits) > 2 else 1
+            if step < 1:
+                raise argparse.ArgumentTypeError(f"--ks range step must be >= 1, got {part!r}")
             ks.extend(range(lo, hi + 1, step))
         elif part:
             ks.append(int(part))
