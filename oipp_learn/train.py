@@ -1,0 +1,324 @@
+"""Training: data preparation (split, augmentation, causal EKF), the loop, early stopping, resume.
+
+Data: the seen objects' *train* throws, augmented (``augment_copies`` rigid copies each, DESIGN
+section 2), run through the causal EKF (``oipp_est.ekf.observe_many``, preset ``sim`` for the
+simulator and ``real`` otherwise); validation on the seen objects' *val* throws (not augmented).
+The split (objects and throw ids) is stored in the checkpoint.
+
+Loop: Adam; each epoch draws ``windows_per_epoch`` random training windows (all of them when
+0) and cuts them into batches of ``batch_size``. With ``bucket_by_k`` the drawn windows are
+sorted by steps to impact before batching (batches shuffled afterwards), so that a rollout
+batch costs its own longest K rather than the global one. After each epoch the mean impact
+error (m) of a fixed random sample of ``val_windows`` validation windows is measured with the
+prediction code itself; the best weights are kept and training stops after ``patience`` epochs
+without improvement, after ``max_epochs``, or when ``max_minutes`` of wall time have passed in
+this invocation (the CPU budget; 0 = no limit).
+
+Outputs beside the checkpoint ``CKPT``: ``CKPT`` (best weights, no optimiser state),
+``CKPT.state.pt`` (resume state: last weights, optimiser, history, best weights), the loss curves
+``CKPT.png`` and the run's config ``CKPT.json``.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+import time
+import tomllib
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from oipp_est.types import DataError, Dataset, Observation, Split, Trajectory
+from oipp_learn.checkpoint import save_checkpoint
+from oipp_learn.losses import LossConfig, TorchBatch, compute_loss
+from oipp_learn.models import ImpactNet, build_model
+from oipp_learn.predictor import predict_windows
+from oipp_learn.windows import Normalizer, ThrowBank, WindowConfig
+
+CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
+"""Where the named run configs live (``train_cpu.toml``, ``train_paper.toml``)."""
+
+ObserveFn = Callable[[Sequence[Trajectory]], list[Observation]]
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Run configuration of one training (defaults = the ``cpu`` config)."""
+
+    history: int = 15
+    """History window length L, samples."""
+    plane_height: float = 0.63
+    """Catching plane height h, m."""
+    max_future: int = 200
+    """Longest stored future and longest rollout, steps."""
+    batch_size: int = 128
+    """Windows per optimiser step."""
+    lr: float = 1e-3
+    """Adam learning rate of DPE and OIPP-* models (and residual)."""
+    lr_nae: float = 1e-3
+    """Adam learning rate of the NAE baseline."""
+    max_epochs: int = 400
+    """Most epochs."""
+    windows_per_epoch: int = 2048
+    """Training windows drawn per epoch; 0 = every window once."""
+    val_windows: int = 512
+    """Validation windows scored after each epoch (fixed random sample); 0 = all."""
+    patience: int = 25
+    """Epochs without validation improvement before stopping."""
+    max_minutes: float = 3.5
+    """Wall-clock cap of one invocation, minutes; 0 = none."""
+    augment_copies: int = 3
+    """Rigid copies per training throw (paper: 3)."""
+    norm_windows: int = 8192
+    """Training windows used to fit the normalisation statistics."""
+    nae_horizon: int = 40
+    """Fixed horizon of the NAE baseline's autoregressive loss, steps."""
+    tti_weight: float = 1.0
+    """Weight of the DPE-type time-to-impact term."""
+    bucket_by_k: bool = True
+    """Sort each epoch's windows by K before batching (rollout cost), see module docstring."""
+    threads: int = 1
+    """torch intra-op threads; 0 leaves torch's default."""
+
+    def __post_init__(self) -> None:
+        for name in ("batch_size", "max_epochs", "history", "max_future"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"TrainConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.lr <= 0 or self.lr_nae <= 0:
+            raise ValueError("TrainConfig learning rates must be > 0")
+
+    @classmethod
+    def from_toml(cls, path: str | Path) -> TrainConfig:
+        """Read a TOML file of field names; unknown keys raise ValueError naming them."""
+        with Path(path).open("rb") as fh:
+            data = tomllib.load(fh)
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(data) - known)
+        if unknown:
+            raise ValueError(f"{path}: unknown training parameter(s) {unknown}; known: {sorted(known)}")
+        return cls(**data)
+
+    @classmethod
+    def named(cls, name_or_path: str) -> TrainConfig:
+        """``"cpu"`` / ``"paper"`` (``configs/train_<name>.toml``) or a TOML path."""
+        if name_or_path in ("cpu", "paper"):
+            return cls.from_toml(CONFIG_DIR / f"train_{name_or_path}.toml")
+        return cls.from_toml(name_or_path)
+
+    def window(self) -> WindowConfig:
+        """The window geometry of this run."""
+        return WindowConfig(self.history, self.plane_height, self.max_future)
+
+    def losses(self) -> LossConfig:
+        """The loss weights of this run."""
+        return LossConfig(self.nae_horizon, self.tti_weight)
+
+
+@dataclass
+class PreparedData:
+    """Training and validation windows of one dataset and split."""
+
+    train: ThrowBank
+    val: ThrowBank
+    split: Split
+    source: dict
+
+
+def split_to_dict(split: Split) -> dict:
+    """A :class:`Split` as plain lists (checkpoint / JSON)."""
+    return {
+        "seen": list(split.seen),
+        "unseen": list(split.unseen),
+        **{part: {o: list(ids) for o, ids in getattr(split, part).items()} for part in ("train", "val", "test")},
+    }
+
+
+def default_observe(fmt: str) -> tuple[ObserveFn, str]:
+    """The causal EKF of ``oipp_est.ekf`` with the preset that fits the data format."""
+    from oipp_est.ekf import EKFConfig, observe_many
+
+    preset = "sim" if fmt == "sim" else "real"
+    config = EKFConfig.preset(preset)
+    return (lambda trajs: observe_many(trajs, config)), f"{preset}: {config!r}"
+
+
+def cached_observe(trajs: Sequence[Trajectory], observe: ObserveFn, key: str, cache_dir: Path | None) -> list:
+    """``observe(trajs)``, with the states cached as one npz under ``cache_dir`` (when given)."""
+    if cache_dir is None:
+        return observe(trajs)
+    labels = "|".join(f"{tr.label}:{tr.n}:{tr.p[-1].round(6).tolist()}" for tr in trajs)
+    digest = hashlib.sha1((key + labels).encode()).hexdigest()[:16]
+    file = Path(cache_dir) / f"ekf-{digest}.npz"
+    if file.is_file():
+        with np.load(file) as data:
+            return [Observation(tr.t, tr.p, data[f"s{i}"], None, tr.object_name) for i, tr in enumerate(trajs)]
+    obs = observe(trajs)
+    file.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(file, **{f"s{i}": o.states for i, o in enumerate(obs)})
+    return obs
+
+
+def prepare_data(
+    ds: Dataset,
+    split: Split,
+    cfg: TrainConfig,
+    seed: int,
+    observe: ObserveFn,
+    observe_key: str = "",
+    cache_dir: Path | None = None,
+) -> PreparedData:
+    """Windows of the augmented seen-train throws and of the seen-val throws."""
+    from oipp_est.data.split import augment, subset
+
+    train_ds = augment(subset(ds, split, "train", "seen"), cfg.augment_copies, np.random.default_rng(seed))
+    val_ds = subset(ds, split, "val", "seen")
+    if len(train_ds) == 0 or len(val_ds) == 0:
+        raise DataError(f"split of {ds.name!r} leaves {len(train_ds)} train / {len(val_ds)} val throws")
+    window = cfg.window()
+    key = f"{ds.name}|{observe_key}|"
+    train = ThrowBank(cached_observe(train_ds.trajectories, observe, key, cache_dir), train_ds.trajectories, window)
+    val = ThrowBank(cached_observe(val_ds.trajectories, observe, key, cache_dir), val_ds.trajectories, window)
+    source = {"dataset": ds.name, "ekf": observe_key, "excluded": train.excluded + val.excluded}
+    return PreparedData(train, val, split, source)
+
+
+def epoch_batches(ids: np.ndarray, k: np.ndarray, batch_size: int, bucket: bool, rng: np.random.Generator) -> list:
+    """Cut window ids into batches; with ``bucket`` sorted by K first, batch order shuffled."""
+    if bucket:
+        ids = ids[np.argsort(k[ids], kind="stable")]
+    batches = [ids[i : i + batch_size] for i in range(0, ids.size, batch_size)]
+    order = rng.permutation(len(batches))
+    return [batches[i] for i in order]
+
+
+def validation_ie(model: ImpactNet, bank: ThrowBank, ids: np.ndarray, max_future: int) -> float:
+    """Mean impact error (m) of the windows ``ids`` of ``bank``."""
+    b = bank.gather(ids, future=1)
+    points, _, _ = predict_windows(model, b.hist, b.plane, max_future)
+    return float(np.linalg.norm(points[:, :2] - b.impact[:, :2], axis=1).mean())
+
+
+def plot_history(history: list[dict], path: Path, title: str) -> None:
+    """Loss terms per epoch and the validation error, as a PNG (Agg backend)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(10, 4))
+    epochs = [h["epoch"] for h in history]
+    for term in history[0]["terms"]:
+        ax1.plot(epochs, [h["terms"][term] for h in history], label=term)
+    ax1.plot(epochs, [h["loss"] for h in history], "k", lw=2, label="total")
+    ax1.set(xlabel="epoch", ylabel="training loss (normalised units)", yscale="log", title=title)
+    ax1.legend()
+    ax2.plot(epochs, [h["val_ie"] for h in history], "C3")
+    ax2.set(xlabel="epoch", ylabel="validation mean IE (m)", yscale="log", title="validation")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def train_model(
+    data: PreparedData,
+    model_name: str,
+    cfg: TrainConfig,
+    out: str | Path,
+    seed: int = 0,
+    resume: bool = False,
+    progress: bool = True,
+) -> dict:
+    """Train ``model_name`` on ``data``; write the checkpoint ``out`` and its companions.
+
+    Returns the run summary (also written as ``out.json``).
+    """
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    side = out.with_name(out.name + ".state.pt")
+    if cfg.threads > 0:
+        torch.set_num_threads(cfg.threads)
+    rng = np.random.default_rng(seed)
+    train, val = data.train, data.val
+    n_train = len(train.windows)
+    norm = Normalizer.fit(train.gather(rng.choice(n_train, min(cfg.norm_windows, n_train), replace=False)))
+    with torch.random.fork_rng():
+        torch.manual_seed(seed)
+        model = build_model(model_name, norm)
+    lr = cfg.lr_nae if model.spec.head == "nae" else cfg.lr
+    opt = torch.optim.Adam(model.parameters(), lr=lr)
+    history: list[dict] = []
+    best, best_state, bad, start_epoch = float("inf"), copy.deepcopy(model.state_dict()), 0, 0
+    if resume:
+        if not side.is_file():
+            raise FileNotFoundError(f"--resume: no resume state {side}")
+        state = torch.load(side, map_location="cpu", weights_only=True)
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        history, best, bad = list(state["history"]), float(state["best"]), int(state["bad"])
+        best_state, start_epoch = state["best_state"], int(state["epoch"]) + 1
+    n_val = len(val.windows)
+    val_rng = np.random.default_rng([seed, 1])
+    val_ids = np.sort(val_rng.choice(n_val, n_val if cfg.val_windows <= 0 else min(cfg.val_windows, n_val),
+                                     replace=False))
+    k_all = train.steps_to_impact()
+    loss_cfg = cfg.losses()
+    t0 = time.monotonic()
+    bar = tqdm(range(start_epoch, cfg.max_epochs), desc=model_name, disable=not progress)
+    stop_reason = "max_epochs"
+    for epoch in bar:
+        erng = np.random.default_rng([seed, 2, epoch])
+        n = n_train if cfg.windows_per_epoch <= 0 else min(cfg.windows_per_epoch, n_train)
+        ids = erng.choice(n_train, n, replace=False)
+        model.train()
+        sums: dict[str, float] = {}
+        batches = epoch_batches(ids, k_all, cfg.batch_size, cfg.bucket_by_k, erng)
+        for bi in batches:
+            loss, parts = compute_loss(model, TorchBatch.of(train.gather(bi)), loss_cfg)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            for term, v in parts.items():
+                sums[term] = sums.get(term, 0.0) + v / len(batches)
+        model.eval()
+        val_ie = validation_ie(model, val, val_ids, cfg.max_future)
+        history.append({"epoch": epoch, "loss": sum(sums.values()), "terms": sums, "val_ie": val_ie,
+                        "minutes": (time.monotonic() - t0) / 60})
+        if val_ie < best:
+            best, best_state, bad = val_ie, copy.deepcopy(model.state_dict()), 0
+        else:
+            bad += 1
+        bar.set_postfix(loss=f"{history[-1]['loss']:.4f}", val_ie=f"{val_ie:.3f}", best=f"{best:.3f}")
+        torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "history": history, "best": best,
+                    "bad": bad, "best_state": best_state, "epoch": epoch}, side)
+        if bad >= cfg.patience:
+            stop_reason = "early stopping"
+            break
+        if cfg.max_minutes > 0 and time.monotonic() - t0 > 60 * cfg.max_minutes:
+            stop_reason = "time cap"
+            break
+    model.load_state_dict(best_state)
+    summary = {
+        "model": model_name,
+        "seed": seed,
+        "train_config": asdict(cfg),
+        "source": data.source,
+        "n_train_throws": train.n_throws,
+        "n_train_windows": n_train,
+        "n_val_windows": int(val_ids.size),
+        "epochs": len(history),
+        "stop_reason": stop_reason,
+        "minutes": (time.monotonic() - t0) / 60,
+        "best_val_ie": best,
+    }
+    save_checkpoint(out, model, cfg.window(), train_config=asdict(cfg), split=split_to_dict(data.split),
+                    data=data.source, history=history, epoch=len(history), best_val_ie=best, seed=seed)
+    if history:
+        plot_history(history, out.with_suffix(".png"), f"{model_name} ({stop_reason})")
+    out.with_suffix(".json").write_text(json.dumps(summary, indent=2, default=str))
+    return summary
