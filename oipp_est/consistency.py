@@ -124,3 +124,48 @@ def consistency_report(x_true: np.ndarray, runs: list[FilterRun], skip: int = 1,
     rho, n = lag1_autocorrelation(runs, skip)
     return ConsistencyReport(float(np.mean((e >= lo) & (e <= hi))), float(np.mean((v >= lo_v) & (v <= hi_v))),
                              rho, 1.96 / np.sqrt(n), min_inside)
+
+
+def nis_plot(runs_by_object: dict[str, list[FilterRun]], path: str, max_steps: int = 120) -> dict[str, float]:
+    """Run-averaged NIS against sample index per object, with the chi-square(3) 95 % band.
+
+    Parameters
+    ----------
+    runs_by_object : dict of str to list of FilterRun
+        Filter runs of each object's throws.
+    path : str
+        Output PNG.
+    max_steps : int
+        Samples shown.
+
+    Returns
+    -------
+    dict of str to float
+        Mean NIS of each object over all its steps (3 for a consistent filter).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 4.5))
+    means = {}
+    for i, (name, runs) in enumerate(runs_by_object.items()):
+        n = min(max_steps, max(r.nis.size for r in runs))
+        table = np.full((len(runs), n), np.nan)
+        for j, r in enumerate(runs):
+            table[j, : min(n, r.nis.size)] = r.nis[:n]
+        ax.plot(np.arange(1, n), np.nanmean(table[:, 1:], axis=0), color=f"C{i % 10}", lw=1, label=name)
+        means[name] = float(np.nanmean(table[:, 1:]))
+    runs = max(len(r) for r in runs_by_object.values())
+    lo, hi = chi2_band(3, runs)
+    ax.axhspan(lo, hi, color="grey", alpha=0.3, label=f"95 % band, {runs} runs")
+    ax.set_yscale("log")
+    ax.set_xlabel("sample index")
+    ax.set_ylabel("run-averaged NIS (3 dof)")
+    ax.legend(fontsize=7, ncol=3)
+    ax.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return means
