@@ -36,7 +36,7 @@ def build_queries(trajs, h):
     obs = observe_many(trajs)
     queries, truth, ks = [], [], []
     for tr, ob in zip(trajs, obs, strict=True):
-        imp = trajectory_impact(tr, h)
+        imp = trajectory_impact(tr, h, truth=tr.has_truth)
         for k in KS:
             end = imp.index - k
             if end >= HISTORY - 1:

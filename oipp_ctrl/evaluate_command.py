@@ -13,6 +13,7 @@ on stdout. Example::
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 import warnings
@@ -23,6 +24,7 @@ import numpy as np
 from oipp_ctrl.registry import make_predictor
 from oipp_est.data.loaders import DEFAULT_PLANE_HEIGHT, FORMATS, load
 from oipp_est.data.split import augment, make_split, subset
+from oipp_est.ekf import EKFConfig
 from oipp_est.evaluation import DEFAULT_KS, EvalConfig, evaluate, plot, table
 
 
@@ -75,6 +77,8 @@ def register(subparsers) -> None:
     p.add_argument("--unseen", default=None, help="unseen objects C,D or 'all' (all objects not seen)")
     p.add_argument("--ks", type=parse_ks, default=DEFAULT_KS, help="steps to impact, e.g. 60,30,10 or 1:80")
     p.add_argument("--history", type=int, default=15, help="fewest observed samples per query")
+    p.add_argument("--ekf-preset", default=None,
+                   help="EKF preset of observations and classical predictors (default: sim for sim data, else real)")
     p.add_argument("--seed", type=int, default=0, help="seed of split, augmentation and predictors")
     p.add_argument("--json", required=True, help="output JSON")
     p.add_argument("--plot", required=True, help="output PNG")
@@ -101,16 +105,19 @@ def run(args: argparse.Namespace) -> int:
     if "svr" in names:
         train = augment(subset(ds, split, "train", "seen"), rng=args.seed)
         val = subset(ds, split, "val", "seen")
-    predictors = {n: make_predictor(n, train=train, val=val, checkpoints=checkpoints, seed=args.seed)
+    preset = args.ekf_preset or ("sim" if args.format == "sim" else "real")
+    ekf = EKFConfig.preset(preset)
+    predictors = {n: make_predictor(n, train=train, val=val, checkpoints=checkpoints, seed=args.seed, ekf=ekf)
                   for n in names}
     groups = {"seen": list(subset(ds, split, "test", "seen")), "unseen": list(subset(ds, split, "test", "unseen"))}
     groups = {g: trs for g, trs in groups.items() if trs}
     config = EvalConfig(plane_height=h, ks=tuple(args.ks), history=args.history)
-    result = evaluate(predictors, groups, config)
+    result = evaluate(predictors, groups, config, ekf)
     result["config"] = {
         "data": args.data, "format": args.format, "plane_height": h, "predictors": list(names),
         "checkpoints": checkpoints, "seen": list(split.seen), "unseen": list(split.unseen),
         "ks": list(config.ks), "history": config.history, "seed": args.seed,
+        "ekf_preset": preset, "ekf": dataclasses.asdict(ekf),
         "test_throws": {g: len(trs) for g, trs in groups.items()},
         "excluded": [list(e) for e in loaded.excluded], "seconds": round(time.perf_counter() - start, 1),
     }

@@ -9,8 +9,9 @@ given. The control engineer's ``"oracle"`` lives in the catching code (it needs 
 from __future__ import annotations
 
 from oipp_est.baselines.newton import NewtonConfig, NewtonPredictor
-from oipp_est.baselines.physics import PhysicsPredictor
+from oipp_est.baselines.physics import PhysicsConfig, PhysicsPredictor
 from oipp_est.baselines.svr import SVRConfig, SVRPredictor
+from oipp_est.ekf import EKFConfig
 from oipp_est.types import Dataset, Predictor
 
 CLASSICAL_PREDICTORS = ("newton", "svr", "ekf-physics")
@@ -31,6 +32,7 @@ def make_predictor(
     checkpoints: dict[str, str] | None = None,
     seed: int = 0,
     val: Dataset | None = None,
+    ekf: EKFConfig | None = None,
 ) -> Predictor:
     """Build the predictor called ``name``.
 
@@ -46,16 +48,18 @@ def make_predictor(
         Seed of the random parts (RANSAC draws, SVR subsampling).
     val : Dataset, optional
         Validation throws for the SVR grid search.
+    ekf : EKFConfig, optional
+        Filter of the classical predictors (default ``EKFConfig()``, the "real" preset).
     """
     checkpoints = checkpoints or {}
     if name == "newton":
         return NewtonPredictor(NewtonConfig(seed=seed))
     if name == "ekf-physics":
-        return PhysicsPredictor()
+        return PhysicsPredictor(PhysicsConfig(ekf=ekf or EKFConfig()))
     if name == "svr":
         if train is None or not len(train):
             raise ValueError("predictor 'svr' needs training throws (train=...)")
-        return SVRPredictor.fit(train, val, SVRConfig(seed=seed))
+        return SVRPredictor.fit(train, val, SVRConfig(seed=seed), ekf)
     if name not in LEARNED_PREDICTORS and name not in checkpoints:
         known = ", ".join(CLASSICAL_PREDICTORS + LEARNED_PREDICTORS)
         raise UnknownPredictorError(f"unknown predictor {name!r}; known: {known} (or pass a checkpoint NAME=PATH)")
