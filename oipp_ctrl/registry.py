@@ -8,6 +8,8 @@ given. The control engineer's ``"oracle"`` lives in the catching code (it needs 
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from oipp_est.baselines.newton import NewtonConfig, NewtonPredictor
 from oipp_est.baselines.physics import PhysicsConfig, PhysicsPredictor
 from oipp_est.baselines.svr import SVRConfig, SVRPredictor
@@ -39,7 +41,7 @@ def make_predictor(
     Parameters
     ----------
     name : str
-        ``"newton"``, ``"svr"``, ``"ekf-physics"`` or a learned model's name.
+        ``"newton"``, ``"svr"``, ``"ekf-physics"``, a learned model's name or a checkpoint file.
     train : Dataset, optional
         Training throws of the seen objects; required by ``"svr"``.
     checkpoints : dict of str to str, optional
@@ -60,7 +62,7 @@ def make_predictor(
         if train is None or not len(train):
             raise ValueError("predictor 'svr' needs training throws (train=...)")
         return SVRPredictor.fit(train, val, SVRConfig(seed=seed), ekf)
-    if name not in LEARNED_PREDICTORS and name not in checkpoints:
+    if name not in LEARNED_PREDICTORS and name not in checkpoints and not Path(name).is_file():
         known = ", ".join(CLASSICAL_PREDICTORS + LEARNED_PREDICTORS)
         raise UnknownPredictorError(f"unknown predictor {name!r}; known: {known} (or pass a checkpoint NAME=PATH)")
     from oipp_learn.predictor import load_predictor
