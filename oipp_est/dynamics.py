@@ -23,9 +23,15 @@ of the RK4 map, obtained by the chain rule through the four stages from the anal
 Jacobian of the continuous dynamics (tests check both against finite differences).
 
 Every function is vectorised: leading batch dimensions ``(...)`` are carried through.
+:func:`rk4_step_jacobian_single` and :func:`output_state_single` are fast paths for one
+state (the 120 Hz online filter): the same arithmetic in the same order, on Python floats
+for the three-vectors and on dense (10, 10) numpy arrays for the Jacobian chain, so that
+their results equal the vectorised functions' to round-off (tests hold them to 1e-12).
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -198,3 +204,119 @@ def output_state(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     J[..., 6:, DRAG] = da_dkd
     J[..., 6:, LIFT] = da_dc
     return s, J
+
+
+_A_ROWS = np.zeros((AUG_DIM, AUG_DIM))
+_A_ROWS[POS, VEL] = np.eye(3)
+"""Constant part of the continuous Jacobian: dp/dt = v."""
+
+_EYE = np.eye(AUG_DIM)
+
+_G = tuple(float(g) for g in GRAVITY)
+"""Gravity as Python floats, m/s^2."""
+
+_J_OUT = np.zeros((9, AUG_DIM))
+_J_OUT[:6, :6] = np.eye(6)
+"""Constant part of the output Jacobian ds/dx."""
+
+
+def _accel_single(
+    v0: float, v1: float, v2: float, kd: float, c0: float, c1: float, c2: float
+) -> tuple[float, float, float, list[list[float]]]:
+    """:func:`acceleration` and :func:`acceleration_jacobians` of one state on Python floats.
+
+    Parameters
+    ----------
+    v0, v1, v2 : float
+        Velocity, m/s.
+    kd : float
+        Drag coefficient, 1/m.
+    c0, c1, c2 : float
+        Lift vector, 1/m.
+
+    Returns
+    -------
+    a0, a1, a2 : float
+        Acceleration, m/s^2.
+    rows : list of 3 lists of 7 float
+        ``[da/dv (3) | da/dkd (1) | da/dc (3)]`` per acceleration component.
+    """
+    s = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+    w0, w1, w2 = c1 * v2 - c2 * v1, c2 * v0 - c0 * v2, c0 * v1 - c1 * v0  # c x v
+    ks = kd * s
+    a0, a1, a2 = _G[0] - ks * v0 + s * w0, _G[1] - ks * v1 + s * w1, _G[2] - ks * v2 + s * w2
+    u0, u1, u2 = (v0 / s, v1 / s, v2 / s) if s > 0.0 else (0.0, 0.0, 0.0)
+    nk, ns = -kd, -s
+    rows = [
+        [nk * (s + v0 * u0) + w0 * u0, nk * (v0 * u1) + w0 * u1 - s * c2, nk * (v0 * u2) + w0 * u2 + s * c1,
+         ns * v0, 0.0, ns * -v2, ns * v1],
+        [nk * (v1 * u0) + w1 * u0 + s * c2, nk * (s + v1 * u1) + w1 * u1, nk * (v1 * u2) + w1 * u2 - s * c0,
+         ns * v1, ns * v2, 0.0, ns * -v0],
+        [nk * (v2 * u0) + w2 * u0 - s * c1, nk * (v2 * u1) + w2 * u1 + s * c0, nk * (s + v2 * u2) + w2 * u2,
+         ns * v2, ns * -v1, ns * v0, 0.0],
+    ]
+    return a0, a1, a2, rows
+
+
+def _stage_single(x: list[float]) -> tuple[list[float], np.ndarray]:
+    """Derivative (list of 10) and its Jacobian (10, 10) at one augmented state (list of 10)."""
+    _, _, _, v0, v1, v2, kd, c0, c1, c2 = x
+    a0, a1, a2, rows = _accel_single(v0, v1, v2, kd, c0, c1, c2)
+    A = _A_ROWS.copy()
+    A[VEL, 3:] = rows
+    return [v0, v1, v2, a0, a1, a2, 0.0, 0.0, 0.0, 0.0], A
+
+
+def rk4_step_jacobian_single(x: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`rk4_step_jacobian` for one state (fast path, equal to round-off).
+
+    Parameters
+    ----------
+    x : (10,) float
+        Augmented state.
+    dt : float
+        Step, s.
+
+    Returns
+    -------
+    x_next : (10,) float
+    F : (10, 10) float
+    """
+    x0 = np.asarray(x, dtype=float).tolist()
+    if len(x0) != AUG_DIM:
+        raise ValueError(f"rk4_step_jacobian_single: state of length {AUG_DIM} expected, got {len(x0)}")
+    h = float(dt)
+    half = 0.5 * h
+    k1, J1 = _stage_single(x0)
+    k2, A2 = _stage_single([xi + half * ki for xi, ki in zip(x0, k1, strict=True)])
+    J2 = A2 @ (_EYE + half * J1)
+    k3, A3 = _stage_single([xi + half * ki for xi, ki in zip(x0, k2, strict=True)])
+    J3 = A3 @ (_EYE + half * J2)
+    k4, A4 = _stage_single([xi + h * ki for xi, ki in zip(x0, k3, strict=True)])
+    J4 = A4 @ (_EYE + h * J3)
+    sixth = h / 6.0
+    x_next = np.array(
+        [xi + sixth * (a + 2.0 * b + 2.0 * c + d) for xi, a, b, c, d in zip(x0, k1, k2, k3, k4, strict=True)]
+    )
+    F = _EYE + sixth * (J1 + 2.0 * J2 + 2.0 * J3 + J4)
+    return x_next, F
+
+
+def output_state_single(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`output_state` for one state (fast path, equal to round-off).
+
+    Parameters
+    ----------
+    x : (10,) float
+        Augmented state.
+
+    Returns
+    -------
+    s : (9,) float
+    J : (9, 10) float
+    """
+    xs = np.asarray(x, dtype=float).tolist()
+    a0, a1, a2, rows = _accel_single(*xs[3:10])
+    J = _J_OUT.copy()
+    J[6:, 3:] = rows
+    return np.array(xs[:6] + [a0, a1, a2]), J

@@ -1,0 +1,129 @@
+"""Lean online EKF equals the filterpy filter; single-state dynamics fast paths equal the vectorised ones."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from oipp_est import dynamics as dyn
+from oipp_est.ekf import EKFConfig, initial_prior, run_filter
+from oipp_est.ekf_online import OnlineEKF, run_online
+from oipp_est.types import DT, DataError
+from tests.est.helpers import drag_throw
+
+FIELDS = ("x", "P", "x_prior", "P_prior", "F", "innovation", "S")
+
+
+def _state(rng):
+    return np.concatenate([rng.normal(0, 1, 3), rng.normal(0, 4, 3), [rng.uniform(0, 0.5)], rng.normal(0, 0.2, 3)])
+
+
+def _throws(rng):
+    """Throws of the filter's own model with noise, and each kind of glitch."""
+    out = {}
+    for name, kd, lift in (("plain", 0.2, (0.0, 0.0, 0.0)), ("lift", 0.1, (0.05, -0.1, 0.02))):
+        p, _ = drag_throw(kd, n=110, lift=lift)
+        out[name] = (np.arange(p.shape[0]) * DT, p + 0.002 * rng.standard_normal(p.shape))
+    t, z = out["plain"]
+    z_missing = z.copy()
+    z_missing[[5, 12, 13, 60]] = np.nan
+    out["missing"] = (t, z_missing)
+    keep = np.r_[0:20, 24:50, 57:t.size]  # gaps of 4 and 7 frames: RK4 substeps
+    out["gaps"] = (t[keep], z[keep])
+    z_out = z.copy()
+    z_out[[30, 45]] += np.array([[0.0, 0.4, 0.0], [0.3, 0.0, -0.2]])
+    out["outliers"] = (t, z_out)
+    z_jump = z.copy()
+    z_jump[50:] += np.array([0.0, 1.0, 0.0])  # persists: gated max_rejects times, then re-locked
+    out["relock"] = (t, z_jump)
+    jitter = t + rng.uniform(-0.3, 0.3, t.size) * DT  # irregular stamps: a new substep length each sample
+    out["jitter"] = (jitter, z)
+    return out
+
+
+def _assert_runs_equal(ref, lean, where):
+    for field in FIELDS:
+        a, b = getattr(ref, field), getattr(lean, field)
+        assert a.shape == b.shape, (where, field)
+        assert np.allclose(a, b, atol=1e-9, rtol=0, equal_nan=True), (where, field, np.nanmax(np.abs(a - b)))
+    assert np.array_equal(ref.accepted, lean.accepted), where
+    assert np.allclose(ref.nis, lean.nis, atol=1e-9, rtol=1e-12, equal_nan=True), where
+
+
+@pytest.mark.parametrize("preset", ["real", "sim"])
+def test_online_equals_run_filter_with_gaps_missing_frames_and_outliers(rng, preset):
+    cfg = EKFConfig.preset(preset)
+    for name, (t, z) in _throws(rng).items():
+        ref = run_filter(t, z, cfg)
+        _assert_runs_equal(ref, run_online(t, z, cfg), f"{preset}/{name}")
+        if name == "relock":
+            k = cfg.max_rejects
+            assert not ref.accepted[50 : 50 + k].any() and ref.accepted[50 + k]
+        if name == "outliers":
+            assert not ref.accepted[[30, 45]].any()
+        if name == "missing":
+            assert np.isnan(ref.nis[[5, 12, 13, 60]]).all()
+
+
+def test_online_equals_run_filter_with_an_explicit_prior(rng):
+    t, z = _throws(rng)["lift"]
+    x0, P0 = initial_prior(z[0], EKFConfig())
+    x0[dyn.VEL] = [3.0, 0.5, 3.5]
+    P0 = P0 * 0.5
+    _assert_runs_equal(run_filter(t, z, prior=(x0, P0)), run_online(t, z, prior=(x0, P0)), "prior")
+
+
+def test_step_outputs_equal_the_filter_outputs(rng):
+    t, z = _throws(rng)["missing"]
+    s_ref, cov_ref = run_filter(t, z).outputs()
+    kf = OnlineEKF()
+    for k in range(t.size):
+        post = kf.step(t[k], z[k])
+        assert post.t == t[k] and post.s.shape == (9,) and post.cov.shape == (9, 9)
+        assert np.allclose(post.s, s_ref[k], atol=1e-9, rtol=0)
+        assert np.allclose(post.cov, cov_ref[k], atol=1e-9, rtol=0)
+    assert kf.steps == t.size
+
+
+def test_reset_starts_a_new_throw(rng):
+    throws = _throws(rng)
+    (t1, z1), (t2, z2) = throws["plain"], throws["lift"]
+    kf = OnlineEKF()
+    for tk, zk in zip(t1, z1, strict=True):
+        kf.step(tk, zk)
+    kf.reset()
+    ref = run_filter(t2, z2)
+    for k in range(t2.size):
+        post = kf.step(t2[k], z2[k])
+    assert np.allclose(post.x, ref.x[-1], atol=1e-9, rtol=0)
+
+
+def test_single_state_dynamics_fast_paths_equal_the_vectorised_ones(rng):
+    states = [_state(rng) for _ in range(20)]
+    at_rest = np.zeros(dyn.AUG_DIM)
+    at_rest[dyn.DRAG] = 0.3
+    for x in [*states, at_rest]:
+        for h in (DT, 0.5 * DT, 0.05):
+            nxt, F = dyn.rk4_step_jacobian(x, h)
+            nxt1, F1 = dyn.rk4_step_jacobian_single(x, h)
+            assert np.allclose(nxt1, nxt, atol=1e-12, rtol=1e-12)
+            assert np.allclose(F1, F, atol=1e-12, rtol=1e-12)
+        s, J = dyn.output_state(x)
+        s1, J1 = dyn.output_state_single(x)
+        assert np.allclose(s1, s, atol=1e-12, rtol=1e-12) and np.allclose(J1, J, atol=1e-12, rtol=1e-12)
+    with pytest.raises(ValueError, match="length 10"):
+        dyn.rk4_step_jacobian_single(np.zeros(9), DT)
+
+
+def test_bad_input_raises():
+    kf = OnlineEKF()
+    with pytest.raises(DataError, match="first measurement"):
+        kf.step(0.0, np.full(3, np.nan))
+    with pytest.raises(DataError, match=r"shape \(3,\)"):
+        kf.step(0.0, np.zeros(2))
+    kf.step(0.0, np.zeros(3))
+    kf.step(DT, np.zeros(3))
+    with pytest.raises(DataError, match="step 2: time"):
+        kf.step(DT, np.zeros(3))
+    with pytest.raises(DataError, match="strictly increasing"):
+        run_online(np.array([0.0, DT, DT]), np.zeros((3, 3)))
