@@ -127,7 +127,9 @@ def main(argv: list[str] | None = None) -> dict:
     ref, lean = run_filter(*throws[0], cfg), run_online(*throws[0], cfg)
     max_diff = float(max(np.abs(ref.x - lean.x).max(), np.abs(ref.P - lean.P).max()))
     timings = {
-        "filterpy, finite-difference Jacobian (naive)": time_filterpy(NumericJacobianEKF, throws[: args.naive_throws], cfg),
+        "filterpy, finite-difference Jacobian (naive)": time_filterpy(
+            NumericJacobianEKF, throws[: args.naive_throws], cfg
+        ),
         "filterpy, exact RK4 Jacobian (reference)": time_filterpy(ObjectEKF, throws[: args.throws], cfg),
         "lean online EKF step": time_online(throws[: args.throws], cfg),
         f"batched EKF, B={args.batch}, per throw-step": time_batch(throws[: args.batch], cfg, args.batch_reps),
