@@ -36,7 +36,8 @@ constant. OSQP is set up once and per tick only updated (``Px`` when the impact 
 weight changes, ``q``, ``l``, ``u``) and warm-started from each trial's previous solution.
 The issued command is projected onto the acceleration and speed norms (the solver meets
 the polygons only to its tolerance). On any status other than solved, the controller falls
-back to its previous plan shifted by one tick and counts the fallback.
+back to its previous plan shifted by one tick (on the first tick, which has none, to the
+unconverged iterate) and counts the fallback.
 """
 
 from __future__ import annotations
@@ -86,8 +87,10 @@ class MPCConfig:
     """OSQP absolute tolerance."""
     eps_rel: float = 1e-3
     """OSQP relative tolerance."""
-    max_iter: int = 4000
+    max_iter: int = 1000
     """OSQP iteration limit; reaching it is a failure (fallback)."""
+    scaling: int = 0
+    """OSQP Ruiz scaling iterations (0: measured fewer fallbacks on the accel-limited QP)."""
     check_termination: int = 5
     """OSQP checks convergence every this many iterations."""
 
@@ -211,6 +214,7 @@ class MPCController:
             _to_csc(hess0), np.zeros(self.n_var), self._A, -np.ones(self.n_con), np.ones(self.n_con),
             verbose=False, eps_abs=cfg.eps_abs, eps_rel=cfg.eps_rel, max_iter=cfg.max_iter,
             polishing=False, warm_starting=True, check_termination=cfg.check_termination,
+            scaling=cfg.scaling,
         )
         self._weights_key: tuple | None = None
 
@@ -276,6 +280,11 @@ class MPCController:
             elif self._has_plan[b]:
                 self.fallbacks += 1
                 self._x[b] = _shift_plan(self._x[b])
+            elif np.isfinite(res.x).all():
+                # no previous plan to shift: take the unconverged iterate (projected below)
+                self.fallbacks += 1
+                self._x[b], self._y[b] = res.x, res.y
+                self._has_plan[b] = True
             else:
                 self.fallbacks += 1
                 continue

@@ -105,13 +105,13 @@ def test_solver_failure_falls_back_to_shifted_plan(monkeypatch):
     np.testing.assert_allclose(u[0], planned_u[1])
 
 
-def test_failure_without_plan_holds_still():
-    ctrl = MPCController(MPCConfig(max_iter=1), PAPER)
-    robot = Robot(PAPER, np.zeros((1, 2)))
+def test_failure_without_plan_uses_projected_iterate():
+    ctrl = MPCController(MPCConfig(max_iter=1), QUADRUPED)
+    robot = Robot(QUADRUPED, np.zeros((1, 2)))
     ctrl.reset(1)
     u = ctrl.command(_inp(robot, np.array([0.5, 0.3]), 0.5))
     assert ctrl.fallbacks == 1 and ctrl.solves == 1
-    np.testing.assert_array_equal(u, 0.0)
+    assert np.isfinite(u).all() and np.linalg.norm(u) <= QUADRUPED.max_dv + 1e-12
 
 
 def test_covariance_weight_trades_uncertain_axis():

@@ -1,0 +1,273 @@
+"""The catching simulation of the paper (Sec. IV-F, RQ3): EKF -> predictor -> controller -> robot.
+
+For each test throw, the impact estimates of every 120 Hz tick do not depend on the robot:
+they are computed once per throw and predictor (one batched ``predict_many`` call for all
+throws and ticks, :func:`predict_cases`) and reused across all trials and controllers.
+
+Open choices fixed here (and in :class:`CatchConfig`):
+
+* the robot acts from the first tick that has ``history`` samples (index ``T - 1``) to the
+  last sample before the impact; before that it stands at its start;
+* the ground truth is the true impact (truth positions where the data have them, the
+  measured path otherwise), interpolated in time: the base position at the impact instant
+  is interpolated inside the tick (exact, the velocity is constant within a tick);
+* a tick whose prediction does not cross the plane keeps the previous target; before any
+  valid prediction the base stands still;
+* trials: ``trials_per_object`` per object, dealt round-robin over its test throws, start
+  uniform in the disc of ``start_radius`` around the true impact, drawn from a generator
+  seeded by ``(seed, crc32(object))`` so every predictor and controller sees the same starts;
+* the physical bound of a trial at radius r: a base at rest at the start can cover
+  ``distance - r`` in the time from the first tick to the impact under the limits
+  (:func:`oipp_ctrl.robot.reachable`).
+"""
+
+from __future__ import annotations
+
+import warnings
+import zlib
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from oipp_ctrl.interface import ControlInput, Controller
+from oipp_ctrl.robot import Robot, RobotConfig, reachable
+from oipp_est.impact import trajectory_impact
+from oipp_est.types import DT, Observation, Predictor, Trajectory
+
+
+@dataclass(frozen=True)
+class CatchConfig:
+    """Protocol of the catching simulation (paper Sec. IV-F)."""
+
+    history: int = 15
+    """Samples T before the first prediction (125 ms)."""
+    radii: tuple[float, ...] = (0.05, 0.10, 0.15, 0.20)
+    """Basket radii r at which success is counted, m."""
+    trials_per_object: int = 100
+    """Trials per object (paper: 100)."""
+    start_radius: float = 0.3
+    """Radius of the start disc around the true impact, m (paper 0.3; quadruped 1.0)."""
+    plane_height: float = 0.63
+    """Catching plane height h, m."""
+    seed: int = 0
+    """Seed of the start positions."""
+
+    def __post_init__(self) -> None:
+        if self.history < 2 or self.trials_per_object < 1 or self.start_radius < 0:
+            raise ValueError(f"invalid CatchConfig {self}")
+        object.__setattr__(self, "radii", tuple(float(r) for r in self.radii))
+
+
+@dataclass(frozen=True)
+class ThrowCase:
+    """One test throw prepared for catching.
+
+    Attributes
+    ----------
+    label, object_name, group : str
+        Throw identity and ``"seen"`` / ``"unseen"``.
+    impact : (2,) float
+        True horizontal impact point, m.
+    t_impact : float
+        True impact time after the first tick, s.
+    ticks : (K,) int
+        Sample indices of the control ticks (the last observed sample of each prediction).
+    t_ticks : (K,) float
+        Their times after the first tick, s.
+    """
+
+    label: str
+    object_name: str
+    group: str
+    impact: np.ndarray
+    t_impact: float
+    ticks: np.ndarray
+    t_ticks: np.ndarray
+
+
+@dataclass(frozen=True)
+class ThrowPredictions:
+    """Impact estimates of every tick of one throw (forward-filled where invalid).
+
+    Attributes
+    ----------
+    points : (K, 2) float
+        Horizontal targets, m.
+    time_to_go : (K,) float
+        Predicted time from the tick to the impact, s.
+    valid : (K,) bool
+        Whether a (possibly earlier) valid prediction exists at the tick.
+    cov : (K, 2, 2) float or None
+        Covariance of the points, m^2.
+    """
+
+    points: np.ndarray
+    time_to_go: np.ndarray
+    valid: np.ndarray
+    cov: np.ndarray | None = None
+
+
+def prepare_case(traj: Trajectory, group: str, config: CatchConfig) -> ThrowCase | None:
+    """A :class:`ThrowCase`, or None (with a warning naming it) when the throw is unusable."""
+    imp = trajectory_impact(traj, config.plane_height, truth=traj.has_truth)
+    if imp is None or imp.index - 1 < config.history - 1:
+        warnings.warn(f"catching: {traj.label} ({traj.source}) skipped: no impact after the first "
+                      f"{config.history} samples", stacklevel=2)
+        return None
+    ticks = np.arange(config.history - 1, imp.index)
+    t0 = traj.t[ticks[0]]
+    return ThrowCase(traj.label, traj.object_name, group, imp.point[:2].copy(), float(imp.time - t0),
+                     ticks, traj.t[ticks] - t0)
+
+
+def _forward_fill(points: np.ndarray, tti: np.ndarray, cov: np.ndarray | None) -> ThrowPredictions:
+    ok = np.isfinite(points).all(axis=1) & np.isfinite(tti)
+    idx = np.where(ok, np.arange(ok.size), -1)
+    idx = np.maximum.accumulate(idx)
+    valid = idx >= 0
+    src = np.maximum(idx, 0)
+    return ThrowPredictions(points[src], tti[src], valid, None if cov is None else cov[src])
+
+
+def predict_cases(predictor: Predictor, cases: Sequence[ThrowCase], observations: Sequence[Observation],
+                  plane_height: float) -> list[ThrowPredictions]:
+    """Every tick's prediction of every throw, in ONE batched ``predict_many`` call."""
+    queries = [(obs, int(k)) for case, obs in zip(cases, observations, strict=True) for k in case.ticks]
+    batch = predictor.predict_many(queries, plane_height)
+    out, start = [], 0
+    for case in cases:
+        sl = slice(start, start + case.ticks.size)
+        start = sl.stop
+        cov = None if batch.cov is None else np.asarray(batch.cov[sl], dtype=float)
+        # a time to go is counted from the query's sample, which is the tick itself
+        out.append(_forward_fill(np.asarray(batch.points[sl, :2], dtype=float),
+                                 np.asarray(batch.time_to_impact[sl], dtype=float), cov))
+    return out
+
+
+def oracle_predictions(case: ThrowCase) -> ThrowPredictions:
+    """The true impact point and time from the first tick on (the oracle predictor)."""
+    k = case.ticks.size
+    return ThrowPredictions(np.tile(case.impact, (k, 1)), case.t_impact - case.t_ticks, np.ones(k, dtype=bool))
+
+
+def trial_starts(cases: Sequence[ThrowCase], config: CatchConfig) -> list[np.ndarray]:
+    """Start positions ``(B_i, 2)`` m of the trials dealt to each case (per object, seeded)."""
+    starts: list[list[np.ndarray]] = [[] for _ in cases]
+    by_object: dict[str, list[int]] = {}
+    for i, case in enumerate(cases):
+        by_object.setdefault(case.object_name, []).append(i)
+    for name, idx in by_object.items():
+        rng = np.random.default_rng([config.seed, zlib.crc32(name.encode())])
+        radius = config.start_radius * np.sqrt(rng.uniform(size=config.trials_per_object))
+        angle = rng.uniform(0.0, 2 * np.pi, size=config.trials_per_object)
+        offsets = radius[:, None] * np.column_stack([np.cos(angle), np.sin(angle)])
+        for trial, off in enumerate(offsets):
+            i = idx[trial % len(idx)]
+            starts[i].append(cases[i].impact + off)
+    return [np.array(s).reshape(-1, 2) for s in starts]
+
+
+@dataclass(frozen=True)
+class ThrowOutcome:
+    """What happened in the trials of one throw.
+
+    Attributes
+    ----------
+    miss : (B,) float
+        Horizontal distance from the base to the true impact at the impact instant, m.
+    path : (K + 1, B, 2) float
+        Base positions at the first tick and after each tick, m.
+    """
+
+    miss: np.ndarray
+    path: np.ndarray
+
+
+def simulate_throw(case: ThrowCase, pred: ThrowPredictions, controller: Controller, robot: RobotConfig,
+                   starts: np.ndarray) -> ThrowOutcome:
+    """Run the closed loop of one throw for the B trials starting at ``starts (B, 2)``."""
+    batch = starts.shape[0]
+    base = Robot(robot, starts)
+    controller.reset(batch)
+    path = [base.position.copy()]
+    for i in range(case.ticks.size):
+        has = np.full(batch, bool(pred.valid[i]))
+        cov = None if pred.cov is None else np.broadcast_to(pred.cov[i], (batch, 2, 2))
+        inp = ControlInput(base.position.copy(), base.velocity.copy(), base.preview_velocities(),
+                           np.broadcast_to(pred.points[i], (batch, 2)), np.full(batch, pred.time_to_go[i]),
+                           has, cov)
+        base.step(controller.command(inp))
+        path.append(base.position.copy())
+    path_arr = np.array(path)
+    # impact between the last tick and the next sample: interpolate inside that tick
+    frac = np.clip((case.t_impact - case.t_ticks[-1]) / robot.dt, 0.0, 1.0)
+    at_impact = path_arr[-2] + frac * (path_arr[-1] - path_arr[-2])
+    return ThrowOutcome(np.linalg.norm(at_impact - case.impact, axis=1), path_arr)
+
+
+def physical_bound(case: ThrowCase, starts: np.ndarray, robot: RobotConfig, radii: Sequence[float]) -> np.ndarray:
+    """Whether each trial's target is reachable at all at each radius, ``(B, R)`` bool."""
+    dist = np.linalg.norm(starts - case.impact, axis=1)
+    need = np.maximum(dist[:, None] - np.asarray(radii)[None, :], 0.0)
+    return reachable(robot, need, np.full(need.shape, case.t_impact))
+
+
+def run_controller(cases: Sequence[ThrowCase], predictions: Sequence[ThrowPredictions],
+                   starts: Sequence[np.ndarray], make_controller: Callable[[], Controller],
+                   robot: RobotConfig, keep_paths: int = 1, progress=None) -> dict:
+    """All trials of all cases with one predictor and one controller.
+
+    Returns
+    -------
+    dict
+        ``miss`` list of (B_i,) arrays per case, ``paths`` the first ``keep_paths`` cases'
+        paths, ``fallbacks`` / ``solves`` where the controller counts them.
+    """
+    controller = make_controller()
+    misses, paths = [], []
+    for i, (case, pred, st) in enumerate(zip(cases, predictions, starts, strict=True)):
+        if st.shape[0] == 0:
+            misses.append(np.zeros(0))
+            continue
+        out = simulate_throw(case, pred, controller, robot, st)
+        misses.append(out.miss)
+        if i < keep_paths:
+            paths.append(out.path[:, 0])
+        if progress is not None:
+            progress.update(1)
+    return {"miss": misses, "paths": paths, "fallbacks": int(getattr(controller, "fallbacks", 0)),
+            "solves": int(getattr(controller, "solves", 0))}
+
+
+def success_rates(cases: Sequence[ThrowCase], misses: Sequence[np.ndarray], radii: Sequence[float]) -> dict:
+    """Success rate per group and radius: ``{"seen": {"0.05": sr, ...}, "unseen": {...}}``."""
+    out: dict[str, dict[str, float]] = {}
+    for group in ("seen", "unseen"):
+        m = [mi for c, mi in zip(cases, misses, strict=True) if c.group == group]
+        if not m or sum(x.size for x in m) == 0:
+            continue
+        allm = np.concatenate(m)
+        out[group] = {f"{r:.2f}": float(np.mean(allm <= r)) for r in radii}
+    return out
+
+
+def bound_rates(cases: Sequence[ThrowCase], starts: Sequence[np.ndarray], robot: RobotConfig,
+                radii: Sequence[float]) -> dict:
+    """Share of trials whose target is reachable under the limits, per group and radius."""
+    out: dict[str, dict[str, float]] = {}
+    for group in ("seen", "unseen"):
+        rows = [physical_bound(c, s, robot, radii) for c, s in zip(cases, starts, strict=True)
+                if c.group == group and s.shape[0]]
+        if rows:
+            allb = np.concatenate(rows)
+            out[group] = {f"{r:.2f}": float(v) for r, v in zip(radii, allb.mean(axis=0), strict=True)}
+    return out
+
+
+def robot_dt_check(traj: Trajectory) -> None:
+    """Raise ValueError if a throw's sampling is far from the robot's 120 Hz tick."""
+    step = float(np.median(np.diff(traj.t)))
+    if abs(step - DT) > 0.1 * DT:
+        raise ValueError(f"{traj.label}: median sample step {step:.4f} s, the catching loop runs at {DT:.4f} s")

@@ -1,0 +1,242 @@
+"""``oipp catch`` (the catching table of RQ3) and ``oipp loop`` (PID loop analysis).
+
+Example::
+
+    oipp catch --format sim --protocol paper --predictors oracle,ekf-physics \\
+        --controllers pid,p,mpc --json out/catch.json --table out/catch.md --plot-dir out/plots
+
+The protocol TOML (``configs/catch_<protocol>.toml``) gives the defaults; flags override
+them. The run's full configuration is written beside the JSON (``<json>.config.json``) and
+under its ``"config"`` key. Predictions are computed once per predictor (one batched call
+for every tick of every test throw) and reused for every controller and trial.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+import tomllib
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from oipp_ctrl import report
+from oipp_ctrl.catching import (
+    CatchConfig,
+    bound_rates,
+    oracle_predictions,
+    predict_cases,
+    prepare_case,
+    run_controller,
+    success_rates,
+    trial_starts,
+)
+from oipp_ctrl.mpc import MPCConfig, MPCController
+from oipp_ctrl.pid import PIDConfig, PIDController, p_controller
+from oipp_ctrl.robot import RobotConfig
+
+CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
+"""Folder of the protocol TOML files."""
+
+CONTROLLERS = ("pid", "p", "mpc")
+"""Controller names: the paper's PID, a plain P (gain from the TOML), the OSQP MPC."""
+
+
+def _names(text: str | None) -> tuple[str, ...] | None:
+    if text is None:
+        return None
+    return tuple(s.strip() for s in text.split(",") if s.strip())
+
+
+def _checkpoints(items: list[str]) -> dict[str, str]:
+    out = {}
+    for item in items:
+        name, sep, path = item.partition("=")
+        if not sep or not name or not path:
+            raise argparse.ArgumentTypeError(f"--checkpoint expects NAME=PATH, got {item!r}")
+        out[name] = path
+    return out
+
+
+def load_protocol(name_or_path: str) -> dict:
+    """The protocol TOML as a dict (``paper``, ``quadruped`` or a path to a TOML file)."""
+    path = Path(name_or_path)
+    if not path.suffix:
+        path = CONFIG_DIR / f"catch_{name_or_path}.toml"
+    if not path.is_file():
+        raise FileNotFoundError(f"protocol config {path} not found")
+    with path.open("rb") as fh:
+        return tomllib.load(fh)
+
+
+def make_controller(name: str, robot: RobotConfig, protocol: dict):
+    """A fresh controller by name (module level so worker processes can build it)."""
+    if name == "pid":
+        pid = protocol.get("pid", {})
+        return PIDController(PIDConfig(**{k: tuple(v) for k, v in pid.items()}), robot, "pid")
+    if name == "p":
+        return PIDController(p_controller(protocol.get("p", {}).get("gain", 20.0)), robot, "p")
+    if name == "mpc":
+        return MPCController(MPCConfig(**protocol.get("mpc", {})), robot, "mpc")
+    raise ValueError(f"unknown controller {name!r}; choose from {CONTROLLERS}")
+
+
+def _job(args):
+    key, ctrl_name, cases, preds, starts, robot, protocol = args
+    t0 = time.perf_counter()
+    out = run_controller(cases, preds, starts, lambda: make_controller(ctrl_name, robot, protocol), robot)
+    out["seconds"] = time.perf_counter() - t0
+    return key, out
+
+
+def register(subparsers) -> None:
+    """Add the ``catch`` and ``loop`` commands."""
+    p = subparsers.add_parser("catch", help="closed-loop catching success rates (paper Table I)",
+                              description=__doc__.splitlines()[0])
+    p.add_argument("--data", default=None, help="dataset folder (unused for --format sim)")
+    p.add_argument("--format", required=True)
+    p.add_argument("--predictors", default="oracle,ekf-physics", help="comma-separated; 'oracle' = truth")
+    p.add_argument("--controllers", default="pid,mpc", help=f"comma-separated from {CONTROLLERS}")
+    p.add_argument("--protocol", default="paper", help="paper | quadruped | path to a TOML")
+    p.add_argument("--accel-limit", type=float, default=None, help="m/s^2 (0: none)")
+    p.add_argument("--start-radius", type=float, default=None, help="start disc radius, m")
+    p.add_argument("--latency", type=float, default=None, help="observation-to-command latency, s")
+    p.add_argument("--trials", type=int, default=None, help="trials per object")
+    p.add_argument("--objects-per-group", type=int, default=None, help="objects per seen/unseen group (0: all)")
+    p.add_argument("--plane-height", type=float, default=None, help="catching plane, m (default per format)")
+    p.add_argument("--seen", default=None, help="seen objects A,B (default: the documented split)")
+    p.add_argument("--unseen", default=None, help="unseen objects C,D or 'all'")
+    p.add_argument("--checkpoint", action="append", default=[], metavar="NAME=PATH")
+    p.add_argument("--seed", type=int, default=0, help="seed of split, predictors and start positions")
+    p.add_argument("--jobs", type=int, default=1, help="worker processes over predictor/controller pairs")
+    p.add_argument("--json", required=True)
+    p.add_argument("--table", required=True)
+    p.add_argument("--plot-dir", required=True)
+    p.set_defaults(func=run_catch)
+    from oipp_ctrl.analysis import register_loop
+
+    register_loop(subparsers)
+
+
+def _robot_and_config(args, protocol: dict, plane_height: float) -> tuple[RobotConfig, CatchConfig, int]:
+    rob = dict(protocol.get("robot", {}))
+    for flag, key in (("accel_limit", "accel_limit"), ("latency", "latency")):
+        if getattr(args, flag) is not None:
+            rob[key] = getattr(args, flag)
+    rob["accel_limit"] = rob.get("accel_limit") or None
+    robot = RobotConfig(**rob)
+    cat = dict(protocol.get("catch", {}))
+    per_group = int(cat.pop("objects_per_group", 0))
+    if args.objects_per_group is not None:
+        per_group = args.objects_per_group
+    if args.start_radius is not None:
+        cat["start_radius"] = args.start_radius
+    if args.trials is not None:
+        cat["trials_per_object"] = args.trials
+    return robot, CatchConfig(**cat, plane_height=plane_height, seed=args.seed), per_group
+
+
+def run_catch(args) -> int:
+    """The ``catch`` command."""
+    from oipp_ctrl.registry import make_predictor
+    from oipp_est.data.loaders import DEFAULT_PLANE_HEIGHT, load
+    from oipp_est.data.split import augment, make_split, subset
+    from oipp_est.ekf import EKFConfig, observe_many
+
+    protocol = load_protocol(args.protocol)
+    h = DEFAULT_PLANE_HEIGHT[args.format] if args.plane_height is None else args.plane_height
+    robot, config, per_group = _robot_and_config(args, protocol, h)
+    controllers = _names(args.controllers)
+    bad = [c for c in controllers if c not in CONTROLLERS]
+    if bad:
+        raise SystemExit(f"unknown controller(s) {bad}; choose from {CONTROLLERS}")
+    ds = load(args.data, args.format, plane_height=h).dataset
+    split = make_split(ds, _names(args.seen), _names(args.unseen), seed=args.seed)
+    groups = {"seen": split.seen, "unseen": split.unseen}
+    if per_group > 0:
+        groups = {g: objs[:per_group] for g, objs in groups.items()}
+    cases, trajs = [], []
+    for group, objs in groups.items():
+        part = subset(ds, split, "test", group)
+        for tr in part:
+            if tr.object_name in objs and tr.copy_id == 0:
+                case = prepare_case(tr, group, config)
+                if case is not None:
+                    cases.append(case)
+                    trajs.append(tr)
+    if not cases:
+        raise SystemExit("no usable test throws for catching")
+    ekf = EKFConfig.preset("sim" if args.format == "sim" else "real")
+    observations = observe_many(trajs, ekf)
+    checkpoints = _checkpoints(args.checkpoint)
+    names = _names(args.predictors)
+    train = val = None
+    if any(n == "svr" or n in checkpoints for n in names):
+        train = augment(subset(ds, split, "train", "seen"), rng=args.seed)
+        val = subset(ds, split, "val", "seen")
+    predictions, pred_seconds = {}, {}
+    for name in tqdm(names, desc="predict", unit="predictor"):
+        t0 = time.perf_counter()
+        if name == "oracle":
+            predictions[name] = [oracle_predictions(c) for c in cases]
+        else:
+            predictor = make_predictor(name, train=train, val=val, checkpoints=checkpoints, seed=args.seed, ekf=ekf)
+            predictions[name] = predict_cases(predictor, cases, observations, h)
+        pred_seconds[name] = time.perf_counter() - t0
+    starts = trial_starts(cases, config)
+    jobs = [(f"{p}/{c}", c, cases, predictions[p], starts, robot, protocol) for p in names for c in controllers]
+    outputs = {}
+    t_run = time.perf_counter()
+    if args.jobs > 1:
+        with ProcessPoolExecutor(args.jobs) as pool:
+            for key, out in tqdm(pool.map(_job, jobs), total=len(jobs), desc="catch", unit="pair"):
+                outputs[key] = out
+    else:
+        for job in tqdm(jobs, desc="catch", unit="pair"):
+            key, out = _job(job)
+            outputs[key] = out
+    run_seconds = time.perf_counter() - t_run
+    result = {
+        "radii": list(config.radii),
+        "results": {k: success_rates(cases, outputs[k]["miss"], config.radii) for k in outputs},
+        "bound": bound_rates(cases, starts, robot, config.radii),
+        "details": {k: {"fallbacks": o["fallbacks"], "solves": o["solves"], "seconds": round(o["seconds"], 2),
+                        "mean_miss": float(np.mean(np.concatenate(o["miss"])))} for k, o in outputs.items()},
+        "timing": {"predict_seconds": pred_seconds, "closed_loop_seconds": run_seconds, "jobs": args.jobs},
+    }
+    run_config = {
+        "data": args.data, "format": args.format, "protocol": args.protocol, "plane_height": h,
+        "predictors": list(names), "controllers": list(controllers), "checkpoints": checkpoints,
+        "seen": list(groups["seen"]), "unseen": list(groups["unseen"]), "seed": args.seed,
+        "throws": {g: sum(c.group == g for c in cases) for g in ("seen", "unseen")},
+        "catch": dataclasses.asdict(config), "robot": dataclasses.asdict(robot), "controllers_config": protocol,
+        "ekf": dataclasses.asdict(ekf),
+    }
+    result["config"] = run_config
+    report.write_json(args.json, result)
+    report.write_json(Path(args.json).with_suffix(".config.json"), run_config)
+    title = f"Catching success, {args.protocol} protocol, {args.format} data"
+    Path(args.table).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.table).write_text(report.markdown_table(result, title))
+    plot_dir = Path(args.plot_dir)
+    plot_dir.mkdir(parents=True, exist_ok=True)
+    report.plot_success(result, plot_dir / "success_vs_radius.png")
+    for group in ("seen", "unseen"):
+        idx = next((i for i, c in enumerate(cases) if c.group == group), None)
+        if idx is None:
+            continue
+        case = cases[idx]
+        targets = {p: predictions[p][idx].points for p in names}
+        paths = {k: outputs[k]["paths"][0] for k in outputs if idx == 0 and outputs[k]["paths"]}
+        if not paths:
+            paths = {k: run_controller([case], [predictions[k.rsplit("/", 1)[0]][idx]], [starts[idx][:1]],
+                                       lambda k=k: make_controller(k.rsplit("/", 1)[1], robot, protocol),
+                                       robot)["paths"][0] for k in outputs}
+        report.plot_paths(case.label, case.impact, targets, paths, plot_dir / f"paths_{group}.png")
+        report.paths_over_time(case.t_ticks, case.impact, targets, paths, plot_dir / f"error_vs_time_{group}.png",
+                               case.t_impact)
+    print(report.markdown_table(result, title))
+    return 0

@@ -1,0 +1,134 @@
+"""Closed loop on synthetic parabolas: oracle reaches every reachable target, seeds, batching."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from oipp_ctrl.catching import (
+    CatchConfig,
+    bound_rates,
+    oracle_predictions,
+    predict_cases,
+    prepare_case,
+    run_controller,
+    success_rates,
+    trial_starts,
+)
+from oipp_ctrl.mpc import MPCConfig, MPCController
+from oipp_ctrl.pid import PIDController, paper_pid
+from oipp_est.impact import path_impact
+from oipp_est.types import DT, GRAVITY, ImpactBatch, Trajectory
+
+
+def parabola(v0, name="ball", throw_id=0, p0=(0.0, 0.0, 1.6)) -> Trajectory:
+    t = np.arange(0.0, 1.6, DT)
+    p = np.asarray(p0) + np.outer(t, v0) + 0.5 * np.outer(t**2, GRAVITY)
+    v = np.asarray(v0) + np.outer(t, GRAVITY)
+    keep = p[:, 2] > 0.2
+    return Trajectory(t[keep], p[keep], name, throw_id, p_true=p[keep], v_true=v[keep],
+                      a_true=np.tile(GRAVITY, (keep.sum(), 1)))
+
+
+class StandIn:
+    """Stand-in predictor: the true parabola's impact seen through a bias that shrinks to zero."""
+
+    name = "stand-in"
+
+    def __init__(self, bias: float) -> None:
+        self.bias = bias
+        self.calls = 0
+
+    def predict_many(self, queries, plane_height):
+        self.calls += 1
+        pts, tti = [], []
+        for obs, end in queries:
+            imp = path_impact(obs.t, obs.p, plane_height)
+            left = imp.time - obs.t[end]
+            pts.append(imp.point + np.array([self.bias * left, 0.0, 0.0]))
+            tti.append(left)
+        return ImpactBatch(np.array(pts), np.array(tti))
+
+
+class Obs:
+    def __init__(self, traj):
+        self.t, self.p = traj.t, traj.p
+
+
+def _cases(config, n=3):
+    trajs = [parabola((2.5 + 0.3 * i, 0.4 * i, 2.0), "ball" if i % 2 == 0 else "box", i) for i in range(n)]
+    groups = ["seen" if i % 2 == 0 else "unseen" for i in range(n)]
+    return trajs, [prepare_case(tr, g, config) for tr, g in zip(trajs, groups, strict=True)]
+
+
+@pytest.mark.parametrize("accel", [None, 4.0])
+def test_oracle_mpc_catches_every_reachable_trial(accel):
+    from oipp_ctrl.robot import RobotConfig
+
+    robot = RobotConfig(accel_limit=accel)
+    config = CatchConfig(trials_per_object=16, start_radius=1.5 if accel else 2.0)
+    _, cases = _cases(config)
+    preds = [oracle_predictions(c) for c in cases]
+    starts = trial_starts(cases, config)
+    res = run_controller(cases, preds, starts, lambda: MPCController(MPCConfig(), robot), robot)
+    from oipp_ctrl.catching import physical_bound
+
+    for case, st, miss in zip(cases, starts, res["miss"], strict=True):
+        bound = physical_bound(case, st, robot, (0.05,))[:, 0]
+        # a 2 m disc holds unreachable trials too: the check must see both kinds
+        assert np.all(miss[bound] <= 0.05)
+    all_bound = np.concatenate([physical_bound(c, s, robot, (0.05,))[:, 0] for c, s in zip(cases, starts)])
+    assert 0.2 < all_bound.mean() < 1.0
+    assert res["fallbacks"] <= 0.1 * res["solves"]
+
+
+def test_pid_speed_limited_trials_match_distance_over_time():
+    from oipp_ctrl.robot import RobotConfig
+
+    robot = RobotConfig()
+    config = CatchConfig(trials_per_object=30, start_radius=0.3)
+    _, cases = _cases(config)
+    preds = [oracle_predictions(c) for c in cases]
+    starts = trial_starts(cases, config)
+    res = run_controller(cases, preds, starts, lambda: PIDController(paper_pid(), robot), robot)
+    rates = success_rates(cases, res["miss"], config.radii)
+    # 0.3 m at 2.5 m/s takes 0.12 s of ~0.7 s: the paper PID with the oracle always catches
+    assert rates["seen"]["0.05"] == 1.0 and rates["unseen"]["0.05"] == 1.0
+    assert bound_rates(cases, starts, robot, config.radii)["seen"]["0.05"] == 1.0
+
+
+def test_predictions_computed_once_and_deterministic():
+    from oipp_ctrl.robot import RobotConfig
+
+    robot = RobotConfig(accel_limit=4.0, latency=0.03)
+    config = CatchConfig(trials_per_object=10, start_radius=1.0, seed=7)
+    trajs, cases = _cases(config)
+    stand_in = StandIn(bias=0.5)
+    preds = predict_cases(stand_in, cases, [Obs(tr) for tr in trajs], config.plane_height)
+    assert stand_in.calls == 1
+    runs = [run_controller(cases, preds, trial_starts(cases, config),
+                           lambda: MPCController(MPCConfig(), robot), robot) for _ in range(2)]
+    for a, b in zip(runs[0]["miss"], runs[1]["miss"], strict=True):
+        np.testing.assert_array_equal(a, b)
+    other = trial_starts(cases, CatchConfig(trials_per_object=10, start_radius=1.0, seed=8))
+    assert not np.allclose(other[0], trial_starts(cases, config)[0])
+
+
+def test_biased_prediction_misses_more_than_oracle():
+    from oipp_ctrl.robot import RobotConfig
+
+    robot = RobotConfig()
+    config = CatchConfig(trials_per_object=20)
+    trajs, cases = _cases(config)
+    starts = trial_starts(cases, config)
+    make = lambda: PIDController(paper_pid(), robot)  # noqa: E731
+    late = predict_cases(StandIn(bias=3.0), cases, [Obs(tr) for tr in trajs], config.plane_height)
+    good = run_controller(cases, [oracle_predictions(c) for c in cases], starts, make, robot)
+    bad = run_controller(cases, late, starts, make, robot)
+    assert np.mean(np.concatenate(bad["miss"])) > np.mean(np.concatenate(good["miss"]))
+
+
+def test_short_throw_is_skipped_with_warning():
+    tr = parabola((1.0, 0.0, -3.0), p0=(0.0, 0.0, 0.7))
+    with pytest.warns(UserWarning, match="skipped"):
+        assert prepare_case(tr, "seen", CatchConfig()) is None
