@@ -29,8 +29,8 @@ from oipp_ctrl.pid import PIDConfig  # noqa: E402
 from oipp_ctrl.robot import RobotConfig  # noqa: E402
 
 
-MINREAL_TOL = 1e-10
-"""Pole-zero cancellation tolerance (the tiny Ki puts a zero next to z = 1: keep it)."""
+MINREAL_TOL = 1e-6
+"""Pole-zero cancellation tolerance of the closed loop (exact z = 1 cancellations only)."""
 
 STEP_HORIZON = 3.0
 """Length of the simulated step response, s (the paper PID settles in well under 1 s)."""
@@ -66,7 +66,7 @@ def loop_transfer(pid: PIDConfig, robot: RobotConfig, axis: int = 0):
     kp, ki, kd = pid.kp[axis], pid.ki[axis], pid.kd[axis]
     c_ref = kp + ki * dt * z / (z - 1)
     c_all = c_ref + kd * (z - 1) / (dt * z)
-    loop = control.minreal(c_all * plant, tol=MINREAL_TOL, verbose=False)
+    loop = c_all * plant
     closed = control.minreal(c_ref * control.feedback(plant, c_all), tol=MINREAL_TOL, verbose=False)
     return loop, closed
 
@@ -74,7 +74,7 @@ def loop_transfer(pid: PIDConfig, robot: RobotConfig, axis: int = 0):
 def analyse(pid: PIDConfig, robot: RobotConfig, axis: int = 0) -> LoopReport:
     """Margins of the loop and step information of the closed loop for one axis."""
     loop, closed = loop_transfer(pid, robot, axis)
-    gm, pm, _, wcp = control.stability_margins(loop)[:4]
+    gm, pm, _, _, wcp, _ = control.stability_margins(loop)
     info = control.step_info(closed, T=np.arange(0.0, STEP_HORIZON, robot.dt))
     return LoopReport(float(gm), float(pm), float(wcp) / (2 * np.pi), {k: float(v) for k, v in info.items()})
 
