@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import inspect
 import time
 import tomllib
 from concurrent.futures import ProcessPoolExecutor
@@ -183,7 +184,10 @@ def run_catch(args) -> int:
         if name == "oracle":
             predictions[name] = [oracle_predictions(c) for c in cases]
         else:
-            predictor = make_predictor(name, train=train, val=val, checkpoints=checkpoints, seed=args.seed, ekf=ekf)
+            kwargs = {"train": train, "val": val, "checkpoints": checkpoints, "seed": args.seed}
+            if "ekf" in inspect.signature(make_predictor).parameters:  # the estimator's filter preset
+                kwargs["ekf"] = ekf
+            predictor = make_predictor(name, **kwargs)
             predictions[name] = predict_cases(predictor, cases, observations, h)
         pred_seconds[name] = time.perf_counter() - t0
     starts = trial_starts(cases, config)
