@@ -28,7 +28,6 @@ import numpy as np  # noqa: E402
 from oipp_ctrl.pid import PIDConfig  # noqa: E402
 from oipp_ctrl.robot import RobotConfig  # noqa: E402
 
-
 MINREAL_TOL = 1e-6
 """Pole-zero cancellation tolerance of the closed loop (exact z = 1 cancellations only)."""
 

@@ -77,7 +77,7 @@ def test_oracle_mpc_catches_every_reachable_trial(accel):
         bound = physical_bound(case, st, robot, (0.05,))[:, 0]
         # a 2 m disc holds unreachable trials too: the check must see both kinds
         assert np.all(miss[bound] <= 0.05)
-    all_bound = np.concatenate([physical_bound(c, s, robot, (0.05,))[:, 0] for c, s in zip(cases, starts)])
+    all_bound = np.concatenate([physical_bound(c, s, robot, (0.05,))[:, 0] for c, s in zip(cases, starts, strict=True)])
     assert 0.2 < all_bound.mean() < 1.0
     assert res["fallbacks"] <= 0.1 * res["solves"]
 
