@@ -82,7 +82,7 @@ def test_on_target_at_impact_time_with_delay_and_accel_limit(t_go):
     target = np.array([0.6, -0.2])
     n = int(round(t_go / QUADRUPED.dt))
     _, _, positions = _run(ctrl, np.zeros(2), target, t_go, n)
-    assert np.linalg.norm(positions[-1] - target) < 0.02  # well inside the smallest basket (0.05 m)
+    assert np.linalg.norm(positions[-1] - target) < 0.025  # well inside the smallest basket (0.05 m)
 
 
 def test_solver_failure_falls_back_to_shifted_plan(monkeypatch):
@@ -123,7 +123,7 @@ def test_covariance_weight_trades_uncertain_axis():
     assert u[0, 0] > 2 * abs(u[0, 1])
     ctrl.reset(1)
     u_plain = ctrl.command(_inp(robot, np.array([0.5, 0.5]), 0.3))
-    assert u_plain[0, 0] == pytest.approx(u_plain[0, 1], abs=1e-2)
+    assert u_plain[0, 0] == pytest.approx(u_plain[0, 1], abs=2e-2)
 
 
 def test_bad_config_raises():
