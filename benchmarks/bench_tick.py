@@ -16,8 +16,10 @@ last sample above the plane) the benchmark times, each on its own and in the sam
 Plus the fixed-length OIPP-NAE rollout of 120 steps at batch 1 (target <= 2 ms).
 
 The model is the shipped ``oipp-nae`` checkpoint (or ``--checkpoint PATH``). Without one,
-an untrained model is timed: its paths do not descend, so every tick rolls out the full
-``max_future`` steps (the worst case); the script says so.
+an untrained model is timed, whose paths never descend: each tick then rolls out exactly the
+true number of steps to the plane (what a trained model's stop at the plane does) and the MPC
+is given the true impact point and time; ``--worst-case`` instead rolls out the full
+``max_future`` steps every tick. The script says which it timed.
 
     taskset -c 0 python benchmarks/bench_tick.py [--throws 3] [--robot paper|quadruped] [--json out.json]
 """
@@ -25,8 +27,10 @@ an untrained model is timed: its paths do not descend, so every tick rolls out t
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import time
+from dataclasses import replace
 
 import numpy as np
 import torch
@@ -79,10 +83,17 @@ def load_model(checkpoint: str) -> tuple[LearnedPredictor, bool]:
     try:
         return load_predictor(checkpoint), True
     except CheckpointError as err:
-        print(f"NOTE: {err}; timing an UNTRAINED oipp-nae (worst case: full max_future rollout every tick)")
+        print(f"NOTE: {err}; timing an UNTRAINED oipp-nae stand-in")
         torch.manual_seed(0)
         norm = Normalizer(np.zeros(9), np.ones(9), np.zeros(3), np.ones(3), 0.5, 0.2)
         return LearnedPredictor(build_model("oipp-nae", norm), WindowConfig()), False
+
+
+def with_future(pred, steps: int):
+    """A shallow copy of a predictor whose rollouts stop after ``steps`` steps."""
+    out = copy.copy(pred)
+    out.window = replace(pred.window, max_future=max(2, int(steps)))
+    return out
 
 
 def _ns(fn, *args):
@@ -91,10 +102,17 @@ def _ns(fn, *args):
     return out, time.perf_counter_ns() - t0
 
 
-def run_throw(t, z, learned, fast, robot_cfg, cfg, plane, naive: bool, rng) -> dict[str, list]:
-    """Time every tick of one throw; returns per-tick nanoseconds by component (and diagnostics)."""
+def run_throw(t, z, learned, fast, robot_cfg, cfg, plane, naive: bool, oracle: bool, rng) -> dict[str, list]:
+    """Time every tick of one throw; returns per-tick nanoseconds by component (and diagnostics).
+
+    With ``oracle`` the rollouts run the true number of steps to the plane and the MPC gets
+    the true impact (for an untrained model, see the module docstring).
+    """
     L = learned.window.history
     n = t.size
+    below = np.flatnonzero(z[:, 2] <= plane)
+    k_cross = int(below[0]) if below.size else n - 1
+    true_point = z[k_cross]
     ref = ObjectEKF(cfg, *initial_prior(z[0], cfg))
     lean = OnlineEKF(cfg)
     states = np.zeros((n, 9))
@@ -119,18 +137,21 @@ def run_throw(t, z, learned, fast, robot_cfg, cfg, plane, naive: bool, rng) -> d
         if states[k, 2] <= plane:
             break
         rows["ekf_lean"].append(dt_lean)
-        est, dt_fast = _ns(fast.predict, obs, k, plane)
+        torch_k, fast_k = (with_future(learned, k_cross - k + 1), with_future(fast, k_cross - k + 1)) if oracle \
+            else (learned, fast)
+        est, dt_fast = _ns(fast_k.predict, obs, k, plane)
         rows["pred_fast"].append(dt_fast)
-        est_torch, dt_torch = _ns(learned.predict, obs, k, plane)
+        est_torch, dt_torch = _ns(torch_k.predict, obs, k, plane)
         rows["pred_torch"].append(dt_torch)
         rows["point_diff"].append(float(np.abs(est.point - est_torch.point).max()))
-        rows["steps"].append(int(np.ceil(est.time_to_impact / (t[1] - t[0]))))
+        rows["steps"].append(est.path.shape[0] - 1)
         if naive:
-            rows["pred_naive"].append(_ns(naive_predict, learned, obs, k, plane)[1])
+            rows["pred_naive"].append(_ns(naive_predict, torch_k, obs, k, plane)[1])
+        target, tti = (true_point, (k_cross - k) * (t[1] - t[0])) if oracle else (est.point, est.time_to_impact)
         if robot is None:
-            robot = Robot(robot_cfg, est.point[None, :2] + rng.uniform(-0.3, 0.3, (1, 2)))
-        inp = ControlInput(robot.position, robot.velocity, robot.preview_velocities(), est.point[None, :2],
-                           np.array([est.time_to_impact]), np.array([True]))
+            robot = Robot(robot_cfg, target[None, :2] + rng.uniform(-0.3, 0.3, (1, 2)))
+        inp = ControlInput(robot.position, robot.velocity, robot.preview_velocities(), target[None, :2],
+                           np.array([tti]), np.array([True]))
         u, dt_mpc = _ns(mpc.command, inp)
         rows["mpc"].append(dt_mpc)
         robot.step(u)
@@ -178,6 +199,8 @@ def main(argv: list[str] | None = None) -> dict:
     ap.add_argument("--checkpoint", default="oipp-nae", help="model name or checkpoint path")
     ap.add_argument("--plane-height", type=float, default=0.63)
     ap.add_argument("--rollout-reps", type=int, default=20)
+    ap.add_argument("--worst-case", action="store_true",
+                    help="untrained model: roll out the full max_future steps every tick")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", help="write config, machine and results here")
     args = ap.parse_args(argv)
@@ -189,7 +212,8 @@ def main(argv: list[str] | None = None) -> dict:
     rows: dict[str, list] = {}
     for i in range(args.throws):
         t, z = make_throw(rng)
-        got = run_throw(t, z, learned, fast, ROBOTS[args.robot], cfg, args.plane_height, i < args.naive_throws, rng)
+        got = run_throw(t, z, learned, fast, ROBOTS[args.robot], cfg, args.plane_height, i < args.naive_throws,
+                        not trained and not args.worst_case, rng)
         for key, val in got.items():
             rows.setdefault(key, []).extend(val)
     n_naive = len(rows["pred_naive"])
@@ -214,7 +238,9 @@ def main(argv: list[str] | None = None) -> dict:
     }
     results: dict = {"parts": {}, "ticks": {}, "rollout_120": {}}
     print(f"machine: {machine()}")
-    print(f"model: {args.checkpoint} ({'trained' if trained else 'UNTRAINED stand-in'}); "
+    mode = "trained" if trained else "UNTRAINED stand-in, " + (
+        "full max_future rollouts" if args.worst_case else "rollouts of the true steps to the plane, MPC on the truth")
+    print(f"model: {args.checkpoint} ({mode}); "
           f"{len(rows['mpc'])} ticks over {args.throws} throws ({n_naive} with the naive reference); "
           f"rollout steps per tick median {np.median(rows['steps']):.0f}, max {max(rows['steps'])}; "
           f"fast vs torch impact point max diff {max(rows['point_diff']):.1e} m")
@@ -239,7 +265,7 @@ def main(argv: list[str] | None = None) -> dict:
         results["rollout_120"][name] = {"median_ms": med, "p99_ms": p99, "speedup_vs_naive": naive_roll / med,
                                         "met": med <= ROLLOUT_MS}
         print(f"{'  ' + name:50s} {med:10.3f} {p99:9.3f} {naive_roll / med:8.1f}x")
-    report = {"config": vars(args), "trained_model": trained, "machine": machine(), "results": results,
+    report = {"config": vars(args), "model_mode": mode, "machine": machine(), "results": results,
               "rollout_steps_median": float(np.median(rows["steps"])), "rollout_steps_max": int(max(rows["steps"]))}
     if args.json:
         with open(args.json, "w") as fh:
