@@ -7,8 +7,9 @@ and as few calls per step as the LSTM allows:
 
 - each LSTM layer's gates come from one matrix-vector product of
   ``[W_ih | W_hh | b_ih + b_hh]`` with ``[x; h; 1]``; the gate rows are reordered from
-  torch's (i, f, g, o) to (o, i, f, g) so that one sigmoid call covers three gates and the
-  cell update is one product and one sum; in the future loop both core layers and the
+  torch's (i, f, g, o) to (o, i, f, g), and the o, i, f rows halved, so that one ``tanh``
+  call covers all gates (``sigmoid(a) = 0.5 + 0.5 tanh(a / 2)``) and the cell update is one
+  product and one sum; in the future loop both core layers and the
   decoder read one shared buffer, so no hidden state is ever copied;
 - the history pass runs layer by layer, with the input projection of all L samples of a
   layer in one matrix product and only ``W_hh h`` inside the recurrence;
@@ -29,7 +30,6 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
-from scipy.special import expit
 from torch import nn
 
 from oipp_est.types import DT, ImpactBatch, ImpactEstimate, Observation, Query
@@ -48,8 +48,9 @@ def _np(t) -> np.ndarray:
 class _LSTMLayer:
     """One torch LSTM layer's weights with the gates reordered to (o, i, f, g).
 
-    ``fused_xh`` is ``[W_ih | W_hh | b]`` for an input ``[x; h; 1]`` and ``fused_hx`` is
-    ``[W_hh | W_ih | b]`` for ``[h; x; 1]`` (``b = b_ih + b_hh``).
+    ``fused_xh`` is ``[W_ih | W_hh | b]^T`` for an input ``[x; h; 1]`` and ``fused_hx`` is
+    ``[W_hh | W_ih | b]^T`` for ``[h; x; 1]`` (``b = b_ih + b_hh``). All matrices are stored
+    transposed, inputs as rows: ``u @ W^T`` is the faster matrix-vector product here.
     """
 
     def __init__(self, lstm: nn.LSTM, layer: int) -> None:
@@ -58,12 +59,15 @@ class _LSTMLayer:
         w_ih = _np(getattr(lstm, f"weight_ih_l{layer}"))[order]  # (4H, in)
         w_hh = _np(getattr(lstm, f"weight_hh_l{layer}"))[order]  # (4H, H)
         b = (_np(getattr(lstm, f"bias_ih_l{layer}")) + _np(getattr(lstm, f"bias_hh_l{layer}")))[order]  # (4H,)
+        half = np.ones(4 * H, dtype=np.float32)
+        half[: 3 * H] = 0.5  # sigmoid(a) = 0.5 + 0.5 tanh(a / 2): the o, i, f rows are halved (exactly)
+        w_ih, w_hh, b = w_ih * half[:, None], w_hh * half[:, None], b * half
         self.hidden = H
         self.w_ih_t = np.ascontiguousarray(w_ih.T)  # (in, 4H): whole-sequence input projection
-        self.w_hh = np.ascontiguousarray(w_hh)
+        self.w_hh_t = np.ascontiguousarray(w_hh.T)  # (H, 4H)
         self.b = b
-        self.fused_xh = np.ascontiguousarray(np.hstack([w_ih, w_hh, b[:, None]]))  # (4H, in + H + 1)
-        self.fused_hx = np.ascontiguousarray(np.hstack([w_hh, w_ih, b[:, None]]))  # (4H, H + in + 1)
+        self.fused_xh = np.ascontiguousarray(np.hstack([w_ih, w_hh, b[:, None]]).T)  # (in + H + 1, 4H)
+        self.fused_hx = np.ascontiguousarray(np.hstack([w_hh, w_ih, b[:, None]]).T)  # (H + in + 1, 4H)
 
     def sequence(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Run over ``x (L, in)`` from the zero state: outputs (L, H), last h (H,), last c (H,)."""
@@ -71,7 +75,7 @@ class _LSTMLayer:
         out = np.zeros((x.shape[0] + 1, self.hidden), dtype=np.float32)  # row 0: the zero initial h
         cell = _Cell(self.hidden)
         for k in range(x.shape[0]):
-            np.dot(self.w_hh, out[k], out=cell.gates)
+            np.dot(out[k], self.w_hh_t, out=cell.gates)
             cell.gates += proj[k]
             cell.step(out[k + 1])
         return out[1:], out[-1].copy(), cell.c.copy()
@@ -81,7 +85,9 @@ class _Cell:
     """Buffers of one LSTM cell: pre-activation gates (o, i, f, g) followed by the cell state.
 
     The layout ``[o | i | f | g | c]`` puts ``[i, f]`` and ``[g, c]`` side by side, so that
-    ``c' = f c + i g`` is one product and one sum.
+    ``c' = f c + i g`` is one product and one sum. The o, i, f pre-activations arrive halved
+    (see :class:`_LSTMLayer`), so one ``tanh`` over all four gates and ``0.5 + 0.5 t`` on the
+    first three give the sigmoids.
     """
 
     def __init__(self, H: int, c: np.ndarray | None = None) -> None:
@@ -89,7 +95,7 @@ class _Cell:
         if c is not None:
             self.buf[4 * H :] = c
         b = self.buf
-        self.gates, self.sig, self.cand = b[: 4 * H], b[: 3 * H], b[3 * H : 4 * H]
+        self.gates, self.sig = b[: 4 * H], b[: 3 * H]
         self.o, self.i_f, self.g_c, self.c = b[:H], b[H : 3 * H], b[3 * H :], b[4 * H :]
         self.prod = np.empty(2 * H, dtype=np.float32)
         self.prod_a, self.prod_b = self.prod[:H], self.prod[H:]
@@ -97,8 +103,9 @@ class _Cell:
 
     def step(self, h_out: np.ndarray) -> None:
         """Apply the gates in ``gates`` to the cell state; write the new hidden state to ``h_out``."""
-        expit(self.sig, out=self.sig)
-        np.tanh(self.cand, out=self.cand)
+        np.tanh(self.gates, out=self.gates)
+        self.sig *= 0.5
+        self.sig += 0.5
         np.multiply(self.i_f, self.g_c, out=self.prod)  # [i g, f c]
         np.add(self.prod_a, self.prod_b, out=self.c)
         np.tanh(self.c, out=self.tmp)
@@ -133,8 +140,8 @@ class FastNAE:
             self.enc_w_t, self.enc_b = np.ascontiguousarray(_np(enc.fc.weight).T), _np(enc.fc.bias)
         self.core = [_LSTMLayer(model.core, layer) for layer in range(spec.core_layers)]
         self.dec_fused = np.ascontiguousarray(
-            np.hstack([_np(model.decoder.weight), _np(model.decoder.bias)[:, None]])
-        )  # (9, H + 1): [W_d | b_d]
+            np.hstack([_np(model.decoder.weight), _np(model.decoder.bias)[:, None]]).T
+        )  # (H + 1, 9): [W_d | b_d]^T
         self.hidden = spec.hidden
 
     def history_pass(self, hist: np.ndarray) -> tuple[np.ndarray, list[np.ndarray], list[np.ndarray]]:
@@ -185,16 +192,16 @@ class FastNAE:
         u = np.concatenate([hs[0], top, [1.0]]).astype(np.float32)
         h0, h_top, h_top1 = u[:H], u[H : 2 * H], u[H:]
         out = np.empty((steps, 9), dtype=np.float32)  # normalised decoded states
-        np.dot(self.dec_fused, h_top1, out=out[0])
+        np.dot(h_top1, self.dec_fused, out=out[0])
         limit = -np.inf if plane is None else float(np.float32(plane))
         z_std, z_mean = float(self.std[2]), float(self.mean[2])
         n = 1
         while n < steps and float(out[n - 1, 2]) * z_std + z_mean > limit:
-            np.dot(l0.fused_hx, u, out=cell0.gates)
+            np.dot(u, l0.fused_hx, out=cell0.gates)
             cell0.step(h0)
-            np.dot(l1.fused_xh, u, out=cell1.gates)
+            np.dot(u, l1.fused_xh, out=cell1.gates)
             cell1.step(h_top)
-            np.dot(self.dec_fused, h_top1, out=out[n])
+            np.dot(h_top1, self.dec_fused, out=out[n])
             n += 1
         return out[:n] * self.std + self.mean
 
