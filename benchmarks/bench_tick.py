@@ -1,7 +1,9 @@
 """One 120 Hz catching tick: online EKF step + OIPP-NAE rollout to the plane + MPC solve.
 
-For every tick of a few simulated throws (from the first tick with ``history`` samples to the
-last sample above the plane) the benchmark times, each on its own and in the same run:
+For every tick of a few throws (simulated by the filter's own model with noise, missing
+frames and an outlier, or ``--data DIR --format F``: the first throws of a dataset folder,
+e.g. the real recordings), from the first tick with ``history`` samples to the last sample
+above the plane, the benchmark times, each on its own and in the same run:
 
 - EKF: the filterpy filter's predict + gated update (reference) and :class:`OnlineEKF.step`;
 - OIPP-NAE prediction (history pass, rollout to the plane, crossing): the naive reference
@@ -21,7 +23,8 @@ true number of steps to the plane (what a trained model's stop at the plane does
 is given the true impact point and time; ``--worst-case`` instead rolls out the full
 ``max_future`` steps every tick. The script says which it timed.
 
-    taskset -c 0 python benchmarks/bench_tick.py [--throws 3] [--robot paper|quadruped] [--json out.json]
+    PYTHONPATH=. taskset -c 0 python benchmarks/bench_tick.py [--throws 3] [--robot paper|quadruped]
+        [--data ../shared/data/oipp-real --format oipp-csv] [--checkpoint PATH] [--json out.json]
 """
 
 from __future__ import annotations
@@ -39,6 +42,7 @@ from benchmarks.bench_ekf_online import machine, make_throw
 from oipp_ctrl.interface import ControlInput
 from oipp_ctrl.mpc import MPCConfig, MPCController
 from oipp_ctrl.robot import Robot, RobotConfig
+from oipp_est.data.loaders import load
 from oipp_est.ekf import EKFConfig, ObjectEKF, initial_prior
 from oipp_est.ekf_online import OnlineEKF
 from oipp_est.types import CheckpointError, Observation
@@ -186,6 +190,15 @@ def rollout_120(learned: LearnedPredictor, fast: FastNAEPredictor, reps: int) ->
     return out
 
 
+def throws_to_time(args, rng) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``args.throws`` throws: simulated, or spread evenly over the dataset folder ``args.data``."""
+    if args.data is None:
+        return [make_throw(rng) for _ in range(args.throws)]
+    trajs = load(args.data, args.format, plane_height=args.plane_height).dataset.trajectories
+    pick = np.linspace(0, len(trajs) - 1, min(args.throws, len(trajs))).round().astype(int)
+    return [(trajs[i].t, trajs[i].p) for i in pick]
+
+
 def _stats(ns) -> tuple[float, float]:
     ms = np.asarray(ns, dtype=float) * 1e-6
     return float(np.median(ms)), float(np.percentile(ms, 99))
@@ -193,7 +206,9 @@ def _stats(ns) -> tuple[float, float]:
 
 def main(argv: list[str] | None = None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--throws", type=int, default=3, help="simulated throws (all ticks of each)")
+    ap.add_argument("--throws", type=int, default=3, help="throws timed (all ticks of each)")
+    ap.add_argument("--data", help="dataset folder to take the throws from (default: simulated throws)")
+    ap.add_argument("--format", default="oipp-csv", help="format of --data (see oipp_est.data.loaders)")
     ap.add_argument("--naive-throws", type=int, default=1, help="throws that also run the naive reference")
     ap.add_argument("--robot", choices=sorted(ROBOTS), default="paper")
     ap.add_argument("--checkpoint", default="oipp-nae", help="model name or checkpoint path")
@@ -210,8 +225,8 @@ def main(argv: list[str] | None = None) -> dict:
     fast = FastNAEPredictor(learned)
     cfg = EKFConfig()
     rows: dict[str, list] = {}
-    for i in range(args.throws):
-        t, z = make_throw(rng)
+    throws = throws_to_time(args, rng)
+    for i, (t, z) in enumerate(throws):
         got = run_throw(t, z, learned, fast, ROBOTS[args.robot], cfg, args.plane_height, i < args.naive_throws,
                         not trained and not args.worst_case, rng)
         for key, val in got.items():
@@ -241,7 +256,8 @@ def main(argv: list[str] | None = None) -> dict:
     mode = "trained" if trained else "UNTRAINED stand-in, " + (
         "full max_future rollouts" if args.worst_case else "rollouts of the true steps to the plane, MPC on the truth")
     print(f"model: {args.checkpoint} ({mode}); "
-          f"{len(rows['mpc'])} ticks over {args.throws} throws ({n_naive} with the naive reference); "
+          f"{len(rows['mpc'])} ticks over {len(throws)} {'simulated' if args.data is None else args.data} throws "
+          f"({n_naive} with the naive reference); "
           f"rollout steps per tick median {np.median(rows['steps']):.0f}, max {max(rows['steps'])}; "
           f"fast vs torch impact point max diff {max(rows['point_diff']):.1e} m")
     print(f"{'what':50s} {'median ms':>10s} {'p99 ms':>9s}")
