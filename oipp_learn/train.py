@@ -85,6 +85,8 @@ class TrainConfig:
     """Sort each epoch's windows by K before batching (rollout cost), see module docstring."""
     threads: int = 1
     """torch intra-op threads; 0 leaves torch's default."""
+    grad_clip: float = 1.0
+    """Largest global gradient norm per step (normalised-loss units); 0 = no clipping."""
 
     def __post_init__(self) -> None:
         for name in ("batch_size", "max_epochs", "history", "max_future"):
@@ -282,6 +284,8 @@ def train_model(
             loss, parts = compute_loss(model, TorchBatch.of(train.gather(bi)), loss_cfg)
             opt.zero_grad()
             loss.backward()
+            if cfg.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
             opt.step()
             for term, v in parts.items():
                 sums[term] = sums.get(term, 0.0) + v / len(batches)

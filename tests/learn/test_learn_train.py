@@ -1,0 +1,106 @@
+"""Training: one batch can be overfitted, the loop writes its files, resumes, and configs load."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+from learn_synth import truth_observe
+
+from oipp_est.data.split import make_split
+from oipp_learn.checkpoint import load_checkpoint
+from oipp_learn.losses import LossConfig, TorchBatch, compute_loss
+from oipp_learn.models import build_model
+from oipp_learn.physics import AeroConfig, AeroModel
+from oipp_learn.predictor import LearnedPredictor, load_predictor
+from oipp_learn.train import CONFIG_DIR, TrainConfig, epoch_batches, prepare_data, train_model
+from oipp_learn.windows import Normalizer, ThrowBank, WindowConfig
+
+TINY = TrainConfig(max_future=120, batch_size=16, max_epochs=2, windows_per_epoch=32, val_windows=16,
+                   norm_windows=256, max_minutes=0, augment_copies=1)
+
+
+@pytest.mark.parametrize("name", ["oipp-dpe", "oipp-nae", "residual"])
+def test_overfit_one_batch(flights, name):
+    trajs = flights.trajectories[-4:]  # the high-drag object
+    bank = ThrowBank(truth_observe(trajs), trajs, WindowConfig(max_future=20))
+    ids = np.flatnonzero(bank.steps_to_impact() <= 6)[:8]  # late windows: short rollouts
+    b = TorchBatch.of(bank.gather(ids, future=20))
+    torch.manual_seed(0)
+    model = build_model(name, Normalizer.fit(bank.gather(np.arange(len(bank.windows)))))
+    if name == "residual":  # a prior without drag: the residual must learn it
+        model.aero = AeroModel(AeroConfig(max_drag=0.0))
+    opt = torch.optim.Adam(model.parameters(), lr=5e-3)
+    losses = []
+    for _ in range(200):
+        loss, _ = compute_loss(model, b, LossConfig())
+        losses.append(float(loss.detach()))
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert losses[-1] < 0.05 * losses[0]
+    assert min(losses[-10:]) < 0.05
+
+
+def test_epoch_batches_bucket_by_k():
+    rng = np.random.default_rng(0)
+    k = np.array([9, 1, 5, 3, 7, 2])
+    batches = epoch_batches(np.arange(6), k, 2, True, rng)
+    assert sorted(map(sorted, (k[b].tolist() for b in batches))) == [[1, 2], [3, 5], [7, 9]]
+    flat = np.concatenate(epoch_batches(np.arange(6), k, 4, False, rng))
+    assert sorted(flat.tolist()) == list(range(6))
+
+
+def test_train_writes_checkpoint_and_resumes(flights, tmp_path):
+    split = make_split(flights, ("ball", "box"), ("leaf",), seed=0)
+    data = prepare_data(flights, split, TINY, seed=0, observe=truth_observe, observe_key="truth")
+    out = tmp_path / "m.pt"
+    summary = train_model(data, "oipp-dpe", TINY, out, seed=0, progress=False)
+    assert summary["epochs"] == 2
+    for suffix in (".png", ".json"):
+        assert out.with_suffix(suffix).is_file()
+    assert json.loads(out.with_suffix(".json").read_text())["train_config"]["batch_size"] == 16
+    model, window, payload = load_checkpoint(out, expect_model="oipp-dpe")
+    assert payload["split"]["unseen"] == ["leaf"]
+    assert payload["split"]["train"]["ball"] == list(split.train["ball"])
+    assert len(payload["history"]) == 2
+    q = [(truth_observe([flights[0]])[0], 30)]
+    a = load_predictor(str(out)).predict_many(q, 0.63)
+    b = LearnedPredictor(model, window).predict_many(q, 0.63)
+    np.testing.assert_array_equal(a.points, b.points)
+    longer = replace(TINY, max_epochs=3)
+    summary = train_model(data, "oipp-dpe", longer, out, seed=0, resume=True, progress=False)
+    assert summary["epochs"] == 3
+    assert [h["epoch"] for h in load_checkpoint(out)[2]["history"]] == [0, 1, 2]
+
+
+def test_training_is_seeded(flights, tmp_path):
+    split = make_split(flights, ("ball", "box"), ("leaf",), seed=0)
+    cfg = replace(TINY, max_epochs=1)
+    data = prepare_data(flights, split, cfg, seed=0, observe=truth_observe)
+    a = train_model(data, "dpe", cfg, tmp_path / "a.pt", seed=3, progress=False)
+    b = train_model(data, "dpe", cfg, tmp_path / "b.pt", seed=3, progress=False)
+    assert a["best_val_ie"] == b["best_val_ie"]
+
+
+def test_resume_without_state_raises(flights, tmp_path):
+    split = make_split(flights, ("ball", "box"), ("leaf",), seed=0)
+    data = prepare_data(flights, split, TINY, seed=0, observe=truth_observe)
+    with pytest.raises(FileNotFoundError, match="resume state"):
+        train_model(data, "dpe", TINY, tmp_path / "x.pt", resume=True, progress=False)
+
+
+def test_named_configs_load(tmp_path):
+    assert TrainConfig.named("cpu") == TrainConfig()
+    paper = TrainConfig.named("paper")
+    assert (paper.batch_size, paper.lr, paper.lr_nae, paper.max_epochs) == (512, 3e-5, 1e-4, 30000)
+    assert (CONFIG_DIR / "train_paper.toml").is_file()
+    bad = tmp_path / "bad.toml"
+    bad.write_text("batch_size = 8\nlearning_rate = 1.0\n")
+    with pytest.raises(ValueError, match="learning_rate"):
+        TrainConfig.from_toml(bad)
+    with pytest.raises(ValueError, match="batch_size"):
+        TrainConfig(batch_size=0)
