@@ -57,17 +57,17 @@ class TrainConfig:
     """Catching plane height h, m."""
     max_future: int = 200
     """Longest stored future and longest rollout, steps."""
-    batch_size: int = 128
+    batch_size: int = 64
     """Windows per optimiser step."""
-    lr: float = 1e-3
+    lr: float = 2e-3
     """Adam learning rate of DPE and OIPP-* models (and residual)."""
-    lr_nae: float = 1e-3
+    lr_nae: float = 2e-3
     """Adam learning rate of the NAE baseline."""
     max_epochs: int = 400
     """Most epochs."""
     windows_per_epoch: int = 2048
     """Training windows drawn per epoch; 0 = every window once."""
-    val_windows: int = 512
+    val_windows: int = 256
     """Validation windows scored after each epoch (fixed random sample); 0 = all."""
     patience: int = 25
     """Epochs without validation improvement before stopping."""
