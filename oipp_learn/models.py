@@ -213,21 +213,34 @@ class ImpactNet(nn.Module):
         steps: int,
         plane: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        """:meth:`rollout` continued from a :meth:`history_pass` (``out`` (B, L, H), LSTM state)."""
-        h = out[:, -1:, :]  # (B, 1, H): h_{t+1}
-        z = self.decoder(h)  # (B, 1, 9): s_hat_{t+1}, normalised
+        """:meth:`rollout` continued from a :meth:`history_pass` (``out`` (B, L, H), LSTM state).
+
+        The future steps run the core LSTM's own weights through ``torch.lstm_cell`` (the same
+        equations as ``nn.LSTM``, without its per-call overhead, which dominates a step-by-step
+        rollout on a CPU).
+        """
+        weights = [
+            tuple(getattr(self.core, f"{kind}_l{layer}") for kind in ("weight_ih", "weight_hh", "bias_ih", "bias_hh"))
+            for layer in range(self.spec.core_layers)
+        ]
+        hs, cs = list(state[0].unbind(0)), list(state[1].unbind(0))  # per layer (B, H)
+        h = out[:, -1, :]  # (B, H): h_{t+1}
+        z = self.decoder(h)  # (B, 9): s_hat_{t+1}, normalised
         preds = [z]
         below = torch.zeros(out.shape[0], dtype=torch.bool, device=out.device)
         for _ in range(steps - 1):
             if plane is not None:
-                below |= self.denorm(z)[:, 0, 2] <= plane
+                below |= self.denorm(z)[:, 2] <= plane
                 if bool(below.all()):
                     break
-            inp = self.encoder(z) if self.spec.head == "nae" else h  # (B, 1, H)
-            h, state = self.core(inp, state)
+            inp = self.encoder(z[:, None, :])[:, 0] if self.spec.head == "nae" else h  # (B, H)
+            for layer, w in enumerate(weights):
+                hs[layer], cs[layer] = torch.lstm_cell(inp, (hs[layer], cs[layer]), *w)
+                inp = hs[layer]
+            h = inp
             z = self.decoder(h)
             preds.append(z)
-        return self.denorm(torch.cat(preds, dim=1))  # (B, steps', 9)
+        return self.denorm(torch.stack(preds, dim=1))  # (B, steps', 9)
 
     def _physics_rollout(self, hist: torch.Tensor, steps: int, plane: torch.Tensor | None) -> torch.Tensor:
         """Drag-plus-lift rollout with the learned residual (semi-implicit Euler, step DT)."""

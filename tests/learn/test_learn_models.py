@@ -97,3 +97,24 @@ def test_aero_identification_recovers_drag_and_lift():
     torch.testing.assert_close(aero.identify(v, a), coeffs, atol=1e-5, rtol=1e-5)
     thrust = aero.identify(v, aero.g + 5.0 * unit)  # a push along v is not drag
     assert torch.all(thrust[:, 0] == 0.0)
+
+
+@pytest.mark.parametrize("name", ["nae", "oipp-nae"])
+def test_cell_rollout_equals_stepping_nn_lstm(name):
+    """The lstm_cell rollout must be eq. (2)-(3) run with nn.LSTM one step at a time."""
+    torch.manual_seed(0)
+    model = build_model(name, unit_normalizer())
+    h = history()
+    with torch.no_grad():
+        fast = model.rollout(h, 12)
+        out, state = model.history_pass(h)
+        top = out[:, -1:]
+        z = model.decoder(top)
+        preds = [z]
+        for _ in range(11):
+            inp = model.encoder(z) if name == "nae" else top  # NAE re-encodes, OIPP feeds h
+            top, state = model.core(inp, state)
+            z = model.decoder(top)
+            preds.append(z)
+        slow = model.denorm(torch.cat(preds, dim=1))
+    torch.testing.assert_close(fast, slow, atol=1e-6, rtol=1e-5)
