@@ -1,8 +1,8 @@
 """Training: data preparation (split, augmentation, causal EKF), the loop, early stopping, resume.
 
 Data: the seen objects' *train* throws, augmented (``augment_copies`` rigid copies each, DESIGN
-section 2), run through the causal EKF (``oipp_est.ekf.observe_many``, preset ``sim`` for the
-simulator and ``real`` otherwise); validation on the seen objects' *val* throws (not augmented).
+section 2), run through the causal EKF (``oipp_est.ekf.observe_many`` with the default
+``EKFConfig()``, the one ``oipp evaluate`` uses); validation on the seen objects' *val* throws (not augmented).
 The split (objects and throw ids) is stored in the checkpoint.
 
 Loop: Adam; each epoch draws ``windows_per_epoch`` random training windows (all of them when
@@ -142,12 +142,16 @@ def split_to_dict(split: Split) -> dict:
 
 
 def default_observe(fmt: str) -> tuple[ObserveFn, str]:
-    """The causal EKF of ``oipp_est.ekf`` with the preset that fits the data format."""
+    """The causal EKF of ``oipp_est.ekf`` with its default configuration, for every format.
+
+    The default is what ``oipp evaluate`` and the catching simulation run, so the learned
+    models see at prediction time the same kind of states they were trained on (``fmt`` is
+    recorded with the run but does not change the filter).
+    """
     from oipp_est.ekf import EKFConfig, observe_many
 
-    preset = "sim" if fmt == "sim" else "real"
-    config = EKFConfig.preset(preset)
-    return (lambda trajs: observe_many(trajs, config)), f"{preset}: {config!r}"
+    config = EKFConfig()
+    return (lambda trajs: observe_many(trajs, config)), f"default ({fmt} data): {config!r}"
 
 
 def cached_observe(trajs: Sequence[Trajectory], observe: ObserveFn, key: str, cache_dir: Path | None) -> list:

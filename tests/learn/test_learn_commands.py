@@ -34,7 +34,7 @@ def test_train_and_tsne_commands(flights, tmp_path, capsys):
     assert "best validation IE" in capsys.readouterr().out
     model, window, payload = load_checkpoint(out, expect_model="oipp-nae")
     assert payload["split"]["seen"] == ["ball", "box"] and payload["seed"] == 1
-    assert payload["data"]["format"] == "oipp" and payload["data"]["ekf"].startswith("real")
+    assert payload["data"]["format"] == "oipp" and payload["data"]["ekf"].startswith("default")
     assert json.loads(out.with_suffix(".json").read_text())["epochs"] == 2
     assert out.with_suffix(".png").stat().st_size > 0
     png = tmp_path / "tsne.png"
