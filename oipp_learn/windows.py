@@ -112,8 +112,9 @@ class ThrowBank:
     Notes
     -----
     Throws that never cross the plane are left out and listed in ``excluded``. The windows of
-    a throw end at ``end = history - 1 .. j - 1`` where ``j`` is the first sample at or below
-    the plane, so that K = j - end >= 1.
+    a throw end at ``end = max(history - 1, j - max_future) .. j - 1`` where ``j`` is the first
+    sample at or below the plane, so that 1 <= K <= max_future (a window further from the plane
+    than the longest rollout could not be answered by a rollout model).
     """
 
     def __init__(
@@ -160,7 +161,7 @@ class ThrowBank:
         self.impact_index = np.asarray(j_imp, dtype=np.int64)
         self.labels = labels
         self.objects = objects
-        ends = [np.arange(config.history - 1, j) for j in self.impact_index]
+        ends = [np.arange(max(config.history - 1, j - config.max_future), j) for j in self.impact_index]
         self.windows = np.concatenate(
             [np.stack([np.full(e.size, i), e], axis=1) for i, e in enumerate(ends)]
         ).astype(np.int64)  # (W, 2): throw index, end sample

@@ -81,3 +81,9 @@ def test_normaliser_fit_and_round_trip():
 def test_window_config_validation():
     with pytest.raises(ValueError, match="history"):
         WindowConfig(history=1)
+
+
+def test_windows_further_than_the_longest_rollout_are_left_out():
+    traj, obs = line_throw()
+    bank = ThrowBank([obs], [traj], WindowConfig(history=5, plane_height=0.63, max_future=6))
+    assert bank.steps_to_impact().tolist() == [6, 5, 4, 3, 2, 1]
