@@ -10,9 +10,10 @@ Loop: Adam; each epoch draws ``windows_per_epoch`` random training windows (all 
 sorted by steps to impact before batching (batches shuffled afterwards), so that a rollout
 batch costs its own longest K rather than the global one. After each epoch the mean impact
 error (m) of a fixed random sample of ``val_windows`` validation windows is measured with the
-prediction code itself; the best weights are kept and training stops after ``patience`` epochs
-without improvement, after ``max_epochs``, or when ``max_minutes`` of wall time have passed in
-this invocation (the CPU budget; 0 = no limit).
+prediction code itself; the learning rate is multiplied by ``lr_factor`` after ``lr_patience``
+epochs without improvement (``ReduceLROnPlateau``), the best weights are kept and training
+stops after ``patience`` epochs without improvement, after ``max_epochs``, or when
+``max_minutes`` of wall time have passed in this invocation (the CPU budget; 0 = no limit).
 
 Outputs beside the checkpoint ``CKPT``: ``CKPT`` (best weights, no optimiser state),
 ``CKPT.state.pt`` (resume state: last weights, optimiser, history, best weights), the loss curves
@@ -87,6 +88,10 @@ class TrainConfig:
     """torch intra-op threads; 0 leaves torch's default."""
     grad_clip: float = 1.0
     """Largest global gradient norm per step (normalised-loss units); 0 = no clipping."""
+    lr_factor: float = 0.5
+    """Learning-rate factor after ``lr_patience`` epochs without validation gain; 1 = constant."""
+    lr_patience: int = 5
+    """Epochs without validation improvement before the learning rate is reduced."""
 
     def __post_init__(self) -> None:
         for name in ("batch_size", "max_epochs", "history", "max_future"):
@@ -258,6 +263,7 @@ def train_model(
         model = build_model(model_name, norm)
     lr = cfg.lr_nae if model.spec.head == "nae" else cfg.lr
     opt = torch.optim.Adam(model.parameters(), lr=lr)
+    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=cfg.lr_factor, patience=cfg.lr_patience)
     history: list[dict] = []
     best, best_state, bad, start_epoch = float("inf"), copy.deepcopy(model.state_dict()), 0, 0
     if resume:
@@ -266,6 +272,7 @@ def train_model(
         state = torch.load(side, map_location="cpu", weights_only=True)
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
         history, best, bad = list(state["history"]), float(state["best"]), int(state["bad"])
         best_state, start_epoch = state["best_state"], int(state["epoch"]) + 1
     n_val = len(val.windows)
@@ -296,13 +303,16 @@ def train_model(
         model.eval()
         val_ie = validation_ie(model, val, val_ids, cfg.max_future)
         history.append({"epoch": epoch, "loss": sum(sums.values()), "terms": sums, "val_ie": val_ie,
-                        "minutes": (time.monotonic() - t0) / 60})
+                        "lr": opt.param_groups[0]["lr"], "minutes": (time.monotonic() - t0) / 60})
+        if cfg.lr_factor < 1.0:
+            sched.step(val_ie)
         if val_ie < best:
             best, best_state, bad = val_ie, copy.deepcopy(model.state_dict()), 0
         else:
             bad += 1
         bar.set_postfix(loss=f"{history[-1]['loss']:.4f}", val_ie=f"{val_ie:.3f}", best=f"{best:.3f}")
-        torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "history": history, "best": best,
+        torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+                    "history": history, "best": best,
                     "bad": bad, "best_state": best_state, "epoch": epoch}, side)
         if bad >= cfg.patience:
             stop_reason = "early stopping"
