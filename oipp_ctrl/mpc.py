@@ -20,19 +20,34 @@ impact and is capped at the last node) and W the covariance weight:
         + \\rho_e \\sum_k \\|u_k\\|^2 + \\rho_s \\sum_k \\|u_k - u_{k-1}\\|^2
         + \\rho_v \\sum_{k \\ge n^*-1} \\|u_k\\|^2
 
-The stage term makes the base go early and wait; the terminal term asks to be at r at the
+The stage term makes the base go early and wait (its weight is 100 times smaller with an
+acceleration limit: there a strong go-early term makes the optimum bang-bang on the polygons'
+vertices, a degenerate QP on which OSQP's ADMM needs hundreds of iterations); the terminal term asks to be at r at the
 predicted impact time; the last term asks to arrive slowly (so a late correction of the
 prediction is still reachable), which with the acceleration limit makes the plan brake in
 time. ``W = s^2 (Sigma + s^2 I)^{-1}`` down-weights directions the predictor is unsure of
 (``use_cov``); W = I otherwise.
 
+A target farther than the base can travel by the impact node (straight line, accelerating
+at the limit from its current speed towards it, then at top speed) is moved onto that disc
+before the solve (``clip_target``): the terminal term then asks for a reachable point, which
+removed the failed solves (721 of 2240 unconverged without it in the oracle test of
+``tests/ctrl/test_catching.py``, 0 with it).
+
 Constraints: speed norm as the inscribed regular polygon (:func:`polygon_halfplanes`) on
 every u_k; the acceleration limit as the same polygon on ``u_k - u_{k-1}`` scaled by the
 stage length (k = 0 against the measured velocity, which itself is not constrained).
 
-Everything is symbolic once (casadi SX): a casadi Function returns the Hessian (upper
-triangle, fixed sparsity) and the linear term from the parameters; the constraint matrix is
-constant. OSQP is set up once and per tick only updated (``Px`` when the impact node or the
+Everything is symbolic once (casadi SX): two casadi Functions return the Hessian (upper
+triangle, fixed sparsity; evaluated only when the impact node or W changes) and the linear
+term from the parameters; the constraint matrix is constant. The states are condensed out
+(decision = the 2S stage velocities): tried and measured worse, a sparse form with node
+positions (and velocity changes) as variables and the dynamics as equalities needed
+1000+ ADMM iterations on the accel-limited QP. OSQP settings: step-size adaptation every
+``adaptive_rho_interval`` iterations (fixed, not time-based, so results are reproducible),
+no Ruiz scaling (measured: more iterations), tolerances 1e-3 on a cost scaled by 1/dt^2
+(millimetre plans: 1 mm at the impact in the closed-loop tests). OSQP is set up once and per
+tick only updated (``Px`` when the impact node or the
 weight changes, ``q``, ``l``, ``u``) and warm-started from each trial's previous solution.
 The issued command is projected onto the acceleration and speed norms (the solver meets
 the polygons only to its tolerance). On any status other than solved, the controller falls
@@ -64,21 +79,28 @@ class MPCConfig:
     coarse_ticks: int = 5
     """Length of a coarse stage, ticks (8 + 16 * 5 = 88 ticks = 0.73 s by default)."""
     n_sides: int = 32
-    """Sides of the inscribed polygon that stands for the speed norm."""
-    accel_sides: int = 8
-    """Sides of the inscribed polygon that stands for the acceleration norm (fewer: faster QP)."""
+    """Sides of the inscribed polygon that stands for the speed norm (loses <= 1 - cos(pi/32) = 0.5 %)."""
+    accel_sides: int = 16
+    """Sides of the inscribed polygon that stands for the acceleration norm (<= 1.9 % lost)."""
     speed_margin: float = 1e-3
     """Relative shrink of the polygons so solver tolerance never crosses the norm, 1."""
     stage_weight: float = 1.0
-    """q_s: distance to the target at each node before the impact, 1/m^2."""
+    """q_s: distance to the target at each node before the impact, per tick, 1/m^2 (no accel limit)."""
+    stage_weight_accel: float = 0.01
+    """q_s with an acceleration limit, 1/m^2: a large go-early term there makes the plan bang-bang
+    on the polygons' vertices and OSQP needs 200+ iterations (measured); 0.01 needs ~90."""
     terminal_weight: float = 100.0
     """q_f: distance to the target at the predicted impact node, 1/m^2."""
     effort_weight: float = 1e-5
     """rho_e: planned speed, s^2/m^2."""
     smooth_weight: float = 1e-6
     """rho_s: change of planned velocity between ticks, s^2/m^2."""
-    arrival_weight: float = 1e-2
+    arrival_weight: float = 1e-3
     """rho_v: planned speed from the tick before the predicted impact on, s^2/m^2."""
+    clip_target: bool = True
+    """Move a target beyond the reachable disc onto it (the QP then stays well posed)."""
+    clip_margin: float = 1.0
+    """Share of the reachable distance the clipped target lies at, 1."""
     use_cov: bool = True
     """Weight the target by the prediction's covariance when it has one."""
     cov_scale: float = 0.05
@@ -88,11 +110,19 @@ class MPCConfig:
     eps_rel: float = 1e-3
     """OSQP relative tolerance."""
     max_iter: int = 1000
-    """OSQP iteration limit; reaching it is a failure (fallback)."""
+    """OSQP iteration limit; reaching it is a failure (counted fallback), which bounds the tick time."""
     scaling: int = 0
     """OSQP Ruiz scaling iterations (0: measured fewer fallbacks on the accel-limited QP)."""
     check_termination: int = 5
     """OSQP checks convergence every this many iterations."""
+    rho: float = 0.1
+    """OSQP initial ADMM step size."""
+    sigma: float = 1e-6
+    """OSQP primal regularisation."""
+    alpha: float = 1.6
+    """OSQP over-relaxation."""
+    adaptive_rho_interval: int = 25
+    """OSQP iterations between step-size adaptations (fixed, so results do not depend on timing)."""
 
     @property
     def stage_ticks(self) -> np.ndarray:
@@ -187,7 +217,8 @@ class MPCController:
         theta = ca.vertcat(p0, v0, target, w_pos, w_vel, wm)
         hess = ca.triu(ca.hessian(cost, x)[0])
         grad0 = ca.substitute(ca.gradient(cost, x), x, ca.DM.zeros(self.n_var))
-        self._qp_terms = ca.Function("qp_terms", [theta], [hess, grad0])
+        self._hessian = ca.Function("qp_hessian", [theta], [hess])
+        self._linear = ca.Function("qp_linear", [theta], [grad0])
 
         normals, offset = polygon_halfplanes(cfg.n_sides, 1.0)
         self._normals = normals
@@ -208,13 +239,14 @@ class MPCController:
         self._A = _to_csc(jac)
         self.n_con = self._A.shape[0]
 
-        hess0, _ = self._qp_terms(self._theta(np.zeros(2), np.zeros(2), np.zeros(2), n, _SETUP_WEIGHT))
+        hess0 = self._hessian(self._theta(np.zeros(2), np.zeros(2), np.zeros(2), n, _SETUP_WEIGHT))
         self._solver = osqp.OSQP()
         self._solver.setup(
             _to_csc(hess0), np.zeros(self.n_var), self._A, -np.ones(self.n_con), np.ones(self.n_con),
             verbose=False, eps_abs=cfg.eps_abs, eps_rel=cfg.eps_rel, max_iter=cfg.max_iter,
             polishing=False, warm_starting=True, check_termination=cfg.check_termination,
-            scaling=cfg.scaling,
+            scaling=cfg.scaling, rho=cfg.rho, sigma=cfg.sigma, alpha=cfg.alpha,
+            adaptive_rho_interval=cfg.adaptive_rho_interval,
         )
         self._weights_key: tuple | None = None
 
@@ -230,7 +262,8 @@ class MPCController:
     ) -> np.ndarray:
         cfg, n = self.config, self.n_stages
         w_pos = np.zeros(n)
-        w_pos[: node - 1] = cfg.stage_weight * self.config.stage_ticks[: node - 1]
+        stage = cfg.stage_weight_accel if self.has_accel else cfg.stage_weight
+        w_pos[: node - 1] = stage * cfg.stage_ticks[: node - 1]
         w_pos[node - 1] = cfg.terminal_weight
         w_vel = np.zeros(n)
         w_vel[node - 1 :] = cfg.arrival_weight
@@ -245,6 +278,24 @@ class MPCController:
             lo.append(np.full(acc_hi.size, -np.inf))
             hi.append(acc_hi)
         return np.concatenate(lo), np.concatenate(hi)
+
+    def _clip_target(self, p0: np.ndarray, v0: np.ndarray, target: np.ndarray, t: float) -> np.ndarray:
+        """The target moved onto the disc the base can reach in ``t`` s, when it is beyond it."""
+        if not self.config.clip_target:
+            return target
+        offset = target - p0
+        dist = float(np.linalg.norm(offset))
+        if dist == 0.0:
+            return target
+        rob = self.robot
+        s0 = float(np.clip(v0 @ offset / dist, 0.0, rob.max_speed))
+        if rob.accel_limit is None:
+            reach = rob.max_speed * t
+        else:
+            t_top = min(t, (rob.max_speed - s0) / rob.accel_limit)
+            reach = s0 * t_top + 0.5 * rob.accel_limit * t_top**2 + rob.max_speed * (t - t_top)
+        reach *= self.config.clip_margin
+        return target if dist <= reach else p0 + offset * (reach / dist)
 
     def reset(self, batch: int) -> None:
         """Forget the plans and warm starts; prepare for B trials."""
@@ -263,11 +314,13 @@ class MPCController:
             cov = None if inp.cov is None or not self.config.use_cov else inp.cov[b]
             weight = _cov_weight(cov, self.config.cov_scale)
             node = self.impact_node(float(inp.time_to_go[b]) - d * self.robot.dt)
-            hess, grad = self._qp_terms(self._theta(p0, v0, inp.target[b], node, weight))
+            target = self._clip_target(p0, v0, inp.target[b], self.node_times[node - 1])
+            theta = self._theta(p0, v0, target, node, weight)
             key = (node, *weight.ravel())
-            if key != self._weights_key:
-                self._solver.update(Px=np.asarray(hess.nonzeros()))
+            if key != self._weights_key:  # the Hessian depends on the impact node and W only
+                self._solver.update(Px=np.asarray(self._hessian(theta).nonzeros()))
                 self._weights_key = key
+            grad = self._linear(theta)
             lo, hi = self._bounds(v0)
             self._solver.update(q=np.asarray(grad).ravel(), l=lo, u=hi)
             if self._has_plan[b]:

@@ -73,8 +73,11 @@ def test_oracle_mpc_catches_every_reachable_trial(accel):
     res = run_controller(cases, preds, starts, lambda: MPCController(MPCConfig(), robot), robot)
     from oipp_ctrl.catching import physical_bound
 
+    # the plan's inscribed polygons give up at most cos(pi / sides) of the acceleration limit
+    cfg = MPCConfig()
+    plan_robot = robot if accel is None else RobotConfig(accel_limit=accel * np.cos(np.pi / cfg.accel_sides))
     for case, st, miss in zip(cases, starts, res["miss"], strict=True):
-        bound = physical_bound(case, st, robot, (0.05,))[:, 0]
+        bound = physical_bound(case, st, plan_robot, (0.05,))[:, 0]
         # a 2 m disc holds unreachable trials too: the check must see both kinds
         assert np.all(miss[bound] <= 0.05)
     all_bound = np.concatenate([physical_bound(c, s, robot, (0.05,))[:, 0] for c, s in zip(cases, starts, strict=True)])

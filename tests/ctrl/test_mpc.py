@@ -82,7 +82,7 @@ def test_on_target_at_impact_time_with_delay_and_accel_limit(t_go):
     target = np.array([0.6, -0.2])
     n = int(round(t_go / QUADRUPED.dt))
     _, _, positions = _run(ctrl, np.zeros(2), target, t_go, n)
-    assert np.linalg.norm(positions[-1] - target) < 0.025  # well inside the smallest basket (0.05 m)
+    assert np.linalg.norm(positions[-1] - target) < 0.005  # millimetre task accuracy (measured ~1 mm)
 
 
 def test_solver_failure_falls_back_to_shifted_plan(monkeypatch):
