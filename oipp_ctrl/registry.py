@@ -8,9 +8,12 @@ given. The control engineer's ``"oracle"`` lives in the catching code (it needs 
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from oipp_est.baselines.newton import NewtonConfig, NewtonPredictor
-from oipp_est.baselines.physics import PhysicsPredictor
+from oipp_est.baselines.physics import PhysicsConfig, PhysicsPredictor
 from oipp_est.baselines.svr import SVRConfig, SVRPredictor
+from oipp_est.ekf import EKFConfig
 from oipp_est.types import Dataset, Predictor
 
 CLASSICAL_PREDICTORS = ("newton", "svr", "ekf-physics")
@@ -31,13 +34,14 @@ def make_predictor(
     checkpoints: dict[str, str] | None = None,
     seed: int = 0,
     val: Dataset | None = None,
+    ekf: EKFConfig | None = None,
 ) -> Predictor:
     """Build the predictor called ``name``.
 
     Parameters
     ----------
     name : str
-        ``"newton"``, ``"svr"``, ``"ekf-physics"`` or a learned model's name.
+        ``"newton"``, ``"svr"``, ``"ekf-physics"``, a learned model's name or a checkpoint file.
     train : Dataset, optional
         Training throws of the seen objects; required by ``"svr"``.
     checkpoints : dict of str to str, optional
@@ -46,17 +50,19 @@ def make_predictor(
         Seed of the random parts (RANSAC draws, SVR subsampling).
     val : Dataset, optional
         Validation throws for the SVR grid search.
+    ekf : EKFConfig, optional
+        Filter of the classical predictors (default ``EKFConfig()``, the "real" preset).
     """
     checkpoints = checkpoints or {}
     if name == "newton":
         return NewtonPredictor(NewtonConfig(seed=seed))
     if name == "ekf-physics":
-        return PhysicsPredictor()
+        return PhysicsPredictor(PhysicsConfig(ekf=ekf or EKFConfig()))
     if name == "svr":
         if train is None or not len(train):
             raise ValueError("predictor 'svr' needs training throws (train=...)")
-        return SVRPredictor.fit(train, val, SVRConfig(seed=seed))
-    if name not in LEARNED_PREDICTORS and name not in checkpoints:
+        return SVRPredictor.fit(train, val, SVRConfig(seed=seed), ekf)
+    if name not in LEARNED_PREDICTORS and name not in checkpoints and not Path(name).is_file():
         known = ", ".join(CLASSICAL_PREDICTORS + LEARNED_PREDICTORS)
         raise UnknownPredictorError(f"unknown predictor {name!r}; known: {known} (or pass a checkpoint NAME=PATH)")
     from oipp_learn.predictor import load_predictor
