@@ -206,9 +206,9 @@ def output_state(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return s, J
 
 
-_A_ROWS = np.zeros((AUG_DIM, AUG_DIM))
-_A_ROWS[POS, VEL] = np.eye(3)
-"""Constant part of the continuous Jacobian: dp/dt = v."""
+_A_STAGES = np.zeros((4, AUG_DIM, AUG_DIM))
+_A_STAGES[:, POS, VEL] = np.eye(3)
+"""Constant part of the continuous Jacobian at the four RK4 stages: dp/dt = v."""
 
 _EYE = np.eye(AUG_DIM)
 
@@ -258,13 +258,12 @@ def _accel_single(
     return a0, a1, a2, rows
 
 
-def _stage_single(x: list[float]) -> tuple[list[float], np.ndarray]:
-    """Derivative (list of 10) and its Jacobian (10, 10) at one augmented state (list of 10)."""
+def _stage_single(x: list[float]) -> tuple[list[float], list[list[float]]]:
+    """Derivative (list of 10) at one augmented state (list of 10) and the velocity rows of its
+    Jacobian over [v, k_d, c] (3 lists of 7)."""
     _, _, _, v0, v1, v2, kd, c0, c1, c2 = x
     a0, a1, a2, rows = _accel_single(v0, v1, v2, kd, c0, c1, c2)
-    A = _A_ROWS.copy()
-    A[VEL, 3:] = rows
-    return [v0, v1, v2, a0, a1, a2, 0.0, 0.0, 0.0, 0.0], A
+    return [v0, v1, v2, a0, a1, a2, 0.0, 0.0, 0.0, 0.0], rows
 
 
 def rk4_step_jacobian_single(x: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -287,13 +286,16 @@ def rk4_step_jacobian_single(x: np.ndarray, dt: float) -> tuple[np.ndarray, np.n
         raise ValueError(f"rk4_step_jacobian_single: state of length {AUG_DIM} expected, got {len(x0)}")
     h = float(dt)
     half = 0.5 * h
-    k1, J1 = _stage_single(x0)
-    k2, A2 = _stage_single([xi + half * ki for xi, ki in zip(x0, k1, strict=True)])
-    J2 = A2 @ (_EYE + half * J1)
-    k3, A3 = _stage_single([xi + half * ki for xi, ki in zip(x0, k2, strict=True)])
-    J3 = A3 @ (_EYE + half * J2)
-    k4, A4 = _stage_single([xi + h * ki for xi, ki in zip(x0, k3, strict=True)])
-    J4 = A4 @ (_EYE + h * J3)
+    k1, r1 = _stage_single(x0)  # the stage states do not depend on the Jacobians: all four first
+    k2, r2 = _stage_single([xi + half * ki for xi, ki in zip(x0, k1, strict=True)])
+    k3, r3 = _stage_single([xi + half * ki for xi, ki in zip(x0, k2, strict=True)])
+    k4, r4 = _stage_single([xi + h * ki for xi, ki in zip(x0, k3, strict=True)])
+    A = _A_STAGES.copy()  # (4, 10, 10): derivative_jacobian at the four stage states
+    A[:, VEL, 3:] = (r1, r2, r3, r4)
+    J1 = A[0]
+    J2 = A[1] @ (_EYE + half * J1)
+    J3 = A[2] @ (_EYE + half * J2)
+    J4 = A[3] @ (_EYE + h * J3)
     sixth = h / 6.0
     x_next = np.array(
         [xi + sixth * (a + 2.0 * b + 2.0 * c + d) for xi, a, b, c, d in zip(x0, k1, k2, k3, k4, strict=True)]
