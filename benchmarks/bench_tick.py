@@ -200,7 +200,10 @@ def throws_to_time(args, rng) -> list[tuple[np.ndarray, np.ndarray]]:
 
 
 def _stats(ns) -> tuple[float, float]:
+    """Median and p99 in ms of nanosecond samples (NaN when there are none)."""
     ms = np.asarray(ns, dtype=float) * 1e-6
+    if ms.size == 0:
+        return float("nan"), float("nan")
     return float(np.median(ms)), float(np.percentile(ms, 99))
 
 
@@ -285,8 +288,17 @@ def main(argv: list[str] | None = None) -> dict:
               "rollout_steps_median": float(np.median(rows["steps"])), "rollout_steps_max": int(max(rows["steps"]))}
     if args.json:
         with open(args.json, "w") as fh:
-            json.dump(report, fh, indent=2)
+            json.dump(_no_nan(report), fh, indent=2)
     return report
+
+
+def _no_nan(value):
+    """``value`` with NaN floats (parts not run) as None, so that the JSON is strict."""
+    if isinstance(value, dict):
+        return {k: _no_nan(v) for k, v in value.items()}
+    if isinstance(value, float) and np.isnan(value):
+        return None
+    return value
 
 
 if __name__ == "__main__":
