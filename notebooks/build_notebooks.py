@@ -1,9 +1,11 @@
-"""Write the project's notebooks from their cell sources (run: python notebooks/build_notebooks.py).
+"""Write the project's notebooks from their cell sources.
 
-Keeping the sources here keeps the notebooks reviewable as plain Python; the tests execute
-the written ``.ipynb`` files with nbclient.
+``python notebooks/build_notebooks.py [--execute]``: keeping the sources here keeps the
+notebooks reviewable as plain Python; ``--execute`` runs them (nbclient) so that the committed
+files show their tables and plots. The tests execute every ``.ipynb`` again.
 """
 
+import sys
 from pathlib import Path
 
 import nbformat
@@ -25,12 +27,13 @@ REAL = DATA / "oipp-real"
 print("real recordings:", REAL if REAL.is_dir() else "absent, using the simulator")"""
 
 ESTIMATORS = [
-    new_markdown_cell("""# Comparing estimators: EKF-physics against Newton
+    new_markdown_cell("""# Comparing estimators: EKF-physics, Newton and learned predictors
 
 The drag-plus-lift EKF (`oipp_est.ekf`) filters each throw causally; `ekf-physics` rolls its
 estimate forward to the catching plane, `newton` fits a gravity-known parabola with RANSAC
-(Forrai et al., ICRA 2023). Both are evaluated on the same queries: impact error (IE) against
-steps to impact k. The real OIPP recordings are used when `../shared/data` is present, the
+(Forrai et al., ICRA 2023); `oipp-nae` and `residual` are the shipped learned checkpoints
+(trained on the simulator only, so on real recordings this is a sim-to-real test). All are
+evaluated on the same queries: impact error (IE) against steps to impact k. The real OIPP recordings are used when `../shared/data` is present, the
 built-in simulator otherwise. Small on purpose: a few objects, test throws only."""),
     new_code_cell(SETUP),
     new_code_cell("""\
@@ -50,7 +53,8 @@ from oipp_ctrl.registry import make_predictor
 from oipp_est.evaluation import EvalConfig, evaluate, table
 
 config = EvalConfig(plane_height=0.63, ks=(1, 5, 10, 20, 30, 40, 50, 60))
-predictors = {name: make_predictor(name) for name in ("newton", "ekf-physics")}
+# learned models: the shipped checkpoints, trained on the simulator only
+predictors = {name: make_predictor(name) for name in ("newton", "ekf-physics", "oipp-nae", "residual")}
 result = evaluate(predictors, {"seen": list(test)}, config)
 print(table(result))"""),
     new_code_cell("""\
@@ -90,14 +94,19 @@ print("share of updates inside the 95 % bound:", np.nanmean(run.nis < chi2.ppf(0
 ]
 
 
-def write(name: str, cells: list) -> Path:
-    """Write one notebook with a python3 kernel spec."""
+def write(name: str, cells: list, execute: bool = False) -> Path:
+    """Write one notebook with a python3 kernel spec, executed in place when asked."""
     nb = new_notebook(cells=cells, metadata={"kernelspec": {"name": "python3", "display_name": "Python 3",
                                                             "language": "python"}})
+    if execute:
+        from nbclient import NotebookClient
+
+        NotebookClient(nb, timeout=600, kernel_name="python3", resources={"metadata": {"path": str(HERE)}}).execute()
     path = HERE / name
     nbformat.write(nb, path)
     return path
 
 
 if __name__ == "__main__":
-    print(write("estimators.ipynb", ESTIMATORS))
+    run = "--execute" in sys.argv[1:]
+    print(write("estimators.ipynb", ESTIMATORS, run))
