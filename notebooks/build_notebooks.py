@@ -33,8 +33,9 @@ The drag-plus-lift EKF (`oipp_est.ekf`) filters each throw causally; `ekf-physic
 estimate forward to the catching plane, `newton` fits a gravity-known parabola with RANSAC
 (Forrai et al., ICRA 2023); `oipp-nae` and `residual` are the shipped learned checkpoints
 (trained on the simulator only, so on real recordings this is a sim-to-real test). All are
-evaluated on the same queries: impact error (IE) against steps to impact k. The real OIPP recordings are used when `../shared/data` is present, the
-built-in simulator otherwise. Small on purpose: a few objects, test throws only."""),
+evaluated on the same queries: impact error (IE) against steps to impact k. The real OIPP
+recordings are used when `../shared/data` is present, the built-in simulator otherwise.
+Small on purpose: a few objects, test throws only."""),
     new_code_cell(SETUP),
     new_code_cell("""\
 from oipp_est.data.loaders import load
