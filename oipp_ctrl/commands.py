@@ -36,14 +36,15 @@ from oipp_ctrl.catching import (
     trial_starts,
 )
 from oipp_ctrl.mpc import MPCConfig, MPCController
-from oipp_ctrl.pid import PIDConfig, PIDController, p_controller
+from oipp_ctrl.pid import PIDConfig, PIDController, p_controller, paper_pid
 from oipp_ctrl.robot import RobotConfig
 
 CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 """Folder of the protocol TOML files."""
 
-CONTROLLERS = ("pid", "p", "mpc")
-"""Controller names: the paper's PID, a plain P (gain from the TOML), the OSQP MPC."""
+CONTROLLERS = ("pid", "pid-paper", "p", "mpc")
+"""Controller names: the PID with the protocol's tuned gains (TOML ``[pid]``), the PID with the
+authors' public gains, a plain P (tuned gain from the TOML ``[p]``), the OSQP MPC."""
 
 
 def _names(text: str | None) -> tuple[str, ...] | None:
@@ -78,6 +79,8 @@ def make_controller(name: str, robot: RobotConfig, protocol: dict):
     if name == "pid":
         pid = protocol.get("pid", {})
         return PIDController(PIDConfig(**{k: tuple(v) for k, v in pid.items()}), robot, "pid")
+    if name == "pid-paper":
+        return PIDController(paper_pid(), robot, "pid-paper")
     if name == "p":
         return PIDController(p_controller(protocol.get("p", {}).get("gain", 20.0)), robot, "p")
     if name == "mpc":
@@ -207,9 +210,10 @@ def run_catch(args) -> int:
         "radii": list(config.radii),
         "results": {k: success_rates(cases, outputs[k]["miss"], config.radii) for k in outputs},
         "bound": bound_rates(cases, starts, robot, config.radii),
-        "details": {k: {"fallbacks": o["fallbacks"], "solves": o["solves"], "seconds": round(o["seconds"], 2),
+        "details": {k: {"fallbacks": o["fallbacks"], "solves": o["solves"],
                         "mean_miss": float(np.mean(np.concatenate(o["miss"])))} for k, o in outputs.items()},
-        "timing": {"predict_seconds": pred_seconds, "closed_loop_seconds": run_seconds, "jobs": args.jobs},
+        "timing": {"predict_seconds": pred_seconds, "closed_loop_seconds": run_seconds, "jobs": args.jobs,
+                   "pair_seconds": {k: round(o["seconds"], 2) for k, o in outputs.items()}},
     }
     run_config = {
         "data": args.data, "format": args.format, "protocol": args.protocol, "plane_height": h,

@@ -5,7 +5,8 @@ JSON layout (issue 6)::
     {"radii": [0.05, ...],
      "results": {"<predictor>/<controller>": {"seen": {"0.05": sr, ...}, "unseen": {...}}},
      "bound": {"seen": {...}, "unseen": {...}},          # physical bound per radius
-     "details": {"<predictor>/<controller>": {"fallbacks": n, "solves": n, "mean_miss": m, "seconds": s}}}
+     "details": {"<predictor>/<controller>": {"fallbacks": n, "solves": n, "mean_miss": m}},
+     "timing": {...}}                                     # wall times: the only part that varies
 """
 
 from __future__ import annotations

@@ -1,0 +1,108 @@
+"""``oipp catch`` end to end on a tiny project-format dataset: files, layout, determinism."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from oipp_ctrl.cli import main
+from oipp_est.data.store import save_dataset
+from oipp_est.types import DT, GRAVITY, Dataset, Trajectory
+
+RADII = ["0.05", "0.10", "0.15", "0.20"]
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+
+
+def _throw(name: str, throw_id: int, rng: np.random.Generator) -> Trajectory:
+    v0 = np.array([2.4, 0.3, 2.0]) + rng.normal(0.0, 0.2, 3)
+    t = np.arange(0.0, 1.5, DT)
+    p = np.array([0.0, 0.0, 1.6]) + np.outer(t, v0) + 0.5 * np.outer(t**2, GRAVITY)
+    keep = p[:, 2] > 0.3
+    v = v0 + np.outer(t, GRAVITY)
+    noisy = p[keep] + rng.normal(0.0, 0.002, (keep.sum(), 3))
+    return Trajectory(t[keep], noisy, name, throw_id, source="synthetic", p_true=p[keep], v_true=v[keep],
+                      a_true=np.tile(GRAVITY, (keep.sum(), 1)))
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    rng = np.random.default_rng(3)
+    trajs = [_throw("ball", i, rng) for i in range(10)] + [_throw("box", i, rng) for i in range(2)]
+    out = tmp_path_factory.mktemp("tiny")
+    save_dataset(Dataset(trajs, "tiny"), out)
+    return out
+
+
+def _catch(data, out, *extra):
+    args = ["catch", "--data", str(data), "--format", "oipp", "--predictors", "oracle,ekf-physics",
+            "--controllers", "pid,p,mpc", "--trials", "3", "--seen", "ball", "--unseen", "box",
+            "--json", str(out / "c.json"), "--table", str(out / "c.md"), "--plot-dir", str(out / "plots"), *extra]
+    assert main(args) == 0
+    return json.loads((out / "c.json").read_text())
+
+
+@pytest.fixture(scope="module")
+def run(tiny_data, tmp_path_factory):
+    out = tmp_path_factory.mktemp("run1")
+    return out, _catch(tiny_data, out)
+
+
+def test_json_layout_is_the_issues(run):
+    out, res = run
+    assert res["radii"] == [0.05, 0.10, 0.15, 0.20]
+    assert list(res["results"]) == [f"{p}/{c}" for p in ("oracle", "ekf-physics") for c in ("pid", "p", "mpc")]
+    for rates in res["results"].values():
+        assert set(rates) == {"seen", "unseen"}
+        for group in rates.values():
+            assert list(group) == RADII
+            assert all(0.0 <= v <= 1.0 for v in group.values())
+            assert list(group.values()) == sorted(group.values())  # a wider basket never catches less
+    # the oracle from a 0.3 m disc with 0.7 s to go always catches; so does the bound
+    for ctrl in ("pid", "p", "mpc"):
+        assert all(v == 1.0 for g in res["results"][f"oracle/{ctrl}"].values() for v in g.values())
+    assert all(v == 1.0 for g in res["bound"].values() for v in g.values())
+    assert res["details"]["oracle/mpc"]["solves"] > 0 and res["details"]["oracle/pid"]["solves"] == 0
+    config = json.loads((out / "c.config.json").read_text())
+    assert config == res["config"]
+    assert config["seen"] == ["ball"] and config["unseen"] == ["box"]
+    assert config["catch"]["trials_per_object"] == 3 and config["throws"] == {"seen": 1, "unseen": 2}
+
+
+def test_markdown_is_laid_out_like_table_one(run):
+    out, res = run
+    lines = (out / "c.md").read_text().splitlines()
+    header = next(i for i, ln in enumerate(lines) if ln.startswith("| Method"))
+    assert lines[header] == "| Method | Controller | " + " | ".join(f"r={r}" for r in RADII) + " |"
+    rows = [ln for ln in lines[header + 2:] if ln.startswith("|")]
+    assert len(rows) == 7 and rows[-1].startswith("| physical bound |")
+    cells = rows[5].strip("|").split("|")  # ekf-physics / mpc
+    assert [c.strip() for c in cells[:2]] == ["ekf-physics", "mpc"]
+    seen, unseen = cells[2].strip().split("/")
+    assert float(seen) == pytest.approx(res["results"]["ekf-physics/mpc"]["seen"]["0.05"], abs=0.005)
+    assert float(unseen) == pytest.approx(res["results"]["ekf-physics/mpc"]["unseen"]["0.05"], abs=0.005)
+
+
+def test_plots_are_png_files(run):
+    out, _ = run
+    names = {"success_vs_radius.png", "paths_seen.png", "paths_unseen.png",
+             "error_vs_time_seen.png", "error_vs_time_unseen.png"}
+    assert {p.name for p in (out / "plots").iterdir()} == names
+    for name in names:
+        assert (out / "plots" / name).read_bytes()[:8] == PNG_MAGIC
+
+
+def test_same_seed_same_json_regardless_of_jobs(run, tiny_data, tmp_path):
+    _, first = run
+    again = _catch(tiny_data, tmp_path, "--jobs", "2")
+    for res in (first, again):
+        res.pop("timing")
+    assert again == first
+    other = _catch(tiny_data, tmp_path, "--seed", "5")
+    assert other["details"]["ekf-physics/mpc"] != first["details"]["ekf-physics/mpc"]
+
+
+def test_unknown_controller_is_refused(tiny_data, tmp_path):
+    with pytest.raises(SystemExit, match="unknown controller"):
+        _catch(tiny_data, tmp_path, "--controllers", "pid,lqr")
