@@ -89,6 +89,101 @@ plt.show()
 print("share of updates inside the 95 % bound:", np.nanmean(run.nis < chi2.ppf(0.95, 3)).round(3))"""),
 ]
 
+CONTROLLERS = [
+    new_markdown_cell("""# Comparing controllers: PID, P and MPC under two protocols
+
+The closed loop of `oipp_ctrl.catching`: EKF -> predictor -> controller -> planar base. The
+*paper* protocol (start within 0.3 m of the impact, speed norm 2.5 m/s, nothing else) and the
+*quadruped* protocol (start within 1.0 m, acceleration limit 4 m/s^2, 30 ms latency). The
+controllers: the authors' PID gains (`pid-paper`), the PID tuned per protocol (`pid`,
+`benchmarks/tune_pid.py`), a tuned plain P (`p`) and the OSQP MPC (`mpc`). The predictions of
+every tick are computed once per throw and reused by every controller and trial. Small on
+purpose: three objects, their test throws, 8 trials per object."""),
+    new_code_cell(SETUP),
+    new_code_cell("""\
+from oipp_ctrl.catching import (CatchConfig, bound_rates, oracle_predictions, predict_cases, prepare_case,
+                                run_controller, success_rates, trial_starts)
+from oipp_ctrl.commands import load_protocol, make_controller
+from oipp_ctrl.registry import make_predictor
+from oipp_ctrl.robot import RobotConfig
+from oipp_est.data.loaders import load
+from oipp_est.data.split import make_split, subset
+from oipp_est.ekf import EKFConfig, observe_many
+
+%matplotlib inline
+# (oipp_ctrl's report module selects the Agg backend for the CLI; the notebook shows its plots inline)
+if REAL.is_dir():
+    ds = load(REAL, "oipp-csv", plane_height=0.63).dataset.select(["ball", "carpet", "boomerang"])
+    ekf = EKFConfig.preset("real")
+else:
+    from oipp_est.world.builtin import load_builtin
+    ds = load_builtin(throws_per_object=10).select(["ball", "carpet", "boomerang"])
+    ekf = EKFConfig.preset("sim")
+split = make_split(ds, seen=ds.objects, unseen=(), seed=0)
+test = [tr for tr in subset(ds, split, "test") if tr.copy_id == 0]
+cases = [c for c in (prepare_case(tr, "seen", CatchConfig()) for tr in test) if c is not None]
+trajs = [tr for tr in test if prepare_case(tr, "seen", CatchConfig()) is not None]
+observations = observe_many(trajs, ekf)
+predictions = {"oracle": [oracle_predictions(c) for c in cases],
+               "ekf-physics": predict_cases(make_predictor("ekf-physics", ekf=ekf), cases, observations, 0.63)}
+print(len(cases), "test throws of", sorted({c.object_name for c in cases}))"""),
+    new_code_cell("""\
+CONTROLLER_NAMES = ("pid-paper", "pid", "p", "mpc")
+results, paths = {}, {}
+for protocol in ("paper", "quadruped"):
+    spec = load_protocol(protocol)
+    robot = RobotConfig(**{**spec["robot"], "accel_limit": spec["robot"]["accel_limit"] or None})
+    catch = {k: v for k, v in spec["catch"].items() if k != "objects_per_group"}
+    config = CatchConfig(**{**catch, "trials_per_object": 8})
+    starts = trial_starts(cases, config)
+    results[protocol] = {"bound": bound_rates(cases, starts, robot, config.radii)["seen"]}
+    for pred in predictions:
+        for ctrl in CONTROLLER_NAMES:
+            out = run_controller(cases, predictions[pred], starts,
+                                 lambda c=ctrl, s=spec, r=robot: make_controller(c, r, s), robot)
+            results[protocol][f"{pred}/{ctrl}"] = success_rates(cases, out["miss"], config.radii)["seen"]
+            paths[(protocol, pred, ctrl)] = out["paths"][0]
+for protocol, rows in results.items():
+    print(protocol, "protocol: success at r = 0.05 / 0.10 / 0.15 / 0.20")
+    for key, rates in rows.items():
+        print(f"  {key:22s}", " ".join(f"{v:.2f}" for v in rates.values()))"""),
+    new_markdown_cell("""## The base against the impact estimates over time (first test throw)
+
+Distance of the EKF-physics estimate (dashed) and of each base to the true impact point;
+the vertical line is the impact. Under the quadruped protocol the stiff P overshoots (the
+acceleration limit and the delay), the MPC plans its braking."""),
+    new_code_cell("""\
+case = cases[0]
+est = np.linalg.norm(predictions["ekf-physics"][0].points - case.impact, axis=1)
+fig, axes = plt.subplots(1, 2, figsize=(11, 3.8), sharey=True)
+for ax, protocol in zip(axes, ("paper", "quadruped")):
+    ax.plot(case.t_ticks, est, "k--", lw=1, label="EKF-physics estimate")
+    for ctrl in CONTROLLER_NAMES:
+        path = paths[(protocol, "ekf-physics", ctrl)]
+        t = np.append(case.t_ticks, case.t_ticks[-1] + 1 / 120)
+        ax.plot(t, np.linalg.norm(path - case.impact, axis=1), label=f"base: {ctrl}")
+    ax.axvline(case.t_impact, color="k", lw=0.8)
+    ax.set_yscale("symlog", linthresh=0.05)
+    ax.set_title(f"{protocol} protocol, {case.label}")
+    ax.set_xlabel("time after the first tick (s)")
+axes[0].set_ylabel("distance to the true impact (m)")
+axes[1].legend(fontsize=7)
+plt.show()"""),
+    new_markdown_cell("## Success rate against basket radius"),
+    new_code_cell("""\
+radii = CatchConfig().radii
+fig, axes = plt.subplots(1, 2, figsize=(11, 3.8), sharey=True)
+for ax, (protocol, rows) in zip(axes, results.items()):
+    for key, rates in rows.items():
+        style = "k:" if key == "bound" else ("-" if key.startswith("ekf") else "--")
+        ax.plot(radii, list(rates.values()), style, marker="o", ms=3, label=key)
+    ax.set_title(f"{protocol} protocol")
+    ax.set_xlabel("basket radius r (m)")
+axes[0].set_ylabel("success rate")
+axes[1].legend(fontsize=6)
+plt.show()"""),
+]
+
 
 def write(name: str, cells: list) -> Path:
     """Write one notebook with a python3 kernel spec."""
@@ -101,3 +196,4 @@ def write(name: str, cells: list) -> Path:
 
 if __name__ == "__main__":
     print(write("estimators.ipynb", ESTIMATORS))
+    print(write("controllers.ipynb", CONTROLLERS))
