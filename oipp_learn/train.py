@@ -1,8 +1,8 @@
 """Training: data preparation (split, augmentation, causal EKF), the loop, early stopping, resume.
 
 Data: the seen objects' *train* throws, augmented (``augment_copies`` rigid copies each, DESIGN
-section 2), run through the causal EKF (``oipp_est.ekf.observe_many``, preset ``sim`` for the
-simulator and ``real`` otherwise); validation on the seen objects' *val* throws (not augmented).
+section 2), run through the causal EKF (``oipp_est.ekf.observe_many`` with the default
+``EKFConfig()``, the one ``oipp evaluate`` uses); validation on the seen objects' *val* throws (not augmented).
 The split (objects and throw ids) is stored in the checkpoint.
 
 Loop: Adam; each epoch draws ``windows_per_epoch`` random training windows (all of them when
@@ -10,9 +10,10 @@ Loop: Adam; each epoch draws ``windows_per_epoch`` random training windows (all 
 sorted by steps to impact before batching (batches shuffled afterwards), so that a rollout
 batch costs its own longest K rather than the global one. After each epoch the mean impact
 error (m) of a fixed random sample of ``val_windows`` validation windows is measured with the
-prediction code itself; the best weights are kept and training stops after ``patience`` epochs
-without improvement, after ``max_epochs``, or when ``max_minutes`` of wall time have passed in
-this invocation (the CPU budget; 0 = no limit).
+prediction code itself; the learning rate is multiplied by ``lr_factor`` after ``lr_patience``
+epochs without improvement (``ReduceLROnPlateau``), the best weights are kept and training
+stops after ``patience`` epochs without improvement, after ``max_epochs``, or when
+``max_minutes`` of wall time have passed in this invocation (the CPU budget; 0 = no limit).
 
 Outputs beside the checkpoint ``CKPT``: ``CKPT`` (best weights, no optimiser state),
 ``CKPT.state.pt`` (resume state: last weights, optimiser, history, best weights), the loss curves
@@ -57,17 +58,17 @@ class TrainConfig:
     """Catching plane height h, m."""
     max_future: int = 200
     """Longest stored future and longest rollout, steps."""
-    batch_size: int = 128
+    batch_size: int = 64
     """Windows per optimiser step."""
-    lr: float = 1e-3
+    lr: float = 2e-3
     """Adam learning rate of DPE and OIPP-* models (and residual)."""
-    lr_nae: float = 1e-3
+    lr_nae: float = 2e-3
     """Adam learning rate of the NAE baseline."""
     max_epochs: int = 400
     """Most epochs."""
     windows_per_epoch: int = 2048
     """Training windows drawn per epoch; 0 = every window once."""
-    val_windows: int = 512
+    val_windows: int = 256
     """Validation windows scored after each epoch (fixed random sample); 0 = all."""
     patience: int = 25
     """Epochs without validation improvement before stopping."""
@@ -85,6 +86,12 @@ class TrainConfig:
     """Sort each epoch's windows by K before batching (rollout cost), see module docstring."""
     threads: int = 1
     """torch intra-op threads; 0 leaves torch's default."""
+    grad_clip: float = 1.0
+    """Largest global gradient norm per step (normalised-loss units); 0 = no clipping."""
+    lr_factor: float = 0.5
+    """Learning-rate factor after ``lr_patience`` epochs without validation gain; 1 = constant."""
+    lr_patience: int = 5
+    """Epochs without validation improvement before the learning rate is reduced."""
 
     def __post_init__(self) -> None:
         for name in ("batch_size", "max_epochs", "history", "max_future"):
@@ -140,12 +147,16 @@ def split_to_dict(split: Split) -> dict:
 
 
 def default_observe(fmt: str) -> tuple[ObserveFn, str]:
-    """The causal EKF of ``oipp_est.ekf`` with the preset that fits the data format."""
+    """The causal EKF of ``oipp_est.ekf`` with its default configuration, for every format.
+
+    The default is what ``oipp evaluate`` and the catching simulation run, so the learned
+    models see at prediction time the same kind of states they were trained on (``fmt`` is
+    recorded with the run but does not change the filter).
+    """
     from oipp_est.ekf import EKFConfig, observe_many
 
-    preset = "sim" if fmt == "sim" else "real"
-    config = EKFConfig.preset(preset)
-    return (lambda trajs: observe_many(trajs, config)), f"{preset}: {config!r}"
+    config = EKFConfig()
+    return (lambda trajs: observe_many(trajs, config)), f"default ({fmt} data): {config!r}"
 
 
 def cached_observe(trajs: Sequence[Trajectory], observe: ObserveFn, key: str, cache_dir: Path | None) -> list:
@@ -252,6 +263,7 @@ def train_model(
         model = build_model(model_name, norm)
     lr = cfg.lr_nae if model.spec.head == "nae" else cfg.lr
     opt = torch.optim.Adam(model.parameters(), lr=lr)
+    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, factor=cfg.lr_factor, patience=cfg.lr_patience)
     history: list[dict] = []
     best, best_state, bad, start_epoch = float("inf"), copy.deepcopy(model.state_dict()), 0, 0
     if resume:
@@ -260,6 +272,7 @@ def train_model(
         state = torch.load(side, map_location="cpu", weights_only=True)
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
         history, best, bad = list(state["history"]), float(state["best"]), int(state["bad"])
         best_state, start_epoch = state["best_state"], int(state["epoch"]) + 1
     n_val = len(val.windows)
@@ -282,19 +295,24 @@ def train_model(
             loss, parts = compute_loss(model, TorchBatch.of(train.gather(bi)), loss_cfg)
             opt.zero_grad()
             loss.backward()
+            if cfg.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(model.parameters(), cfg.grad_clip)
             opt.step()
             for term, v in parts.items():
                 sums[term] = sums.get(term, 0.0) + v / len(batches)
         model.eval()
         val_ie = validation_ie(model, val, val_ids, cfg.max_future)
         history.append({"epoch": epoch, "loss": sum(sums.values()), "terms": sums, "val_ie": val_ie,
-                        "minutes": (time.monotonic() - t0) / 60})
+                        "lr": opt.param_groups[0]["lr"], "minutes": (time.monotonic() - t0) / 60})
+        if cfg.lr_factor < 1.0:
+            sched.step(val_ie)
         if val_ie < best:
             best, best_state, bad = val_ie, copy.deepcopy(model.state_dict()), 0
         else:
             bad += 1
         bar.set_postfix(loss=f"{history[-1]['loss']:.4f}", val_ie=f"{val_ie:.3f}", best=f"{best:.3f}")
-        torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "history": history, "best": best,
+        torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+                    "history": history, "best": best,
                     "bad": bad, "best_state": best_state, "epoch": epoch}, side)
         if bad >= cfg.patience:
             stop_reason = "early stopping"
