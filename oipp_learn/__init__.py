@@ -1,0 +1,1 @@
+"""Learned impact predictors (NAE, DPE, OIPP-NAE, OIPP-DPE, ablations, residual); see docs/learning.md."""
