@@ -359,20 +359,27 @@ def run_filter(
     return FilterRun(**out)
 
 
-def _to_observation(traj: Trajectory, run: FilterRun) -> Observation:
+def _to_observation(t: np.ndarray, p: np.ndarray, name: str, run: FilterRun, config: EKFConfig) -> Observation:
     states, cov = run.outputs()
-    return Observation(traj.t, traj.p, states, cov, traj.object_name)
+    return Observation(t, p, states, cov, name, config)
 
 
 def observe(traj: Trajectory, config: EKFConfig | None = None) -> Observation:
     """Causal EKF states [p, v, a] (N, 9) and covariances (N, 9, 9) of one throw."""
-    return _to_observation(traj, run_filter(traj.t, traj.p, config))
+    config = config or EKFConfig()
+    return _to_observation(traj.t, traj.p, traj.object_name, run_filter(traj.t, traj.p, config), config)
 
 
 def observe_many(trajs: Sequence[Trajectory], config: EKFConfig | None = None) -> list[Observation]:
     """:func:`observe` of many throws at once, vectorised over throws (equal to the online filter)."""
+    trajs = list(trajs)
+    return refilter([Observation(tr.t, tr.p, np.empty((tr.n, 0)), None, tr.object_name) for tr in trajs], config)
+
+
+def refilter(observations: Sequence[Observation], config: EKFConfig | None = None) -> list[Observation]:
+    """The same measurements ``t, p`` filtered again with ``config``, vectorised over throws."""
     from oipp_est.ekf_batch import run_filter_batch
 
-    trajs = list(trajs)
-    runs = run_filter_batch([tr.t for tr in trajs], [tr.p for tr in trajs], config)
-    return [_to_observation(tr, run) for tr, run in zip(trajs, runs, strict=True)]
+    config = config or EKFConfig()
+    runs = run_filter_batch([o.t for o in observations], [o.p for o in observations], config)
+    return [_to_observation(o.t, o.p, o.object_name, run, config) for o, run in zip(observations, runs, strict=True)]

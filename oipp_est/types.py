@@ -164,6 +164,11 @@ class Observation:
         Causal filter estimate s_t = [p, v, a] after each sample (m, m/s, m/s^2).
     state_cov : (N, 9, 9) float or None
         Covariance of ``states`` where the filter provides it.
+    object_name : str
+        Name of the thrown object, where known.
+    filter_config : object or None
+        Configuration of the filter that made ``states`` (an ``oipp_est.ekf.EKFConfig``);
+        a predictor trained on another filter's states re-filters ``t, p`` with its own.
     """
 
     t: np.ndarray
@@ -171,6 +176,7 @@ class Observation:
     states: np.ndarray
     state_cov: np.ndarray | None = None
     object_name: str = ""
+    filter_config: object | None = None
 
 
 @dataclass(frozen=True)

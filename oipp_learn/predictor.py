@@ -12,6 +12,12 @@ is a documented deviation from the paper); they are trained for one plane height
 another.
 
 Queries with fewer than ``history`` samples are left-padded by repeating their first sample.
+
+Every model is trained on states of the default ``EKFConfig()`` (``oipp_learn.train.default_observe``);
+queries whose observation was made with another filter configuration (``Observation.filter_config``,
+e.g. the ``sim`` preset that ``oipp evaluate --format sim`` uses for the classical predictors)
+are filtered again with the default first, once per observation, so that a model always reads
+the kind of states it was trained on.
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from oipp_est.ekf import EKFConfig, refilter
 from oipp_est.types import DT, CheckpointError, ImpactBatch, ImpactEstimate, Observation, Query
 from oipp_learn.checkpoint import load_checkpoint
 from oipp_learn.losses import plane_crossing
@@ -89,6 +96,16 @@ class LearnedPredictor:
         self.window = window
         self.name = name or model.spec.name
         self.chunk = int(chunk)
+        self.filter_config = EKFConfig()
+
+    def _own_states(self, queries: Sequence[Query]) -> list[Query]:
+        """Queries whose observations come from another filter, re-filtered with the training one."""
+        foreign = {id(obs): obs for obs, _ in queries
+                   if obs.filter_config is not None and obs.filter_config != self.filter_config}
+        if not foreign:
+            return list(queries)
+        redone = dict(zip(foreign, refilter(list(foreign.values()), self.filter_config), strict=True))
+        return [(redone.get(id(obs), obs), end) for obs, end in queries]
 
     def _check_plane(self, plane_height: float) -> None:
         if self.model.spec.kind == "direct" and abs(plane_height - self.window.plane_height) > PLANE_TOLERANCE:
@@ -105,7 +122,7 @@ class LearnedPredictor:
 
     def _run(self, queries: Sequence[Query], plane_height: float) -> tuple[np.ndarray, np.ndarray, list]:
         self._check_plane(plane_height)
-        hist, origin = self._stack(queries)
+        hist, origin = self._stack(self._own_states(queries))
         points, tti, paths = [], [], []
         for lo in range(0, len(queries), self.chunk):
             sl = slice(lo, lo + self.chunk)

@@ -92,3 +92,22 @@ def test_chunks_do_not_change_results():
     a = LearnedPredictor(model, SHORT, chunk=3).predict_many(q, 0.63)
     b = LearnedPredictor(model, SHORT, chunk=100).predict_many(q, 0.63)
     np.testing.assert_allclose(a.points, b.points, atol=1e-5)
+
+
+def test_observations_of_another_filter_are_refiltered_with_the_training_one():
+    from oipp_est.ekf import EKFConfig, observe_many
+
+    torch.manual_seed(0)
+    pred = LearnedPredictor(build_model("dpe", norm()), WINDOW)
+    rng = np.random.default_rng(5)
+    trajs = [drag_flight(rng, "box", i, 0.1) for i in range(2)]
+    own = observe_many(trajs)  # the default EKFConfig, as in training
+    other = observe_many(trajs, EKFConfig.preset("sim"))
+    assert not np.allclose(own[0].states, other[0].states)  # the presets do differ
+    ends = (20, 40)
+    a = pred.predict_many([(o, e) for o in own for e in ends], 0.63)
+    b = pred.predict_many([(o, e) for o in other for e in ends], 0.63)
+    np.testing.assert_allclose(b.points, a.points, atol=1e-9)
+    untagged = [(Observation(o.t, o.p, o.states, None, o.object_name), e) for o in other for e in ends]
+    c = pred.predict_many(untagged, 0.63)  # no filter recorded: the states are used as given
+    assert not np.allclose(c.points, a.points)
