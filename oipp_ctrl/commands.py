@@ -147,7 +147,7 @@ def run_catch(args) -> int:
     """The ``catch`` command."""
     from oipp_ctrl.registry import make_predictor
     from oipp_est.data.loaders import DEFAULT_PLANE_HEIGHT, load
-    from oipp_est.data.split import augment, make_split, subset
+    from oipp_est.data.split import augment, make_split, similar_seen_first, subset
     from oipp_est.ekf import EKFConfig, observe_many
 
     protocol = load_protocol(args.protocol)
@@ -159,7 +159,7 @@ def run_catch(args) -> int:
         raise SystemExit(f"unknown controller(s) {bad}; choose from {CONTROLLERS}")
     ds = load(args.data, args.format, plane_height=h).dataset
     split = make_split(ds, _names(args.seen), _names(args.unseen), seed=args.seed)
-    groups = {"seen": split.seen, "unseen": split.unseen}
+    groups = {"seen": similar_seen_first(split), "unseen": split.unseen}
     if per_group > 0:
         groups = {g: objs[:per_group] for g, objs in groups.items()}
     cases, trajs = [], []

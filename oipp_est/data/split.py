@@ -22,6 +22,10 @@ OIPP_REAL_UNSEEN = ("boomerang", "rain_visor", "chip_star")
 boomerang ~ soft_frisbee / carpet (lifting), rain_visor ~ cardboard (light plate),
 chip_star ~ sand_can / ball (dense, near-ballistic)."""
 
+OIPP_REAL_SIMILAR = {"boomerang": ("soft_frisbee", "carpet"), "rain_visor": ("cardboard",),
+                     "chip_star": ("sand_can", "ball")}
+"""Unseen real object -> its dynamically similar seen objects, most similar first."""
+
 OIPP_REAL_OBJECTS = ("ball", "basket", "big_sized_plane", "boomerang", "cardboard", "carpet", "chip_star",
                      "empty_bottle", "rain_visor", "sand_can", "soft_frisbee", "styrofoam")
 """The 12 objects of the real OIPP recordings (``../shared/data/oipp-real``)."""
@@ -46,6 +50,23 @@ def default_split_objects(objects: Sequence[str]) -> tuple[tuple[str, ...], tupl
     if present <= set(SEEN_OBJECTS) | set(UNSEEN_OBJECTS):
         return (tuple(o for o in SEEN_OBJECTS if o in present), tuple(o for o in UNSEEN_OBJECTS if o in present))
     return tuple(names), ()
+
+
+def similar_seen_first(split: Split) -> tuple[str, ...]:
+    """The seen objects, those dynamically similar to an unseen one first.
+
+    Similar pairs come from the simulator's catalogue (``SIMILAR``) and
+    :data:`OIPP_REAL_SIMILAR`; picking the first few seen objects of this order gives a
+    seen group that resembles the unseen one (the catching tables use 5 + 5, paper Sec. IV-F).
+    """
+    from oipp_est.world.catalogue import SIMILAR
+
+    partners = {u: (SIMILAR[u],) if u in SIMILAR else OIPP_REAL_SIMILAR.get(u, ()) for u in split.unseen}
+    order: list[str] = []
+    for rank in range(max((len(v) for v in partners.values()), default=0)):
+        order += [v[rank] for v in partners.values() if rank < len(v) and v[rank] in split.seen]
+    order = list(dict.fromkeys(order))
+    return tuple(order + [o for o in split.seen if o not in order])
 
 
 def make_split(ds: Dataset, seen: Sequence[str] | None = None, unseen: Sequence[str] | None = None,

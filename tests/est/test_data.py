@@ -295,3 +295,15 @@ def test_real_nae_recordings_are_near_parabolic(nae_real):
     assert {o: len(v) for o, v in groups.items()} == {"Bamboo": 168, "Bottle": 115, "Green": 139}
     for obj, ref in {"Bamboo": 0.081, "Bottle": 0.052, "Green": 0.160}.items():
         assert np.mean([pds(tr) for tr in groups[obj]]) == pytest.approx(ref, rel=0.03)
+
+
+def test_similar_seen_objects_come_first():
+    from oipp_est.data.split import similar_seen_first
+    from oipp_est.types import Split
+    from oipp_est.world.catalogue import SEEN_OBJECTS, SIMILAR, UNSEEN_OBJECTS
+
+    sim = similar_seen_first(Split(SEEN_OBJECTS, UNSEEN_OBJECTS))
+    assert set(sim[:5]) == {SIMILAR[u] for u in UNSEEN_OBJECTS} and sorted(sim) == sorted(SEEN_OBJECTS)
+    seen = tuple(o for o in REAL_PDS if o not in ("boomerang", "rain_visor", "chip_star"))
+    real = similar_seen_first(Split(seen, ("boomerang", "rain_visor", "chip_star")))
+    assert real[:5] == ("soft_frisbee", "cardboard", "sand_can", "carpet", "ball")
