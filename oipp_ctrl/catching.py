@@ -253,6 +253,19 @@ def success_rates(cases: Sequence[ThrowCase], misses: Sequence[np.ndarray], radi
     return out
 
 
+def prediction_errors(cases: Sequence[ThrowCase], predictions: Sequence[ThrowPredictions]) -> dict:
+    """Mean point error (m) and mean absolute time-to-impact error (s) over every valid tick.
+
+    The MPC plans with both; the PID uses the point only. Returns ``{"point": m, "time": s}``.
+    """
+    point, time = [], []
+    for case, pred in zip(cases, predictions, strict=True):
+        ok = pred.valid
+        point.append(np.linalg.norm(pred.points[ok] - case.impact, axis=1))
+        time.append(np.abs(pred.time_to_go[ok] - (case.t_impact - case.t_ticks[ok])))
+    return {"point": float(np.mean(np.concatenate(point))), "time": float(np.mean(np.concatenate(time)))}
+
+
 def bound_rates(cases: Sequence[ThrowCase], starts: Sequence[np.ndarray], robot: RobotConfig,
                 radii: Sequence[float]) -> dict:
     """Share of trials whose target is reachable under the limits, per group and radius."""

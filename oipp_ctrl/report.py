@@ -5,6 +5,7 @@ JSON layout (issue 6)::
     {"radii": [0.05, ...],
      "results": {"<predictor>/<controller>": {"seen": {"0.05": sr, ...}, "unseen": {...}}},
      "bound": {"seen": {...}, "unseen": {...}},          # physical bound per radius
+     "prediction_errors": {"<predictor>": {"point": m, "time": s}},  # mean over all ticks
      "details": {"<predictor>/<controller>": {"fallbacks": n, "solves": n, "mean_miss": m}},
      "timing": {...}}                                     # wall times: the only part that varies
 """

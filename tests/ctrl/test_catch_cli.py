@@ -63,6 +63,8 @@ def test_json_layout_is_the_issues(run):
     for ctrl in ("pid", "p", "mpc"):
         assert all(v == 1.0 for g in res["results"][f"oracle/{ctrl}"].values() for v in g.values())
     assert all(v == 1.0 for g in res["bound"].values() for v in g.values())
+    assert res["prediction_errors"]["oracle"] == {"point": 0.0, "time": 0.0}
+    assert 0.0 < res["prediction_errors"]["ekf-physics"]["point"] < 0.5
     assert res["details"]["oracle/mpc"]["solves"] > 0 and res["details"]["oracle/pid"]["solves"] == 0
     config = json.loads((out / "c.config.json").read_text())
     assert config == res["config"]

@@ -10,6 +10,7 @@ from oipp_ctrl.catching import (
     bound_rates,
     oracle_predictions,
     predict_cases,
+    prediction_errors,
     prepare_case,
     run_controller,
     success_rates,
@@ -135,3 +136,15 @@ def test_short_throw_is_skipped_with_warning():
     tr = parabola((1.0, 0.0, -3.0), p0=(0.0, 0.0, 0.7))
     with pytest.warns(UserWarning, match="skipped"):
         assert prepare_case(tr, "seen", CatchConfig()) is None
+
+
+def test_prediction_errors_are_zero_for_the_oracle_and_measure_a_bias():
+    config = CatchConfig()
+    trajs, cases = _cases(config)
+    oracle = prediction_errors(cases, [oracle_predictions(c) for c in cases])
+    assert oracle["point"] == pytest.approx(0.0, abs=1e-12) and oracle["time"] == pytest.approx(0.0, abs=1e-12)
+    biased = prediction_errors(cases, predict_cases(StandIn(bias=0.5), cases, [Obs(tr) for tr in trajs],
+                                                    config.plane_height))
+    # the stand-in's bias is 0.5 m per second left: its mean over the ticks is 0.5 * mean(time left)
+    left = np.concatenate([c.t_impact - c.t_ticks for c in cases])
+    assert biased["point"] == pytest.approx(0.5 * left.mean(), rel=0.05)
