@@ -13,7 +13,6 @@ for every tick of every test throw) and reused for every controller and trial.
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import inspect
 import time
@@ -36,6 +35,7 @@ from oipp_ctrl.catching import (
     success_rates,
     trial_starts,
 )
+from oipp_ctrl.evaluate_command import parse_checkpoints
 from oipp_ctrl.mpc import MPCConfig, MPCController
 from oipp_ctrl.pid import PIDConfig, PIDController, p_controller, paper_pid
 from oipp_ctrl.robot import RobotConfig
@@ -52,16 +52,6 @@ def _names(text: str | None) -> tuple[str, ...] | None:
     if text is None:
         return None
     return tuple(s.strip() for s in text.split(",") if s.strip())
-
-
-def _checkpoints(items: list[str]) -> dict[str, str]:
-    out = {}
-    for item in items:
-        name, sep, path = item.partition("=")
-        if not sep or not name or not path:
-            raise argparse.ArgumentTypeError(f"--checkpoint expects NAME=PATH, got {item!r}")
-        out[name] = path
-    return out
 
 
 def load_protocol(name_or_path: str) -> dict:
@@ -176,7 +166,7 @@ def run_catch(args) -> int:
         raise SystemExit("no usable test throws for catching")
     ekf = EKFConfig.preset("sim" if args.format == "sim" else "real")
     observations = observe_many(trajs, ekf)
-    checkpoints = _checkpoints(args.checkpoint)
+    checkpoints = parse_checkpoints(args.checkpoint)
     names = _names(args.predictors)
     train = val = None
     if any(n == "svr" or n in checkpoints for n in names):

@@ -52,7 +52,8 @@ def parse_ks(text: str) -> tuple[int, ...]:
     return tuple(sorted(set(ks)))
 
 
-def _checkpoints(items: list[str]) -> dict[str, str]:
+def parse_checkpoints(items: list[str]) -> dict[str, str]:
+    """``--checkpoint NAME=PATH`` arguments as a name -> path mapping."""
     out = {}
     for item in items:
         name, sep, path = item.partition("=")
@@ -100,7 +101,7 @@ def run(args: argparse.Namespace) -> int:
         unseen = ()
     split = make_split(ds, seen, unseen, seed=args.seed)
     names = _names(args.predictors) or ()
-    checkpoints = _checkpoints(args.checkpoint)
+    checkpoints = parse_checkpoints(args.checkpoint)
     train = val = None
     if "svr" in names:
         train = augment(subset(ds, split, "train", "seen"), rng=args.seed)
