@@ -2,7 +2,7 @@
 
 Objective: the mean catching success over the basket radii (0.05-0.20 m) of the EKF-physics
 predictor with the PID in the closed loop, on the *training* throws of the seen objects
-(never the test split), under one protocol (``configs/catch_<protocol>.toml``: start disc,
+(never the test split), under one protocol (``oipp_ctrl/configs/catch_<protocol>.toml``: start disc,
 acceleration limit, latency). The grid is the same gain on both axes (the throws have no
 preferred horizontal axis; the authors' 7 / 4 split is kept only in the ``pid-paper``
 controller). The plain P controller is the ``ki = kd = 0`` slice of the same grid. Run on

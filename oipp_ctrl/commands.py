@@ -5,7 +5,7 @@ Example::
     oipp catch --format sim --protocol paper --predictors oracle,ekf-physics \\
         --controllers pid,p,mpc --json out/catch.json --table out/catch.md --plot-dir out/plots
 
-The protocol TOML (``configs/catch_<protocol>.toml``) gives the defaults; flags override
+The protocol TOML (``oipp_ctrl/configs/catch_<protocol>.toml``) gives the defaults; flags override
 them. The run's full configuration is written beside the JSON (``<json>.config.json``) and
 under its ``"config"`` key. Predictions are computed once per predictor (one batched call
 for every tick of every test throw) and reused for every controller and trial.
@@ -40,7 +40,7 @@ from oipp_ctrl.mpc import MPCConfig, MPCController
 from oipp_ctrl.pid import PIDConfig, PIDController, p_controller, paper_pid
 from oipp_ctrl.robot import RobotConfig
 
-CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
+CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 """Folder of the protocol TOML files."""
 
 CONTROLLERS = ("pid", "pid-paper", "p", "mpc")

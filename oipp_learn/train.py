@@ -42,7 +42,7 @@ from oipp_learn.models import ImpactNet, build_model
 from oipp_learn.predictor import predict_windows
 from oipp_learn.windows import Normalizer, ThrowBank, WindowConfig
 
-CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
+CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 """Where the named run configs live (``train_cpu.toml``, ``train_paper.toml``)."""
 
 ObserveFn = Callable[[Sequence[Trajectory]], list[Observation]]
@@ -113,7 +113,7 @@ class TrainConfig:
 
     @classmethod
     def named(cls, name_or_path: str) -> TrainConfig:
-        """``"cpu"`` / ``"paper"`` (``configs/train_<name>.toml``) or a TOML path."""
+        """``"cpu"`` / ``"paper"`` (``oipp_learn/configs/train_<name>.toml``) or a TOML path."""
         if name_or_path in ("cpu", "paper"):
             return cls.from_toml(CONFIG_DIR / f"train_{name_or_path}.toml")
         return cls.from_toml(name_or_path)
