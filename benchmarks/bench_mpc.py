@@ -6,7 +6,9 @@ static target with a time to impact of 0.5-1.0 s (some targets are out of reach,
 quadruped protocol). Prints the median and p99 of the per-tick command time, OSQP's
 iterations, the fallbacks, the final miss, and the ratio against building a fresh controller
 (casadi expansion + OSQP setup) every tick. ``N = 40`` is the DESIGN reference problem
-(40 one-tick stages, 16-gon); ``default`` is :class:`MPCConfig` as shipped (24 stages).
+(40 one-tick stages) with the shipped polygons, ``N = 40, 16-gon`` with DESIGN's 16-gon speed
+polygon; ``default`` is :class:`MPCConfig` as shipped (24 stages, 8-gons in the frame that
+points at the target).
 """
 
 from __future__ import annotations
@@ -57,7 +59,8 @@ def _approach(cfg: MPCConfig, robot_cfg: RobotConfig, rng: np.random.Generator, 
 
 def main() -> None:
     robots = (("paper", RobotConfig()), ("quadruped", RobotConfig(accel_limit=4.0, latency=0.03)))
-    configs = (("default", MPCConfig()), ("N = 40", MPCConfig(fine_stages=40, coarse_stages=0, n_sides=16)))
+    configs = (("default", MPCConfig()), ("N = 40", MPCConfig(fine_stages=40, coarse_stages=0)),
+               ("N = 40, 16-gon", MPCConfig(fine_stages=40, coarse_stages=0, n_sides=16)))
     for rname, rcfg in robots:
         for cname, cfg in configs:
             rng = np.random.default_rng(0)
@@ -67,7 +70,7 @@ def main() -> None:
             fallbacks = sum(r[2] for r in runs)
             miss = np.array([r[3] for r in runs]) * 1e3
             naive = np.concatenate([_approach(cfg, rcfg, rng, True)[0] for _ in range(NAIVE_RUNS)]) * 1e3
-            print(f"{rname:9s} {cname:8s} warm median {np.median(warm):.3f} ms p99 {np.percentile(warm, 99):.2f} ms"
+            print(f"{rname:9s} {cname:14s} warm median {np.median(warm):.3f} ms p99 {np.percentile(warm, 99):.2f} ms"
                   f" | iterations median {np.median(iters):.0f} p90 {np.percentile(iters, 90):.0f}"
                   f" | fallbacks {fallbacks}/{iters.size} | miss median {np.median(miss):.1f} mm"
                   f" | rebuild-per-tick median {np.median(naive):.2f} ms,"

@@ -14,10 +14,11 @@ for every tick of every test throw) and reused for every controller and trial.
 from __future__ import annotations
 
 import dataclasses
-import inspect
+import os
+import sys
 import time
 import tomllib
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
 
 import numpy as np
@@ -79,12 +80,66 @@ def make_controller(name: str, robot: RobotConfig, protocol: dict):
     raise ValueError(f"unknown controller {name!r}; choose from {CONTROLLERS}")
 
 
-def _job(args):
-    key, ctrl_name, cases, preds, starts, robot, protocol = args
+def _catch_job(key: str, ctrl_name: str, cases, preds, starts, robot: RobotConfig, protocol: dict):
+    """One predictor/controller pair over every trial (module level so a worker can run it)."""
     t0 = time.perf_counter()
     out = run_controller(cases, preds, starts, lambda: make_controller(ctrl_name, robot, protocol), robot)
     out["seconds"] = time.perf_counter() - t0
     return key, out
+
+
+def _predict_job(name: str, cases, observations, plane_height: float, predictor_kwargs: dict):
+    """Every tick's predictions of one predictor (module level so a worker can run it)."""
+    from oipp_ctrl.registry import make_predictor
+
+    t0 = time.perf_counter()
+    if name == "oracle":
+        preds = [oracle_predictions(c) for c in cases]
+    else:
+        preds = predict_cases(make_predictor(name, **predictor_kwargs), cases, observations, plane_height)
+    return name, preds, time.perf_counter() - t0
+
+
+def _one_thread() -> None:
+    """Worker initialiser: one math thread per process (the pool provides the parallelism)."""
+    os.environ["OMP_NUM_THREADS"] = "1"
+    if "torch" in sys.modules:
+        sys.modules["torch"].set_num_threads(1)
+
+
+def _schedule(names, controllers, predict_args, catch_args, jobs: int):
+    """Predictions of every predictor, then its controller pairs as soon as they are ready.
+
+    With ``jobs > 1`` both kinds of work share one process pool, so the closed loops of a fast
+    predictor run while a slow one (SVR fit, NAE rollouts) is still predicting. Returns
+    ``(predictions, predict_seconds, outputs)``; the content does not depend on ``jobs``.
+    """
+    predictions, seconds, outputs = {}, {}, {}
+    bar = tqdm(total=len(names) * (1 + len(controllers)), desc="predict + catch", unit="job")
+    if jobs <= 1:
+        for name in names:
+            _, predictions[name], seconds[name] = _predict_job(name, *predict_args)
+            bar.update(1)
+            for c in controllers:
+                key, outputs[key] = _catch_job(f"{name}/{c}", c, catch_args[0], predictions[name], *catch_args[1:])
+                bar.update(1)
+    else:
+        with ProcessPoolExecutor(jobs, initializer=_one_thread) as pool:
+            pending = {pool.submit(_predict_job, name, *predict_args) for name in names}
+            while pending:
+                done, pending = wait(pending, return_when=FIRST_COMPLETED)
+                for fut in done:
+                    res = fut.result()
+                    bar.update(1)
+                    if len(res) == 3:  # a predictor finished: queue its controller pairs
+                        name, predictions[name], seconds[name] = res
+                        pending |= {pool.submit(_catch_job, f"{name}/{c}", c, catch_args[0], predictions[name],
+                                                *catch_args[1:]) for c in controllers}
+                    else:
+                        outputs[res[0]] = res[1]
+    bar.close()
+    order = [f"{n}/{c}" for n in names for c in controllers]
+    return ({n: predictions[n] for n in names}, {n: seconds[n] for n in names}, {k: outputs[k] for k in order})
 
 
 def register(subparsers) -> None:
@@ -136,7 +191,6 @@ def _robot_and_config(args, protocol: dict, plane_height: float) -> tuple[RobotC
 
 def run_catch(args) -> int:
     """The ``catch`` command."""
-    from oipp_ctrl.registry import make_predictor
     from oipp_est.data.loaders import DEFAULT_PLANE_HEIGHT, load
     from oipp_est.data.split import augment, make_split, similar_seen_first, subset
     from oipp_est.ekf import EKFConfig, observe_many
@@ -172,30 +226,11 @@ def run_catch(args) -> int:
     if any(n == "svr" or n in checkpoints for n in names):
         train = augment(subset(ds, split, "train", "seen"), rng=args.seed)
         val = subset(ds, split, "val", "seen")
-    predictions, pred_seconds = {}, {}
-    for name in tqdm(names, desc="predict", unit="predictor"):
-        t0 = time.perf_counter()
-        if name == "oracle":
-            predictions[name] = [oracle_predictions(c) for c in cases]
-        else:
-            kwargs = {"train": train, "val": val, "checkpoints": checkpoints, "seed": args.seed}
-            if "ekf" in inspect.signature(make_predictor).parameters:  # the estimator's filter preset
-                kwargs["ekf"] = ekf
-            predictor = make_predictor(name, **kwargs)
-            predictions[name] = predict_cases(predictor, cases, observations, h)
-        pred_seconds[name] = time.perf_counter() - t0
+    kwargs = {"train": train, "val": val, "checkpoints": checkpoints, "seed": args.seed, "ekf": ekf}
     starts = trial_starts(cases, config)
-    jobs = [(f"{p}/{c}", c, cases, predictions[p], starts, robot, protocol) for p in names for c in controllers]
-    outputs = {}
     t_run = time.perf_counter()
-    if args.jobs > 1:
-        with ProcessPoolExecutor(args.jobs) as pool:
-            for key, out in tqdm(pool.map(_job, jobs), total=len(jobs), desc="catch", unit="pair"):
-                outputs[key] = out
-    else:
-        for job in tqdm(jobs, desc="catch", unit="pair"):
-            key, out = _job(job)
-            outputs[key] = out
+    predictions, pred_seconds, outputs = _schedule(
+        names, controllers, (cases, observations, h, kwargs), (cases, starts, robot, protocol), args.jobs)
     run_seconds = time.perf_counter() - t_run
     result = {
         "radii": list(config.radii),
@@ -204,7 +239,7 @@ def run_catch(args) -> int:
         "prediction_errors": {p: prediction_errors(cases, predictions[p]) for p in names},
         "details": {k: {"fallbacks": o["fallbacks"], "solves": o["solves"],
                         "mean_miss": float(np.mean(np.concatenate(o["miss"])))} for k, o in outputs.items()},
-        "timing": {"predict_seconds": pred_seconds, "closed_loop_seconds": run_seconds, "jobs": args.jobs,
+        "timing": {"predict_seconds": pred_seconds, "wall_seconds": run_seconds, "jobs": args.jobs,
                    "pair_seconds": {k: round(o["seconds"], 2) for k, o in outputs.items()}},
     }
     run_config = {

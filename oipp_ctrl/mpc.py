@@ -38,9 +38,22 @@ Constraints: speed norm as the inscribed regular polygon (:func:`polygon_halfpla
 every u_k; the acceleration limit as the same polygon on ``u_k - u_{k-1}`` scaled by the
 stage length (k = 0 against the measured velocity, which itself is not constrained).
 
-Everything is symbolic once (casadi SX): two casadi Functions return the Hessian (upper
-triangle, fixed sparsity; evaluated only when the impact node or W changes) and the linear
-term from the parameters; the constraint matrix is constant. The states are condensed out
+Planning frame: each tick the QP is posed in a frame centred on ``p_0`` whose x axis points
+at the (clipped) target, so a vertex of each polygon lies on the straight line to the target
+(and, with an even number of sides, on the braking direction): the straight approach keeps
+the full speed and acceleration, and coarse 8-gons lose at most ``1 - cos(pi/8)`` = 7.6 % only
+sideways. The constraint matrix stays constant (the frame turns the data, not the polygons);
+``v0``, the target and W are turned in, the plan is turned back, and the warm start is turned
+into the new frame. Measured (``benchmarks/bench_mpc.py``): against 32/16-gons in world axes,
+2.3x fewer ADMM iterations under the acceleration limit and 4-5x faster solves, with the same
+oracle catches; the frame turns only while the target is farther than
+``heading_min_distance``.
+
+Everything is symbolic once (casadi SX): one casadi Function returns, from the weights, the
+Hessian (upper triangle, fixed sparsity) and the gain G of the linear term ``q = G [p0, v0, r]``
+(the cost is quadratic, so q is linear in the state); both are evaluated only when the impact
+node or W changes, and per tick q is one small matrix product; the constraint matrix is
+constant. The states are condensed out
 (decision = the 2S stage velocities): tried and measured worse, a sparse form with node
 positions (and velocity changes) as variables and the dynamics as equalities needed
 1000+ ADMM iterations on the accel-limited QP. OSQP settings: step-size adaptation every
@@ -78,17 +91,17 @@ class MPCConfig:
     """Stages of ``coarse_ticks`` ticks each after the fine ones."""
     coarse_ticks: int = 5
     """Length of a coarse stage, ticks (8 + 16 * 5 = 88 ticks = 0.73 s by default)."""
-    n_sides: int = 32
-    """Sides of the inscribed polygon that stands for the speed norm (loses <= 1 - cos(pi/32) = 0.5 %)."""
-    accel_sides: int = 16
-    """Sides of the inscribed polygon that stands for the acceleration norm (<= 1.9 % lost)."""
+    n_sides: int = 8
+    """Sides of the inscribed speed polygon; a vertex points at the target (sideways loss <= 1 - cos(pi/n))."""
+    accel_sides: int = 8
+    """Sides of the inscribed acceleration polygon; vertices on the approach and braking directions."""
     speed_margin: float = 1e-3
     """Relative shrink of the polygons so solver tolerance never crosses the norm, 1."""
     stage_weight: float = 1.0
     """q_s: distance to the target at each node before the impact, per tick, 1/m^2 (no accel limit)."""
     stage_weight_accel: float = 0.01
     """q_s with an acceleration limit, 1/m^2: a large go-early term there makes the plan bang-bang
-    on the polygons' vertices and OSQP needs 200+ iterations (measured); 0.01 needs ~90."""
+    on the polygons' vertices and OSQP needs 200+ iterations (measured with world-axis 32/16-gons); 0.01 needs ~90."""
     terminal_weight: float = 100.0
     """q_f: distance to the target at the predicted impact node, 1/m^2."""
     effort_weight: float = 1e-5
@@ -97,6 +110,8 @@ class MPCConfig:
     """rho_s: change of planned velocity between ticks, s^2/m^2."""
     arrival_weight: float = 1e-3
     """rho_v: planned speed from the tick before the predicted impact on, s^2/m^2."""
+    heading_min_distance: float = 1e-3
+    """The planning frame turns towards the target only while it is farther than this, m."""
     clip_target: bool = True
     """Move a target beyond the reachable disc onto it (the QP then stays well posed)."""
     clip_margin: float = 1.0
@@ -113,6 +128,8 @@ class MPCConfig:
     """OSQP iteration limit; reaching it is a failure (counted fallback), which bounds the tick time."""
     scaling: int = 0
     """OSQP Ruiz scaling iterations (0: measured fewer fallbacks on the accel-limited QP)."""
+    polish: bool = False
+    """OSQP solution polishing (an active-set refinement after ADMM)."""
     check_termination: int = 5
     """OSQP checks convergence every this many iterations."""
     rho: float = 0.1
@@ -214,11 +231,13 @@ class MPCController:
             cost += cfg.smooth_weight * ca.sumsqr(u[:, k] - prev_u)
             prev_u = u[:, k]
         cost = cost / rob.dt**2  # velocities enter as dt*u: O(1) curvature for OSQP's tolerances
-        theta = ca.vertcat(p0, v0, target, w_pos, w_vel, wm)
+        state = ca.vertcat(p0, v0, target)
+        weights = ca.vertcat(w_pos, w_vel, wm)
         hess = ca.triu(ca.hessian(cost, x)[0])
         grad0 = ca.substitute(ca.gradient(cost, x), x, ca.DM.zeros(self.n_var))
-        self._hessian = ca.Function("qp_hessian", [theta], [hess])
-        self._linear = ca.Function("qp_linear", [theta], [grad0])
+        # the linear term is linear in the state: q = G(weights) @ [p0, v0, target]
+        gain = ca.jacobian(grad0, state)
+        self._matrices = ca.Function("qp_matrices", [weights], [hess, gain])
 
         normals, offset = polygon_halfplanes(cfg.n_sides, 1.0)
         self._normals = normals
@@ -239,12 +258,18 @@ class MPCController:
         self._A = _to_csc(jac)
         self.n_con = self._A.shape[0]
 
-        hess0 = self._hessian(self._theta(np.zeros(2), np.zeros(2), np.zeros(2), n, _SETUP_WEIGHT))
+        lo, hi = [np.full(self._speed_bound.size * n, -np.inf)], [np.tile(self._speed_bound, n)]
+        if self.has_accel:
+            lo.append(np.full(self._accel_bound.size, -np.inf))
+            hi.append(self._accel_bound)
+        self._lower, self._upper = np.concatenate(lo), np.concatenate(hi)
+        self._first_accel_rows = slice(self._speed_bound.size * n, self._speed_bound.size * n + cfg.accel_sides)
+        hess0, _ = self._matrices(self._weights(n, _SETUP_WEIGHT))
         self._solver = osqp.OSQP()
         self._solver.setup(
             _to_csc(hess0), np.zeros(self.n_var), self._A, -np.ones(self.n_con), np.ones(self.n_con),
             verbose=False, eps_abs=cfg.eps_abs, eps_rel=cfg.eps_rel, max_iter=cfg.max_iter,
-            polishing=False, warm_starting=True, check_termination=cfg.check_termination,
+            polishing=cfg.polish, warm_starting=True, check_termination=cfg.check_termination,
             scaling=cfg.scaling, rho=cfg.rho, sigma=cfg.sigma, alpha=cfg.alpha,
             adaptive_rho_interval=cfg.adaptive_rho_interval,
         )
@@ -257,9 +282,8 @@ class MPCController:
             return self.n_stages
         return int(np.argmin(np.abs(self.node_times - time_to_go))) + 1
 
-    def _theta(
-        self, p0: np.ndarray, v0: np.ndarray, target: np.ndarray, node: int, weight: np.ndarray
-    ) -> np.ndarray:
+    def _weights(self, node: int, weight: np.ndarray) -> np.ndarray:
+        """The cost's weight parameters (w_pos, w_vel, W) for an impact node and a 2x2 weight."""
         cfg, n = self.config, self.n_stages
         w_pos = np.zeros(n)
         stage = cfg.stage_weight_accel if self.has_accel else cfg.stage_weight
@@ -267,17 +291,15 @@ class MPCController:
         w_pos[node - 1] = cfg.terminal_weight
         w_vel = np.zeros(n)
         w_vel[node - 1 :] = cfg.arrival_weight
-        return np.concatenate([p0, v0, target, w_pos, w_vel, [weight[0, 0], weight[0, 1], weight[1, 1]]])
+        return np.concatenate([w_pos, w_vel, [weight[0, 0], weight[0, 1], weight[1, 1]]])
 
-    def _bounds(self, v0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        n, m = self.n_stages, self.config.n_sides
-        lo, hi = [np.full(m * n, -np.inf)], [np.tile(self._speed_bound, n)]
-        if self.has_accel:
-            acc_hi = self._accel_bound.copy()
-            acc_hi[: self.config.accel_sides] += self._acc_normals @ v0
-            lo.append(np.full(acc_hi.size, -np.inf))
-            hi.append(acc_hi)
-        return np.concatenate(lo), np.concatenate(hi)
+    def _upper_bounds(self, v0: np.ndarray) -> np.ndarray:
+        """Constraint upper bounds; the first acceleration rows are relative to ``v0``."""
+        if not self.has_accel:
+            return self._upper
+        hi = self._upper.copy()
+        hi[self._first_accel_rows] += self._acc_normals @ v0
+        return hi
 
     def _clip_target(self, p0: np.ndarray, v0: np.ndarray, target: np.ndarray, t: float) -> np.ndarray:
         """The target moved onto the disc the base can reach in ``t`` s, when it is beyond it."""
@@ -302,6 +324,14 @@ class MPCController:
         self._x = np.zeros((batch, self.n_var))
         self._y = np.zeros((batch, self.n_con))
         self._has_plan = np.zeros(batch, dtype=bool)
+        self._heading = np.zeros(batch)
+
+    def _frame(self, b: int, offset: np.ndarray) -> np.ndarray:
+        """Rotation (2, 2) from the world into trial b's planning frame (x towards the target)."""
+        if np.linalg.norm(offset) > self.config.heading_min_distance:
+            self._heading[b] = np.arctan2(offset[1], offset[0])
+        c, s = np.cos(self._heading[b]), np.sin(self._heading[b])
+        return np.array([[c, s], [-s, c]])
 
     def command(self, inp: ControlInput) -> np.ndarray:
         """Velocity commands ``(B, 2)`` m/s: u_0 of each trial's plan (zero without target)."""
@@ -312,34 +342,35 @@ class MPCController:
             p0 = inp.position[b] + self.robot.dt * inp.pending[:, b].sum(axis=0)
             v0 = inp.pending[-1, b] if d else inp.velocity[b]
             cov = None if inp.cov is None or not self.config.use_cov else inp.cov[b]
-            weight = _cov_weight(cov, self.config.cov_scale)
             node = self.impact_node(float(inp.time_to_go[b]) - d * self.robot.dt)
             target = self._clip_target(p0, v0, inp.target[b], self.node_times[node - 1])
-            theta = self._theta(p0, v0, target, node, weight)
-            key = (node, *weight.ravel())
-            if key != self._weights_key:  # the Hessian depends on the impact node and W only
-                self._solver.update(Px=np.asarray(self._hessian(theta).nonzeros()))
+            # plan in a frame whose x axis points at the target, with p0 at its origin
+            rot = self._frame(b, target - p0)
+            v0_f = rot @ v0
+            weight = rot @ _cov_weight(cov, self.config.cov_scale) @ rot.T
+            key = (node, *np.round(weight.ravel(), 12))
+            if key != self._weights_key:  # the Hessian and the gain depend on the impact node and W only
+                hess, gain = self._matrices(self._weights(node, weight))
+                self._solver.update(Px=np.asarray(hess.nonzeros()))
+                self._gain = np.asarray(gain.full())
                 self._weights_key = key
-            grad = self._linear(theta)
-            lo, hi = self._bounds(v0)
-            self._solver.update(q=np.asarray(grad).ravel(), l=lo, u=hi)
+            q = self._gain @ np.concatenate([np.zeros(2), v0_f, rot @ (target - p0)])
+            self._solver.update(q=q, l=self._lower, u=self._upper_bounds(v0_f))
             if self._has_plan[b]:
-                self._solver.warm_start(x=self._x[b], y=self._y[b])
+                self._solver.warm_start(x=(self._x[b].reshape(-1, 2) @ rot.T).ravel(), y=self._y[b])
             self.solves += 1
             res = self._solver.solve(raise_error=False)
-            if res.info.status_val == osqp.SolverStatus.OSQP_SOLVED:
-                self._x[b], self._y[b] = res.x, res.y
+            solved = res.info.status_val == osqp.SolverStatus.OSQP_SOLVED
+            if not solved:
+                self.fallbacks += 1
+            if solved or (not self._has_plan[b] and np.isfinite(res.x).all()):
+                # (without a previous plan to shift, take the unconverged iterate: projected below)
+                self._x[b] = (res.x.reshape(-1, 2) @ rot).ravel()  # back to the world frame
+                self._y[b] = res.y
                 self._has_plan[b] = True
             elif self._has_plan[b]:
-                self.fallbacks += 1
                 self._x[b] = _shift_plan(self._x[b])
-            elif np.isfinite(res.x).all():
-                # no previous plan to shift: take the unconverged iterate (projected below)
-                self.fallbacks += 1
-                self._x[b], self._y[b] = res.x, res.y
-                self._has_plan[b] = True
             else:
-                self.fallbacks += 1
                 continue
             # project away the solver's tolerance: inside the acceleration and speed norms
             out[b] = v0 + saturate_norm(self._x[b][:2] - v0, self.robot.max_dv)
