@@ -227,6 +227,10 @@ def _crossing(path: np.ndarray, plane: np.float32) -> tuple[np.ndarray, np.float
     """First descending crossing of one float32 path (M, 3), as ``plane_crossing`` computes it."""
     z = path[:, 2]
     cross = (z[:-1] > plane) & (z[1:] <= plane) & (z[1:] < z[:-1])
+    if z[0] <= plane and z[1] < z[0]:  # a descending start at or below the plane: crossed at the start
+        point = path[0].copy()
+        point[2] = plane
+        return point, np.float32(0.0)
     if cross.any():
         j = int(np.argmax(cross)) + 1
         p0, p1 = path[j - 1], path[j]

@@ -114,19 +114,25 @@ def plane_crossing(path: torch.Tensor, plane: torch.Tensor) -> tuple[torch.Tenso
     steps : (B,)
         Fractional steps from index 0 to the crossing (M - 1 where there is none).
     found : (B,) bool
-        Whether the path crosses. The crossing index is found without gradient; the
-        interpolation is differentiable in the positions.
+        Whether the path crosses. A path that starts at or below the plane and descends has
+        crossed at its start (point = start, steps = 0: the filtered state of the last sample
+        before the impact can lie just below the plane). The crossing index is found without
+        gradient; the interpolation is differentiable in the positions.
     """
     z = path[..., 2]  # (B, M)
     hz = plane[:, None]
     cross = (z[:, :-1] > hz) & (z[:, 1:] <= hz) & (z[:, 1:] < z[:, :-1])  # (B, M-1)
-    found = cross.any(dim=1)
+    # a descending path that starts at or below the plane has just crossed it: the impact is its start
+    started = (z[:, 0] <= plane) & (z[:, 1] < z[:, 0])  # (B,)
+    found = cross.any(dim=1) | started
     last = torch.full_like(found, path.shape[1] - 1, dtype=torch.long)
     j = torch.where(found, cross.to(torch.int8).argmax(dim=1) + 1, last)  # (B,)
+    j = torch.where(started, torch.ones_like(j), j)
     rows = torch.arange(path.shape[0])
     p0, p1 = path[rows, j - 1], path[rows, j]  # (B, 3)
-    denom = torch.where(found, p0[:, 2] - p1[:, 2], torch.ones_like(plane))
+    denom = torch.where(found & ~started, p0[:, 2] - p1[:, 2], torch.ones_like(plane))
     w = torch.where(found, (p0[:, 2] - plane) / denom, torch.ones_like(plane))  # (B,)
+    w = torch.where(started, torch.zeros_like(w), w)
     point = p0 + w[:, None] * (p1 - p0)
     point = torch.cat([point[:, :2], plane[:, None]], dim=1)
     steps = (j - 1).to(path.dtype) + w

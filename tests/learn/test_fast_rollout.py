@@ -85,7 +85,8 @@ def test_predict_equals_the_learned_predictor():
         origin_z = obs.states[end, 2]
         hist = history_from_states(obs.states, end, 15)
         plane = origin_z + _descending_plane(_torch_rollout(model, hist, 120)[:, 2])
-        for h in (plane, origin_z - 100.0):  # crossing, and a plane never reached (fallback)
+        # a start just below the plane, a crossing, and a plane never reached (the fallback, last)
+        for h in (origin_z + 1e-3, plane, origin_z - 100.0):
             ref, out = learned.predict(obs, end, h), fast.predict(obs, end, h)
             assert np.allclose(out.point, ref.point, atol=TOL, rtol=0) and out.point[2] == h
             assert abs(out.time_to_impact - ref.time_to_impact) < TOL * DT * 100

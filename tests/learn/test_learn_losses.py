@@ -63,6 +63,14 @@ def test_plane_crossing_ascending_path_is_not_found():
     np.testing.assert_allclose(point.numpy()[0], [2.0, 1.0, 0.5])
 
 
+def test_plane_crossing_descending_start_below_the_plane_is_the_impact():
+    # the filtered last sample lies 1 mm below the plane: the impact is the start, not the path's end
+    path = torch.tensor([[[0.0, 0.0, 0.0], [0.1, 0.0, -0.05], [0.2, 0.0, -0.1]]])
+    point, steps, found = plane_crossing(path, torch.tensor([0.001]))
+    assert bool(found[0]) and float(steps[0]) == 0.0
+    np.testing.assert_allclose(point.numpy()[0], [0.0, 0.0, 0.001])
+
+
 def _bank(history=5):
     rng = np.random.default_rng(3)
     trajs = [drag_flight(rng, "ball", i, 0.1) for i in range(3)]
