@@ -12,7 +12,8 @@ Open choices fixed here (and in :class:`CatchConfig`):
   measured path otherwise), interpolated in time: the base position at the impact instant
   is interpolated inside the tick (exact, the velocity is constant within a tick);
 * a tick whose prediction does not cross the plane keeps the previous target; before any
-  valid prediction the base stands still;
+  valid prediction the base stands still; optionally (``target_smoothing``, off by default)
+  the targets are low-passed before any controller sees them (:func:`smooth_predictions`);
 * trials: ``trials_per_object`` per object, dealt round-robin over its test throws, start
   uniform in the disc of ``start_radius`` around the true impact, drawn from a generator
   seeded by ``(seed, crc32(object))`` so every predictor and controller sees the same starts;
@@ -52,9 +53,12 @@ class CatchConfig:
     """Catching plane height h, m."""
     seed: int = 0
     """Seed of the start positions."""
+    target_smoothing: float = 0.0
+    """Time constant of a first-order low-pass on the predicted point and impact instant before
+    any controller sees them, s (0: off, the paper's loop)."""
 
     def __post_init__(self) -> None:
-        if self.history < 2 or self.trials_per_object < 1 or self.start_radius < 0:
+        if self.history < 2 or self.trials_per_object < 1 or self.start_radius < 0 or self.target_smoothing < 0:
             raise ValueError(f"invalid CatchConfig {self}")
         object.__setattr__(self, "radii", tuple(float(r) for r in self.radii))
 
@@ -144,6 +148,25 @@ def predict_cases(predictor: Predictor, cases: Sequence[ThrowCase], observations
         out.append(_forward_fill(np.asarray(batch.points[sl, :2], dtype=float),
                                  np.asarray(batch.time_to_impact[sl], dtype=float), cov))
     return out
+
+
+def smooth_predictions(case: ThrowCase, pred: ThrowPredictions, tau: float) -> ThrowPredictions:
+    """Predictions low-passed with time constant ``tau`` (s) from the first valid tick on.
+
+    Each tick ``x_k = x_{k-1} + a (y_k - x_{k-1})``, ``a = 1 - exp(-dt_k / tau)``, on the point
+    and on the predicted impact *instant* (tick time + time to go), so a steady prediction
+    is unchanged. It trades lag for averaging of tick-to-tick noise; the covariance is kept.
+    """
+    if tau <= 0 or not pred.valid.any():
+        return pred
+    points = pred.points.copy()
+    instant = case.t_ticks + pred.time_to_go
+    first = int(np.argmax(pred.valid))
+    gains = 1.0 - np.exp(-np.diff(case.t_ticks) / tau)
+    for k in range(first + 1, points.shape[0]):
+        points[k] = points[k - 1] + gains[k - 1] * (points[k] - points[k - 1])
+        instant[k] = instant[k - 1] + gains[k - 1] * (instant[k] - instant[k - 1])
+    return ThrowPredictions(points, instant - case.t_ticks, pred.valid, pred.cov)
 
 
 def oracle_predictions(case: ThrowCase) -> ThrowPredictions:

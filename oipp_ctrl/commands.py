@@ -8,7 +8,8 @@ Example::
 The protocol TOML (``oipp_ctrl/configs/catch_<protocol>.toml``) gives the defaults; flags override
 them. The run's full configuration is written beside the JSON (``<json>.config.json``) and
 under its ``"config"`` key. Predictions are computed once per predictor (one batched call
-for every tick of every test throw) and reused for every controller and trial.
+for every tick of every test throw that was dealt a trial) and reused for every controller and
+trial; with ``--jobs N`` predictions and closed loops share one pool of N processes.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from oipp_ctrl.catching import (
     prediction_errors,
     prepare_case,
     run_controller,
+    smooth_predictions,
     success_rates,
     trial_starts,
 )
@@ -88,7 +90,7 @@ def _catch_job(key: str, ctrl_name: str, cases, preds, starts, robot: RobotConfi
     return key, out
 
 
-def _predict_job(name: str, cases, observations, plane_height: float, predictor_kwargs: dict):
+def _predict_job(name: str, cases, observations, config: CatchConfig, predictor_kwargs: dict):
     """Every tick's predictions of one predictor (module level so a worker can run it)."""
     from oipp_ctrl.registry import make_predictor
 
@@ -96,7 +98,8 @@ def _predict_job(name: str, cases, observations, plane_height: float, predictor_
     if name == "oracle":
         preds = [oracle_predictions(c) for c in cases]
     else:
-        preds = predict_cases(make_predictor(name, **predictor_kwargs), cases, observations, plane_height)
+        preds = predict_cases(make_predictor(name, **predictor_kwargs), cases, observations, config.plane_height)
+    preds = [smooth_predictions(c, p, config.target_smoothing) for c, p in zip(cases, preds, strict=True)]
     return name, preds, time.perf_counter() - t0
 
 
@@ -155,6 +158,8 @@ def register(subparsers) -> None:
     p.add_argument("--start-radius", type=float, default=None, help="start disc radius, m")
     p.add_argument("--latency", type=float, default=None, help="observation-to-command latency, s")
     p.add_argument("--trials", type=int, default=None, help="trials per object")
+    p.add_argument("--target-smoothing", type=float, default=None,
+                   help="low-pass time constant on the predicted point and impact time, s (0: off)")
     p.add_argument("--objects-per-group", type=int, default=None, help="objects per seen/unseen group (0: all)")
     p.add_argument("--plane-height", type=float, default=None, help="catching plane, m (default per format)")
     p.add_argument("--seen", default=None, help="seen objects A,B (default: the documented split)")
@@ -186,6 +191,8 @@ def _robot_and_config(args, protocol: dict, plane_height: float) -> tuple[RobotC
         cat["start_radius"] = args.start_radius
     if args.trials is not None:
         cat["trials_per_object"] = args.trials
+    if args.target_smoothing is not None:
+        cat["target_smoothing"] = args.target_smoothing
     return robot, CatchConfig(**cat, plane_height=plane_height, seed=args.seed), per_group
 
 
@@ -218,6 +225,10 @@ def run_catch(args) -> int:
                     trajs.append(tr)
     if not cases:
         raise SystemExit("no usable test throws for catching")
+    # trials are dealt over all usable throws; only the throws that got one are predicted
+    starts = trial_starts(cases, config)
+    used = [i for i, st in enumerate(starts) if st.shape[0]]
+    cases, trajs, starts = [cases[i] for i in used], [trajs[i] for i in used], [starts[i] for i in used]
     ekf = EKFConfig.preset("sim" if args.format == "sim" else "real")
     observations = observe_many(trajs, ekf)
     checkpoints = parse_checkpoints(args.checkpoint)
@@ -227,10 +238,9 @@ def run_catch(args) -> int:
         train = augment(subset(ds, split, "train", "seen"), rng=args.seed)
         val = subset(ds, split, "val", "seen")
     kwargs = {"train": train, "val": val, "checkpoints": checkpoints, "seed": args.seed, "ekf": ekf}
-    starts = trial_starts(cases, config)
     t_run = time.perf_counter()
     predictions, pred_seconds, outputs = _schedule(
-        names, controllers, (cases, observations, h, kwargs), (cases, starts, robot, protocol), args.jobs)
+        names, controllers, (cases, observations, config, kwargs), (cases, starts, robot, protocol), args.jobs)
     run_seconds = time.perf_counter() - t_run
     result = {
         "radii": list(config.radii),
@@ -246,7 +256,7 @@ def run_catch(args) -> int:
         "data": args.data, "format": args.format, "protocol": args.protocol, "plane_height": h,
         "predictors": list(names), "controllers": list(controllers), "checkpoints": checkpoints,
         "seen": list(groups["seen"]), "unseen": list(groups["unseen"]), "seed": args.seed,
-        "throws": {g: sum(c.group == g for c in cases) for g in ("seen", "unseen")},
+        "throws_with_trials": {g: sum(c.group == g for c in cases) for g in ("seen", "unseen")},
         "catch": dataclasses.asdict(config), "robot": dataclasses.asdict(robot), "controllers_config": protocol,
         "ekf": dataclasses.asdict(ekf),
     }

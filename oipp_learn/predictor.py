@@ -89,13 +89,18 @@ class LearnedPredictor:
         Predictor name (defaults to the model name).
     chunk : int
         Most windows per model call (memory bound only), count.
+    rollout_chunk : int
+        Most windows per rollout call, count: smaller chunks of queries sorted by height stop
+        their rollouts earlier (measured on the simulator's catching queries: see docs/performance.md).
     """
 
-    def __init__(self, model: ImpactNet, window: WindowConfig, name: str | None = None, chunk: int = 8192) -> None:
+    def __init__(self, model: ImpactNet, window: WindowConfig, name: str | None = None, chunk: int = 8192,
+                 rollout_chunk: int = 1024) -> None:
         self.model = model.eval()
         self.window = window
         self.name = name or model.spec.name
         self.chunk = int(chunk)
+        self.rollout_chunk = int(rollout_chunk)
         self.filter_config = EKFConfig()
 
     def _own_states(self, queries: Sequence[Query]) -> list[Query]:
@@ -121,17 +126,27 @@ class LearnedPredictor:
         return hist, origin
 
     def _run(self, queries: Sequence[Query], plane_height: float) -> tuple[np.ndarray, np.ndarray, list]:
+        """Points (B, 3), times to impact (B,) and the per-chunk paths, in the queries' order.
+
+        A rollout runs until every path of its chunk is below the plane, so the queries are
+        processed in chunks of ``rollout_chunk`` sorted by height above the plane: a chunk of
+        late ticks stops after a few steps instead of waiting for the earliest tick of the batch
+        (results are per row and do not depend on the order; paths are returned only for B = 1).
+        """
         self._check_plane(plane_height)
         hist, origin = self._stack(self._own_states(queries))
-        points, tti, paths = [], [], []
-        for lo in range(0, len(queries), self.chunk):
-            sl = slice(lo, lo + self.chunk)
-            plane = plane_height - origin[sl, 2]
-            p, t, path = predict_windows(self.model, hist[sl], plane, self.window.max_future)
-            points.append(p + origin[sl])
-            tti.append(t)
-            paths.append(None if path is None else path + origin[sl, None, :])
-        return np.concatenate(points), np.concatenate(tti), paths
+        rollout = self.model.spec.kind != "direct"
+        order = np.argsort(origin[:, 2], kind="stable") if rollout and len(queries) > 1 else np.arange(len(queries))
+        size = min(self.chunk, self.rollout_chunk) if rollout else self.chunk
+        points, tti, paths = np.empty((len(queries), 3)), np.empty(len(queries)), []
+        for lo in range(0, len(queries), size):
+            idx = order[lo : lo + size]
+            plane = plane_height - origin[idx, 2]
+            p, t, path = predict_windows(self.model, hist[idx], plane, self.window.max_future)
+            points[idx] = p + origin[idx]
+            tti[idx] = t
+            paths.append(None if path is None else path + origin[idx, None, :])
+        return points, tti, paths
 
     def predict_many(self, queries: Sequence[Query], plane_height: float) -> ImpactBatch:
         """Impact estimates of all queries in one batched pass (see the module docstring)."""

@@ -69,7 +69,7 @@ def test_json_layout_is_the_issues(run):
     config = json.loads((out / "c.config.json").read_text())
     assert config == res["config"]
     assert config["seen"] == ["ball"] and config["unseen"] == ["box"]
-    assert config["catch"]["trials_per_object"] == 3 and config["throws"] == {"seen": 1, "unseen": 2}
+    assert config["catch"]["trials_per_object"] == 3 and config["throws_with_trials"] == {"seen": 1, "unseen": 2}
 
 
 def test_markdown_is_laid_out_like_table_one(run):

@@ -7,12 +7,14 @@ import pytest
 
 from oipp_ctrl.catching import (
     CatchConfig,
+    ThrowPredictions,
     bound_rates,
     oracle_predictions,
     predict_cases,
     prediction_errors,
     prepare_case,
     run_controller,
+    smooth_predictions,
     success_rates,
     trial_starts,
 )
@@ -148,3 +150,24 @@ def test_prediction_errors_are_zero_for_the_oracle_and_measure_a_bias():
     # the stand-in's bias is 0.5 m per second left: its mean over the ticks is 0.5 * mean(time left)
     left = np.concatenate([c.t_impact - c.t_ticks for c in cases])
     assert biased["point"] == pytest.approx(0.5 * left.mean(), rel=0.05)
+
+
+def test_target_smoothing_keeps_a_steady_prediction_and_lags_a_step_by_tau():
+    _, cases = _cases(CatchConfig())
+    case = cases[0]
+    oracle = oracle_predictions(case)
+    same = smooth_predictions(case, oracle, 0.05)
+    np.testing.assert_allclose(same.points, oracle.points, atol=1e-12)
+    np.testing.assert_allclose(same.time_to_go, oracle.time_to_go, atol=1e-12)  # a steady impact instant
+    assert smooth_predictions(case, oracle, 0.0) is oracle
+    k = case.ticks.size
+    points = np.zeros((k, 2))
+    points[k // 2 :] = [1.0, 0.0]  # the prediction jumps by 1 m half-way; the first 3 ticks are invalid
+    valid = np.arange(k) >= 3
+    step = ThrowPredictions(points, oracle.time_to_go, valid)
+    out = smooth_predictions(case, step, 0.05)
+    elapsed = case.t_ticks[k // 2 :] - case.t_ticks[k // 2 - 1]
+    np.testing.assert_allclose(out.points[k // 2 :, 0], 1.0 - np.exp(-elapsed / 0.05), atol=1e-9)
+    np.testing.assert_array_equal(out.valid, valid)
+    with pytest.raises(ValueError):
+        CatchConfig(target_smoothing=-1.0)
