@@ -265,7 +265,9 @@ def run_catch(args) -> int:
     report.write_json(Path(args.json).with_suffix(".config.json"), run_config)
     title = f"Catching success, {args.protocol} protocol, {args.format} data"
     Path(args.table).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.table).write_text(report.markdown_table(result, title))
+    matrix_radius = 0.10 if 0.10 in config.radii else config.radii[0]
+    matrix = report.radius_matrix(result, matrix_radius)
+    Path(args.table).write_text(report.markdown_table(result, title) + "\n" + matrix)
     plot_dir = Path(args.plot_dir)
     plot_dir.mkdir(parents=True, exist_ok=True)
     report.plot_success(result, plot_dir / "success_vs_radius.png")

@@ -45,6 +45,24 @@ def markdown_table(result: dict, title: str = "") -> str:
     return "\n".join(lines) + "\n"
 
 
+def radius_matrix(result: dict, radius: float) -> str:
+    """One radius at a glance: a row per predictor, a column per controller, seen/unseen cells."""
+    r = f"{radius:.2f}"
+    if r not in {f"{x:.2f}" for x in result["radii"]}:
+        raise ValueError(f"radius {radius} is not one of the table's radii {result['radii']}")
+    preds, ctrls = [], []
+    for key in result["results"]:
+        pred, ctrl = key.rsplit("/", 1)
+        preds += [pred] if pred not in preds else []
+        ctrls += [ctrl] if ctrl not in ctrls else []
+    lines = [f"Success at r = {r} m (seen/unseen; physical bound {_cell(result['bound'], r)}):", "",
+             "| Method | " + " | ".join(ctrls) + " |", "| --- | " + " | ".join("---" for _ in ctrls) + " |"]
+    for pred in preds:
+        cells = [_cell(result["results"].get(f"{pred}/{c}", {}), r) for c in ctrls]
+        lines.append(f"| {pred} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
 def write_json(path: str | Path, payload: dict) -> None:
     """Write ``payload`` as indented JSON (parents created)."""
     path = Path(path)

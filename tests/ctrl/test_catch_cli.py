@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+from oipp_ctrl import report
 from oipp_ctrl.cli import main
 from oipp_est.data.store import save_dataset
 from oipp_est.types import DT, GRAVITY, Dataset, Trajectory
@@ -77,13 +78,27 @@ def test_markdown_is_laid_out_like_table_one(run):
     lines = (out / "c.md").read_text().splitlines()
     header = next(i for i, ln in enumerate(lines) if ln.startswith("| Method"))
     assert lines[header] == "| Method | Controller | " + " | ".join(f"r={r}" for r in RADII) + " |"
-    rows = [ln for ln in lines[header + 2:] if ln.startswith("|")]
+    end = next(i for i in range(header, len(lines)) if not lines[i].startswith("|"))
+    rows = lines[header + 2 : end]
     assert len(rows) == 7 and rows[-1].startswith("| physical bound |")
     cells = rows[5].strip("|").split("|")  # ekf-physics / mpc
     assert [c.strip() for c in cells[:2]] == ["ekf-physics", "mpc"]
     seen, unseen = cells[2].strip().split("/")
     assert float(seen) == pytest.approx(res["results"]["ekf-physics/mpc"]["seen"]["0.05"], abs=0.005)
     assert float(unseen) == pytest.approx(res["results"]["ekf-physics/mpc"]["unseen"]["0.05"], abs=0.005)
+
+
+def test_markdown_ends_with_the_r010_matrix(run):
+    out, res = run
+    text = (out / "c.md").read_text()
+    matrix = text[text.index("Success at r = 0.10 m"):].splitlines()
+    header = next(ln for ln in matrix if ln.startswith("| Method"))
+    ctrls = [c.strip() for c in header.strip("|").split("|")[1:]]
+    row = next(ln for ln in matrix if ln.startswith("| ekf-physics |")).strip("|").split("|")
+    cell = row[1 + ctrls.index("mpc")].strip()
+    assert cell == "{:.2f}/{:.2f}".format(*(res["results"]["ekf-physics/mpc"][g]["0.10"] for g in ("seen", "unseen")))
+    with pytest.raises(ValueError, match="radius 0.33"):
+        report.radius_matrix(res, 0.33)
 
 
 def test_plots_are_png_files(run):
