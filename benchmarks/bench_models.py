@@ -4,9 +4,12 @@ Measures (median of repeats, milliseconds):
 - OIPP-DPE prediction at batch 1 (DESIGN target <= 0.3 ms),
 - OIPP-NAE rollout of 120 steps at batch 1 (target <= 2 ms): ``torch.lstm_cell`` loop (ours)
   against stepping ``nn.LSTM`` one call per step (naive),
-- ``predict_many`` over 1,000 queries in one batched pass against a Python loop of ``predict``.
+- ``predict_many`` over 1,000 queries in one batched pass against a Python loop of ``predict``,
+- the shipped OIPP-NAE's ``predict_many`` over 8,000 queries in height-sorted chunks against
+  one chunk of all queries.
 
-Run: ``python benchmarks/bench_models.py [--repeats N]``. Untrained weights (timing only).
+Run: ``python benchmarks/bench_models.py [--repeats N]``. Untrained weights (timing only),
+except the shipped checkpoint of the last line.
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ import torch
 
 from oipp_est.types import DT, GRAVITY, Observation
 from oipp_learn.models import build_model
-from oipp_learn.predictor import LearnedPredictor
+from oipp_learn.predictor import LearnedPredictor, load_predictor
 from oipp_learn.windows import Normalizer, WindowConfig
 
 
@@ -80,6 +83,18 @@ def main() -> None:
         t_loop = median_ms(lambda p=pred: [p.predict(o, e, 0.63) for o, e in queries[:100]], 3) * 10
         print(f"{name} predict_many, 1000 queries:    {t_batch:8.1f} ms   loop of predict (x10 of 100) "
               f"{t_loop:8.1f} ms   ratio {t_loop / t_batch:5.1f}x")
+    # the shipped OIPP-NAE (its paths cross the plane): rollouts in height-sorted chunks of
+    # 1024 stop early for late ticks; one chunk of all queries (the naive reference) runs until
+    # its earliest tick's path has crossed
+    shipped = load_predictor("oipp-nae")
+    many = queries * 8
+    reps = max(3, args.repeats // 10)
+    shipped.rollout_chunk = len(many)
+    t_one = median_ms(lambda: shipped.predict_many(many, 0.63), reps)
+    shipped.rollout_chunk = 1024
+    t_sorted = median_ms(lambda: shipped.predict_many(many, 0.63), reps)
+    print(f"shipped OIPP-NAE predict_many, {len(many)} queries: sorted chunks of 1024 {t_sorted:8.1f} ms   "
+          f"one chunk {t_one:8.1f} ms   ratio {t_one / t_sorted:5.1f}x")
 
 
 if __name__ == "__main__":
