@@ -76,6 +76,21 @@ def test_static_target_within_one_tick_of_minimum_time(distance, angle):
     assert np.all(err[reached:] <= tol)  # and it stays there
 
 
+@pytest.mark.parametrize("accel", [False, True])
+def test_straight_approach_keeps_full_speed_between_world_axes(accel):
+    # pi/8 is the worst heading for an 8-gon in world axes (a face, 7.6 % slower); the planning
+    # frame turns a vertex onto the approach, so the base cruises at the full speed norm
+    ctrl = _controller(accel)
+    target = 2.5 * np.array([np.cos(np.pi / 8), np.sin(np.pi / 8)])
+    _, velocities, _ = _run(ctrl, np.zeros(2), target, 1.5, 100)
+    speed = np.linalg.norm(velocities, axis=1)
+    assert speed.max() >= ctrl.robot.max_speed * (1 - 2 * ctrl.config.speed_margin)
+    if accel:  # and it speeds up at the acceleration limit (an 8-gon face would give 0.924 of it)
+        ramp = np.flatnonzero(speed > 0)[:40]
+        rate = (speed[ramp[-1]] - speed[ramp[0]]) / ((ramp[-1] - ramp[0]) * ctrl.robot.dt)
+        assert rate >= 0.95 * ctrl.robot.accel_limit
+
+
 @pytest.mark.parametrize("t_go", [0.75, 1.0])
 def test_on_target_at_impact_time_with_delay_and_accel_limit(t_go):
     ctrl = _controller(True)

@@ -91,7 +91,10 @@ def test_chunks_do_not_change_results():
     q = [(obs, e) for e in range(14, 40, 3)]
     a = LearnedPredictor(model, SHORT, chunk=3).predict_many(q, 0.63)
     b = LearnedPredictor(model, SHORT, chunk=100).predict_many(q, 0.63)
+    c = LearnedPredictor(model, SHORT, chunk=100, rollout_chunk=2).predict_many(q, 0.63)  # height-sorted pairs
     np.testing.assert_allclose(a.points, b.points, atol=1e-5)
+    np.testing.assert_allclose(c.points, b.points, atol=1e-5)
+    np.testing.assert_allclose(c.time_to_impact, b.time_to_impact, atol=1e-6)
 
 
 def test_observations_of_another_filter_are_refiltered_with_the_training_one():
