@@ -76,9 +76,10 @@ def test_oracle_mpc_catches_every_reachable_trial(accel):
     res = run_controller(cases, preds, starts, lambda: MPCController(MPCConfig(), robot), robot)
     from oipp_ctrl.catching import physical_bound
 
-    # the plan's inscribed polygons give up at most cos(pi / sides) of the acceleration limit
+    # the planning frame puts a polygon vertex on the straight approach: only the polygons'
+    # safety shrink (speed_margin) of the acceleration limit is given up
     cfg = MPCConfig()
-    plan_robot = robot if accel is None else RobotConfig(accel_limit=accel * np.cos(np.pi / cfg.accel_sides))
+    plan_robot = robot if accel is None else RobotConfig(accel_limit=accel * (1 - cfg.speed_margin))
     for case, st, miss in zip(cases, starts, res["miss"], strict=True):
         bound = physical_bound(case, st, plan_robot, (0.05,))[:, 0]
         # a 2 m disc holds unreachable trials too: the check must see both kinds
