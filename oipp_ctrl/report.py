@@ -70,21 +70,49 @@ def write_json(path: str | Path, payload: dict) -> None:
     path.write_text(json.dumps(payload, indent=2, sort_keys=False) + "\n")
 
 
+_LINESTYLES = ("-", "--", ":", "-.")
+"""Line style per controller in the path plots (the colour is the predictor's)."""
+
+
+def _styles(targets: dict, paths: dict) -> tuple[dict, dict]:
+    """A colour per predictor and a line style per controller, in table order."""
+    cmap = plt.get_cmap("tab10" if len(targets) <= 10 else "tab20")
+    colours = {name: cmap(i % cmap.N) for i, name in enumerate(targets)}
+    ctrls = list(dict.fromkeys(key.rsplit("/", 1)[1] for key in paths))
+    return colours, {c: _LINESTYLES[i % len(_LINESTYLES)] for i, c in enumerate(ctrls)}
+
+
+def _legend(ax, colours: dict, styles: dict, extra: Sequence = ()) -> None:
+    """One compact legend: a colour patch per predictor, a line style per controller, extras."""
+    from matplotlib.lines import Line2D
+
+    handles = [Line2D([], [], color=c, lw=3, label=name) for name, c in colours.items()]
+    handles += [Line2D([], [], color="0.3", ls=ls, lw=1.5, label=f"controller {c}") for c, ls in styles.items()]
+    ax.legend(handles=[*handles, *extra], fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))
+
+
 def plot_success(result: dict, out: str | Path) -> None:
-    """Success rate against basket radius, one line per predictor/controller, seen and unseen."""
+    """Success rate against basket radius, seen and unseen: a colour per predictor, a line style
+    per controller, the physical bound in black."""
     radii = np.asarray(result["radii"])
-    fig, axes = plt.subplots(1, 2, figsize=(10, 4), sharey=True)
+    preds = {key.rsplit("/", 1)[0]: None for key in result["results"]}
+    colours, styles = _styles(preds, result["results"])
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4), sharey=True)
     for ax, group in zip(axes, ("seen", "unseen"), strict=True):
         for key, rates in result["results"].items():
             if group in rates:
-                ax.plot(radii, [rates[group][f"{r:.2f}"] for r in radii], marker="o", label=key)
+                pred, ctrl = key.rsplit("/", 1)
+                ax.plot(radii, [rates[group][f"{r:.2f}"] for r in radii], marker="o", ms=4, color=colours[pred],
+                        ls=styles[ctrl], label=key)
         if group in result["bound"]:
-            ax.plot(radii, [result["bound"][group][f"{r:.2f}"] for r in radii], "k--", label="physical bound")
+            ax.plot(radii, [result["bound"][group][f"{r:.2f}"] for r in radii], color="k", lw=3, alpha=0.35)
         ax.set_title(f"{group} objects")
         ax.set_xlabel("basket radius r (m)")
         ax.grid(alpha=0.3)
+    from matplotlib.lines import Line2D
+
     axes[0].set_ylabel("success rate")
-    axes[1].legend(fontsize=7, loc="lower right")
+    _legend(axes[1], colours, styles, [Line2D([], [], color="k", lw=3, alpha=0.35, label="physical bound")])
     fig.tight_layout()
     fig.savefig(out, dpi=120)
     plt.close(fig)
@@ -93,6 +121,9 @@ def plot_success(result: dict, out: str | Path) -> None:
 def plot_paths(label: str, impact: np.ndarray, targets: dict[str, np.ndarray],
                paths: dict[str, np.ndarray], out: str | Path) -> None:
     """Base path against the impact estimates over time for one throw.
+
+    Each predictor has one colour (its estimates as dots, its bases as lines), each
+    controller one line style.
 
     Parameters
     ----------
@@ -105,18 +136,20 @@ def plot_paths(label: str, impact: np.ndarray, targets: dict[str, np.ndarray],
     paths : dict of (K + 1, 2) float
         Per ``predictor/controller``: base positions, m.
     """
-    fig, ax = plt.subplots(figsize=(6, 6))
+    colours, styles = _styles(targets, paths)
+    fig, ax = plt.subplots(figsize=(8, 6))
     for name, pts in targets.items():
-        ax.scatter(pts[:, 0], pts[:, 1], s=6, alpha=0.5, label=f"{name} estimates")
+        ax.scatter(pts[:, 0], pts[:, 1], s=5, alpha=0.4, color=colours[name])
     for key, path in paths.items():
-        ax.plot(path[:, 0], path[:, 1], lw=1.5, label=f"base: {key}")
+        pred, ctrl = key.rsplit("/", 1)
+        ax.plot(path[:, 0], path[:, 1], lw=1.4, color=colours.get(pred), ls=styles[ctrl])
         ax.plot(path[0, 0], path[0, 1], "ks", ms=4)
-    ax.plot(impact[0], impact[1], "r*", ms=14, label="true impact")
+    star = ax.plot(impact[0], impact[1], "r*", ms=14, label="true impact")[0]
     ax.set_aspect("equal")
     ax.set_xlabel("x (m)")
     ax.set_ylabel("y (m)")
-    ax.set_title(f"throw {label}")
-    ax.legend(fontsize=6)
+    ax.set_title(f"throw {label}: estimates (dots) and base paths (lines)")
+    _legend(ax, colours, styles, [star])
     fig.tight_layout()
     fig.savefig(out, dpi=120)
     plt.close(fig)
@@ -124,19 +157,22 @@ def plot_paths(label: str, impact: np.ndarray, targets: dict[str, np.ndarray],
 
 def paths_over_time(t: np.ndarray, impact: np.ndarray, targets: dict[str, np.ndarray],
                     paths: dict[str, np.ndarray], out: str | Path, t_impact: float) -> None:
-    """Distance of the estimates and of the base to the true impact against time."""
-    fig, ax = plt.subplots(figsize=(7, 4))
+    """Distance of the estimates (thin) and of the base (thick) to the true impact against time."""
+    colours, styles = _styles(targets, paths)
+    fig, ax = plt.subplots(figsize=(9, 4))
     for name, pts in targets.items():
-        ax.plot(t, np.linalg.norm(pts - impact, axis=1), "--", label=f"{name} estimate error")
+        ax.plot(t, np.linalg.norm(pts - impact, axis=1), lw=0.7, alpha=0.5, color=colours[name])
     for key, path in paths.items():
-        ax.plot(np.append(t, t[-1] + (t[1] - t[0] if t.size > 1 else 0.0)),
-                np.linalg.norm(path - impact, axis=1), label=f"base: {key}")
+        pred, ctrl = key.rsplit("/", 1)
+        ax.plot(np.append(t, t[-1] + (t[1] - t[0] if t.size > 1 else 0.0)), np.linalg.norm(path - impact, axis=1),
+                lw=1.6, color=colours.get(pred), ls=styles[ctrl])
     ax.axvline(t_impact, color="k", lw=0.8)
+    ax.set_title("estimate error (thin) and base distance (thick) to the true impact")
     ax.set_xlabel("time after the first tick (s)")
     ax.set_ylabel("distance to the true impact (m)")
     ax.set_yscale("symlog", linthresh=0.05)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=6)
+    _legend(ax, colours, styles)
     fig.tight_layout()
     fig.savefig(out, dpi=120)
     plt.close(fig)
