@@ -155,8 +155,9 @@ for protocol, rows in results.items():
     new_markdown_cell("""## The base against the impact estimates over time (first test throw)
 
 Distance of the EKF-physics estimate (dashed) and of each base to the true impact point;
-the vertical line is the impact. Under the quadruped protocol the stiff P overshoots (the
-acceleration limit and the delay), the MPC plans its braking."""),
+the vertical line is the impact. Under the quadruped protocol the PIDs arrive late or
+overshoot (the acceleration limit and the delay), the MPC plans its braking. The full tables
+(9 predictors, 100 trials per object) are in `docs/results/`."""),
     new_code_cell("""\
 case = cases[0]
 est = np.linalg.norm(predictions["ekf-physics"][0].points - case.impact, axis=1)
