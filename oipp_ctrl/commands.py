@@ -128,18 +128,18 @@ def _schedule(names, controllers, predict_args, catch_args, jobs: int):
                 bar.update(1)
     else:
         with ProcessPoolExecutor(jobs, initializer=_one_thread) as pool:
-            pending = {pool.submit(_predict_job, name, *predict_args) for name in names}
+            predicting = {pool.submit(_predict_job, name, *predict_args) for name in names}
+            pending = set(predicting)
             while pending:
                 done, pending = wait(pending, return_when=FIRST_COMPLETED)
                 for fut in done:
-                    res = fut.result()
                     bar.update(1)
-                    if len(res) == 3:  # a predictor finished: queue its controller pairs
-                        name, predictions[name], seconds[name] = res
+                    if fut in predicting:  # a predictor finished: queue its controller pairs
+                        name, predictions[name], seconds[name] = fut.result()
                         pending |= {pool.submit(_catch_job, f"{name}/{c}", c, catch_args[0], predictions[name],
                                                 *catch_args[1:]) for c in controllers}
                     else:
-                        outputs[res[0]] = res[1]
+                        key, outputs[key] = fut.result()
     bar.close()
     order = [f"{n}/{c}" for n in names for c in controllers]
     return ({n: predictions[n] for n in names}, {n: seconds[n] for n in names}, {k: outputs[k] for k in order})

@@ -44,10 +44,10 @@ at the (clipped) target, so a vertex of each polygon lies on the straight line t
 the full speed and acceleration, and coarse 8-gons lose at most ``1 - cos(pi/8)`` = 7.6 % only
 sideways. The constraint matrix stays constant (the frame turns the data, not the polygons);
 ``v0``, the target and W are turned in, the plan is turned back, and the warm start is turned
-into the new frame. Measured (``benchmarks/bench_mpc.py``): against 32/16-gons in world axes,
-2.3x fewer ADMM iterations under the acceleration limit and 4-5x faster solves, with the same
-oracle catches; the frame turns only while the target is farther than
-``heading_min_distance``.
+into the new frame. Measured (``benchmarks/bench_mpc.py``, back to back against 32/16-gons in
+world axes): under the acceleration limit 45 instead of 80 ADMM iterations (median; p90 85
+instead of 255) and 3.4x faster solves, 2.1x on the paper robot, with the same oracle
+catches; the frame turns only while the target is farther than ``heading_min_distance``.
 
 Everything is symbolic once (casadi SX): one casadi Function returns, from the weights, the
 Hessian (upper triangle, fixed sparsity) and the gain G of the linear term ``q = G [p0, v0, r]``
@@ -128,8 +128,6 @@ class MPCConfig:
     """OSQP iteration limit; reaching it is a failure (counted fallback), which bounds the tick time."""
     scaling: int = 0
     """OSQP Ruiz scaling iterations (0: measured fewer fallbacks on the accel-limited QP)."""
-    polish: bool = False
-    """OSQP solution polishing (an active-set refinement after ADMM)."""
     check_termination: int = 5
     """OSQP checks convergence every this many iterations."""
     rho: float = 0.1
@@ -269,7 +267,7 @@ class MPCController:
         self._solver.setup(
             _to_csc(hess0), np.zeros(self.n_var), self._A, -np.ones(self.n_con), np.ones(self.n_con),
             verbose=False, eps_abs=cfg.eps_abs, eps_rel=cfg.eps_rel, max_iter=cfg.max_iter,
-            polishing=cfg.polish, warm_starting=True, check_termination=cfg.check_termination,
+            polishing=False, warm_starting=True, check_termination=cfg.check_termination,
             scaling=cfg.scaling, rho=cfg.rho, sigma=cfg.sigma, alpha=cfg.alpha,
             adaptive_rho_interval=cfg.adaptive_rho_interval,
         )
