@@ -131,7 +131,8 @@ class LearnedPredictor:
         A rollout runs until every path of its chunk is below the plane, so the queries are
         processed in chunks of ``rollout_chunk`` sorted by height above the plane: a chunk of
         late ticks stops after a few steps instead of waiting for the earliest tick of the batch
-        (results are per row and do not depend on the order; paths are returned only for B = 1).
+        (results are per row and do not depend on the order). The per-chunk paths follow the
+        sorted order; only :meth:`predict` (one query) reads them.
         """
         self._check_plane(plane_height)
         hist, origin = self._stack(self._own_states(queries))
