@@ -61,7 +61,7 @@ positions (and velocity changes) as variables and the dynamics as equalities nee
 no Ruiz scaling (measured: more iterations), tolerances 1e-3 on a cost scaled by 1/dt^2
 (millimetre plans: 1 mm at the impact in the closed-loop tests). OSQP is set up once and per
 tick only updated (``Px`` when the impact node or the
-weight changes, ``q``, ``l``, ``u``) and warm-started from each trial's previous solution.
+weight changes, ``q``, ``u``) and warm-started from each trial's previous solution.
 The issued command is projected onto the acceleration and speed norms (the solver meets
 the polygons only to its tolerance). On any status other than solved, the controller falls
 back to its previous plan shifted by one tick (on the first tick, which has none, to the
@@ -260,12 +260,12 @@ class MPCController:
         if self.has_accel:
             lo.append(np.full(self._accel_bound.size, -np.inf))
             hi.append(self._accel_bound)
-        self._lower, self._upper = np.concatenate(lo), np.concatenate(hi)
+        self._upper = np.concatenate(hi)  # the lower bounds (-inf) never change: set once here
         self._first_accel_rows = slice(self._speed_bound.size * n, self._speed_bound.size * n + cfg.accel_sides)
         hess0, _ = self._matrices(self._weights(n, _SETUP_WEIGHT))
         self._solver = osqp.OSQP()
         self._solver.setup(
-            _to_csc(hess0), np.zeros(self.n_var), self._A, -np.ones(self.n_con), np.ones(self.n_con),
+            _to_csc(hess0), np.zeros(self.n_var), self._A, np.concatenate(lo), self._upper,
             verbose=False, eps_abs=cfg.eps_abs, eps_rel=cfg.eps_rel, max_iter=cfg.max_iter,
             polishing=False, warm_starting=True, check_termination=cfg.check_termination,
             scaling=cfg.scaling, rho=cfg.rho, sigma=cfg.sigma, alpha=cfg.alpha,
@@ -353,7 +353,7 @@ class MPCController:
                 self._gain = np.asarray(gain.full())
                 self._weights_key = key
             q = self._gain @ np.concatenate([np.zeros(2), v0_f, rot @ (target - p0)])
-            self._solver.update(q=q, l=self._lower, u=self._upper_bounds(v0_f))
+            self._solver.update(q=q, u=self._upper_bounds(v0_f))
             if self._has_plan[b]:
                 self._solver.warm_start(x=(self._x[b].reshape(-1, 2) @ rot.T).ravel(), y=self._y[b])
             self.solves += 1
