@@ -141,8 +141,8 @@ def _schedule(names, controllers, predict_args, catch_args, jobs: int):
                     else:
                         key, outputs[key] = fut.result()
     bar.close()
-    order = [f"{n}/{c}" for n in names for c in controllers]
-    return ({n: predictions[n] for n in names}, {n: seconds[n] for n in names}, {k: outputs[k] for k in order})
+    return ({n: predictions[n] for n in names}, {n: seconds[n] for n in names},
+            {k: outputs[k] for k in report.keys(names, controllers)})
 
 
 def register(subparsers) -> None:

@@ -21,6 +21,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
+from matplotlib.lines import Line2D  # noqa: E402
 
 
 def _cell(rates: dict, r: str) -> str:
@@ -50,11 +51,7 @@ def radius_matrix(result: dict, radius: float) -> str:
     r = f"{radius:.2f}"
     if r not in {f"{x:.2f}" for x in result["radii"]}:
         raise ValueError(f"radius {radius} is not one of the table's radii {result['radii']}")
-    preds, ctrls = [], []
-    for key in result["results"]:
-        pred, ctrl = key.rsplit("/", 1)
-        preds += [pred] if pred not in preds else []
-        ctrls += [ctrl] if ctrl not in ctrls else []
+    preds, ctrls = split_keys(result["results"])
     lines = [f"Success at r = {r} m (seen/unseen; physical bound {_cell(result['bound'], r)}):", "",
              "| Method | " + " | ".join(ctrls) + " |", "| --- | " + " | ".join("---" for _ in ctrls) + " |"]
     for pred in preds:
@@ -74,18 +71,16 @@ _LINESTYLES = ("-", "--", ":", "-.")
 """Line style per controller in the path plots (the colour is the predictor's)."""
 
 
-def _styles(targets: dict, paths: dict) -> tuple[dict, dict]:
-    """A colour per predictor and a line style per controller, in table order."""
-    cmap = plt.get_cmap("tab10" if len(targets) <= 10 else "tab20")
-    colours = {name: cmap(i % cmap.N) for i, name in enumerate(targets)}
-    ctrls = list(dict.fromkeys(key.rsplit("/", 1)[1] for key in paths))
+def _styles(predictors: Sequence[str], pairs: Sequence[str]) -> tuple[dict, dict]:
+    """A colour per predictor and a line style per controller of the ``pairs`` keys, in order."""
+    cmap = plt.get_cmap("tab10" if len(predictors) <= 10 else "tab20")
+    colours = {name: cmap(i % cmap.N) for i, name in enumerate(predictors)}
+    ctrls = split_keys(pairs)[1]
     return colours, {c: _LINESTYLES[i % len(_LINESTYLES)] for i, c in enumerate(ctrls)}
 
 
 def _legend(ax, colours: dict, styles: dict, extra: Sequence = ()) -> None:
     """One compact legend: a colour patch per predictor, a line style per controller, extras."""
-    from matplotlib.lines import Line2D
-
     handles = [Line2D([], [], color=c, lw=3, label=name) for name, c in colours.items()]
     handles += [Line2D([], [], color="0.3", ls=ls, lw=1.5, label=f"controller {c}") for c, ls in styles.items()]
     ax.legend(handles=[*handles, *extra], fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))
@@ -93,24 +88,21 @@ def _legend(ax, colours: dict, styles: dict, extra: Sequence = ()) -> None:
 
 def plot_success(result: dict, out: str | Path) -> None:
     """Success rate against basket radius, seen and unseen: a colour per predictor, a line style
-    per controller, the physical bound in black."""
+    per controller, the physical bound as a thick grey line."""
     radii = np.asarray(result["radii"])
-    preds = {key.rsplit("/", 1)[0]: None for key in result["results"]}
-    colours, styles = _styles(preds, result["results"])
+    colours, styles = _styles(split_keys(result["results"])[0], list(result["results"]))
     fig, axes = plt.subplots(1, 2, figsize=(12, 4), sharey=True)
     for ax, group in zip(axes, ("seen", "unseen"), strict=True):
         for key, rates in result["results"].items():
             if group in rates:
                 pred, ctrl = key.rsplit("/", 1)
                 ax.plot(radii, [rates[group][f"{r:.2f}"] for r in radii], marker="o", ms=4, color=colours[pred],
-                        ls=styles[ctrl], label=key)
+                        ls=styles[ctrl])
         if group in result["bound"]:
             ax.plot(radii, [result["bound"][group][f"{r:.2f}"] for r in radii], color="k", lw=3, alpha=0.35)
         ax.set_title(f"{group} objects")
         ax.set_xlabel("basket radius r (m)")
         ax.grid(alpha=0.3)
-    from matplotlib.lines import Line2D
-
     axes[0].set_ylabel("success rate")
     _legend(axes[1], colours, styles, [Line2D([], [], color="k", lw=3, alpha=0.35, label="physical bound")])
     fig.tight_layout()
@@ -136,7 +128,7 @@ def plot_paths(label: str, impact: np.ndarray, targets: dict[str, np.ndarray],
     paths : dict of (K + 1, 2) float
         Per ``predictor/controller``: base positions, m.
     """
-    colours, styles = _styles(targets, paths)
+    colours, styles = _styles(list(targets), list(paths))
     fig, ax = plt.subplots(figsize=(8, 6))
     for name, pts in targets.items():
         ax.scatter(pts[:, 0], pts[:, 1], s=5, alpha=0.4, color=colours[name])
@@ -158,7 +150,7 @@ def plot_paths(label: str, impact: np.ndarray, targets: dict[str, np.ndarray],
 def paths_over_time(t: np.ndarray, impact: np.ndarray, targets: dict[str, np.ndarray],
                     paths: dict[str, np.ndarray], out: str | Path, t_impact: float) -> None:
     """Distance of the estimates (thin) and of the base (thick) to the true impact against time."""
-    colours, styles = _styles(targets, paths)
+    colours, styles = _styles(list(targets), list(paths))
     fig, ax = plt.subplots(figsize=(9, 4))
     for name, pts in targets.items():
         ax.plot(t, np.linalg.norm(pts - impact, axis=1), lw=0.7, alpha=0.5, color=colours[name])
@@ -181,3 +173,9 @@ def paths_over_time(t: np.ndarray, impact: np.ndarray, targets: dict[str, np.nda
 def keys(predictors: Sequence[str], controllers: Sequence[str]) -> list[str]:
     """Result keys ``predictor/controller`` in table order."""
     return [f"{p}/{c}" for p in predictors for c in controllers]
+
+
+def split_keys(pairs) -> tuple[list[str], list[str]]:
+    """The predictors and the controllers of ``predictor/controller`` keys, each in first-seen order."""
+    split = [key.rsplit("/", 1) for key in pairs]
+    return list(dict.fromkeys(p for p, _ in split)), list(dict.fromkeys(c for _, c in split))

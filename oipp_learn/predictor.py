@@ -137,7 +137,7 @@ class LearnedPredictor:
         self._check_plane(plane_height)
         hist, origin = self._stack(self._own_states(queries))
         rollout = self.model.spec.kind != "direct"
-        order = np.argsort(origin[:, 2], kind="stable") if rollout and len(queries) > 1 else np.arange(len(queries))
+        order = np.argsort(origin[:, 2], kind="stable") if rollout else np.arange(len(queries))
         size = min(self.chunk, self.rollout_chunk) if rollout else self.chunk
         points, tti, paths = np.empty((len(queries), 3)), np.empty(len(queries)), []
         for lo in range(0, len(queries), size):
