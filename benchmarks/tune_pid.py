@@ -25,8 +25,8 @@ import warnings
 import numpy as np
 
 from oipp_ctrl.catching import CatchConfig, predict_cases, prepare_case, run_controller, success_rates, trial_starts
-from oipp_ctrl.commands import load_protocol
 from oipp_ctrl.pid import PIDConfig, PIDController
+from oipp_ctrl.protocol import load_protocol
 from oipp_ctrl.registry import make_predictor
 from oipp_ctrl.robot import RobotConfig
 from oipp_est.data.loaders import DEFAULT_PLANE_HEIGHT, load

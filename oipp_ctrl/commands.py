@@ -18,7 +18,6 @@ import dataclasses
 import os
 import sys
 import time
-import tomllib
 from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from pathlib import Path
 
@@ -39,47 +38,14 @@ from oipp_ctrl.catching import (
     trial_starts,
 )
 from oipp_ctrl.evaluate_command import parse_checkpoints
-from oipp_ctrl.mpc import MPCConfig, MPCController
-from oipp_ctrl.pid import PIDConfig, PIDController, p_controller, paper_pid
+from oipp_ctrl.protocol import CONTROLLERS, catch_config, load_protocol, make_controller, robot_config
 from oipp_ctrl.robot import RobotConfig
-
-CONFIG_DIR = Path(__file__).resolve().parent / "configs"
-"""Folder of the protocol TOML files."""
-
-CONTROLLERS = ("pid", "pid-paper", "p", "mpc")
-"""Controller names: the PID with the protocol's tuned gains (TOML ``[pid]``), the PID with the
-authors' public gains, a plain P (tuned gain from the TOML ``[p]``), the OSQP MPC."""
 
 
 def _names(text: str | None) -> tuple[str, ...] | None:
     if text is None:
         return None
     return tuple(s.strip() for s in text.split(",") if s.strip())
-
-
-def load_protocol(name_or_path: str) -> dict:
-    """The protocol TOML as a dict (``paper``, ``quadruped`` or a path to a TOML file)."""
-    path = Path(name_or_path)
-    if not path.suffix:
-        path = CONFIG_DIR / f"catch_{name_or_path}.toml"
-    if not path.is_file():
-        raise FileNotFoundError(f"protocol config {path} not found")
-    with path.open("rb") as fh:
-        return tomllib.load(fh)
-
-
-def make_controller(name: str, robot: RobotConfig, protocol: dict):
-    """A fresh controller by name (module level so worker processes can build it)."""
-    if name == "pid":
-        pid = protocol.get("pid", {})
-        return PIDController(PIDConfig(**{k: tuple(v) for k, v in pid.items()}), robot, "pid")
-    if name == "pid-paper":
-        return PIDController(paper_pid(), robot, "pid-paper")
-    if name == "p":
-        return PIDController(p_controller(protocol.get("p", {}).get("gain", 20.0)), robot, "p")
-    if name == "mpc":
-        return MPCController(MPCConfig(**protocol.get("mpc", {})), robot, "mpc")
-    raise ValueError(f"unknown controller {name!r}; choose from {CONTROLLERS}")
 
 
 def _catch_job(key: str, ctrl_name: str, cases, preds, starts, robot: RobotConfig, protocol: dict):
@@ -177,23 +143,12 @@ def register(subparsers) -> None:
 
 
 def _robot_and_config(args, protocol: dict, plane_height: float) -> tuple[RobotConfig, CatchConfig, int]:
-    rob = dict(protocol.get("robot", {}))
-    for flag, key in (("accel_limit", "accel_limit"), ("latency", "latency")):
-        if getattr(args, flag) is not None:
-            rob[key] = getattr(args, flag)
-    rob["accel_limit"] = rob.get("accel_limit") or None
-    robot = RobotConfig(**rob)
-    cat = dict(protocol.get("catch", {}))
-    per_group = int(cat.pop("objects_per_group", 0))
+    robot = robot_config(protocol, accel_limit=args.accel_limit, latency=args.latency)
+    config, per_group = catch_config(protocol, plane_height, args.seed, start_radius=args.start_radius,
+                                     trials_per_object=args.trials, target_smoothing=args.target_smoothing)
     if args.objects_per_group is not None:
         per_group = args.objects_per_group
-    if args.start_radius is not None:
-        cat["start_radius"] = args.start_radius
-    if args.trials is not None:
-        cat["trials_per_object"] = args.trials
-    if args.target_smoothing is not None:
-        cat["target_smoothing"] = args.target_smoothing
-    return robot, CatchConfig(**cat, plane_height=plane_height, seed=args.seed), per_group
+    return robot, config, per_group
 
 
 def run_catch(args) -> int:
