@@ -15,7 +15,8 @@ COMMAND_MODULES = (
     "oipp_est.world.commands",  # oipp world generate|calibrate
     "oipp_ctrl.evaluate_command",  # oipp evaluate
     "oipp_learn.commands",  # oipp train, oipp tsne
-    "oipp_ctrl.commands",  # oipp catch, oipp loop, oipp bench
+    "oipp_ctrl.commands",  # oipp catch, oipp loop
+    "oipp_ctrl.runtime.commands",  # oipp serve, oipp replay, oipp bench
 )
 
 

@@ -157,6 +157,13 @@ class LearnedPredictor:
         points[:, 2] = plane_height
         return ImpactBatch(points, tti)
 
+    def online(self):
+        """The online form: the batch-1 fast path (``oipp_learn.fast_rollout``) over the growing history."""
+        from oipp_est.online import HistoryOnline
+        from oipp_learn.fast_rollout import fast_predictor
+
+        return HistoryOnline(fast_predictor(self), self.filter_config)
+
     def predict(self, obs: Observation, end: int, plane_height: float) -> ImpactEstimate:
         """One estimate; rollout models also return the predicted path up to the crossing."""
         points, tti, paths = self._run([(obs, end)], plane_height)

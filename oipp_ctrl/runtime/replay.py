@@ -1,0 +1,182 @@
+"""Real-time replay: recorded throws streamed over a transport into a catcher, the base simulated.
+
+:func:`replay` plays the robot's side. For each throw it places a simulated base (the
+protocol's :class:`~oipp_ctrl.robot.Robot`) at the trial's start, then for every sample,
+at its recorded time divided by ``rate``, publishes the base's measured state and the
+sample, and applies to the base, at each control tick of the offline protocol, the command
+that answers that sample if it came back before the next sample is due (else the previous
+command: the robot holds it). The miss is measured at the true impact instant as the offline
+loop measures it (:func:`oipp_ctrl.catching.simulate_throw`), on the same trials (same
+starts, one trial per throw), so the offline success rates are the reference.
+
+``rate = 0`` runs in lock-step as fast as the catcher answers (each sample waits for its
+command): the way to replay quickly with the offline result guaranteed.
+
+Faults (:class:`Faults`) are injected into the stream, seeded: dropped frames (alone or in
+bursts), outliers of 1-5 m, jittered stamps.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+from tqdm import tqdm
+
+from oipp_ctrl.catching import ThrowCase
+from oipp_ctrl.robot import Robot, RobotConfig
+from oipp_ctrl.runtime.transport import CommandMsg, SourceEndpoint
+from oipp_est.types import Trajectory
+
+
+@dataclass(frozen=True)
+class Faults:
+    """Faults injected into the replayed stream."""
+
+    dropout: float = 0.0
+    """Share of samples not sent."""
+    outliers: float = 0.0
+    """Share of samples moved by 1-5 m in a random direction."""
+    jitter: float = 0.0
+    """Std of the noise added to the sent stamps, s (may reorder them)."""
+    burst: int = 1
+    """Dropped samples come in bursts of this many (same overall share)."""
+
+    @classmethod
+    def parse(cls, text: str | None) -> Faults:
+        """``"dropout=0.1,outliers=0.01[,jitter=S,burst=N]"`` (empty or None: no faults)."""
+        if not text:
+            return cls()
+        values: dict = {}
+        for item in text.split(","):
+            key, sep, val = item.partition("=")
+            key = key.strip()
+            if not sep or key not in ("dropout", "outliers", "jitter", "burst"):
+                raise ValueError(f"--faults: {item!r} is not one of dropout=P, outliers=P, jitter=S, burst=N")
+            try:
+                values[key] = int(val) if key == "burst" else float(val)
+            except ValueError:
+                raise ValueError(f"--faults: {key} needs a number, got {val!r}") from None
+        out = cls(**values)
+        if not (0 <= out.dropout < 1 and 0 <= out.outliers <= 1 and out.jitter >= 0 and out.burst >= 1):
+            raise ValueError(f"--faults: shares in [0, 1), jitter >= 0, burst >= 1; got {text!r}")
+        return out
+
+    def apply(self, traj: Trajectory, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray, dict]:
+        """Stamps (N,), positions (N, 3) to send, whether each is sent (N,), and the counts injected."""
+        n = traj.n
+        stamps = traj.t + (rng.normal(0.0, self.jitter, n) if self.jitter > 0 else 0.0)
+        pos = traj.p.copy()
+        sent = np.ones(n, dtype=bool)
+        if self.dropout > 0:
+            starts = rng.uniform(size=n) < self.dropout / self.burst
+            for i in np.flatnonzero(starts):
+                sent[i : i + self.burst] = False
+        bad = rng.uniform(size=n) < self.outliers
+        if bad.any():
+            d = rng.normal(size=(int(bad.sum()), 3))
+            pos[bad] += d / np.linalg.norm(d, axis=1, keepdims=True) * rng.uniform(1.0, 5.0, (int(bad.sum()), 1))
+        return stamps, pos, sent, {"dropped": int((~sent).sum()), "outliers": int(bad.sum()),
+                                   "jittered": n if self.jitter > 0 else 0}
+
+
+@dataclass(frozen=True)
+class ThrowReplay:
+    """What happened to one replayed throw."""
+
+    miss: float
+    """Distance from the base to the true impact at the impact instant, m."""
+    latency_ms: list[float]
+    """Per answered sample: published -> command received, ms."""
+    late: int
+    """Commands that came after the next sample was due (or never, in lock-step: after the timeout)."""
+    unanswered: int
+    """Samples sent that got no command."""
+    injected: dict
+    """Faults injected into this throw."""
+
+
+def _wait_command(endpoint: SourceEndpoint, seq: int, until: float, got: dict[int, CommandMsg]) -> CommandMsg | None:
+    """Poll until the command answering ``seq`` arrived or ``until`` (perf_counter) passed."""
+    while seq not in got:
+        left = until - time.perf_counter()
+        if left <= 0:
+            return None
+        for msg in endpoint.poll(min(left, 0.002)):
+            if isinstance(msg, CommandMsg):
+                got[msg.seq] = msg
+    return got[seq]
+
+
+def replay_throw(endpoint: SourceEndpoint, traj: Trajectory, case: ThrowCase, start: np.ndarray,
+                 robot: RobotConfig, *, rate: float, seq0: int, faults: Faults,
+                 rng: np.random.Generator, timeout: float = 2.0) -> ThrowReplay:
+    """Stream one throw (see the module docstring); samples get the sequence numbers seq0, seq0 + 1, ..."""
+    stamps, pos, sent, injected = faults.apply(traj, rng)
+    base = Robot(robot, start[None])
+    ticks = set(case.ticks.tolist())
+    last_tick = int(case.ticks[-1])
+    path = [base.position[0].copy()]
+    u = np.zeros((1, 2))
+    got: dict[int, CommandMsg] = {}
+    published: dict[int, float] = {}
+    late, t_wall0 = 0, time.perf_counter()
+    for k in range(traj.n):
+        due_next = t_wall0 + (traj.t[min(k + 1, traj.n - 1)] - traj.t[0]) / rate if rate > 0 else None
+        if rate > 0:
+            while time.perf_counter() < t_wall0 + (traj.t[k] - traj.t[0]) / rate:
+                pass  # busy-wait: sleep's granularity is too coarse for 8.3 ms frames
+        seq = seq0 + k
+        if sent[k]:
+            endpoint.publish_base(stamps[k], base.position[0], base.velocity[0])
+            published[seq] = time.perf_counter()
+            endpoint.publish_sample(stamps[k], pos[k], seq)
+            until = due_next if due_next is not None else time.perf_counter() + timeout
+            msg = _wait_command(endpoint, seq, until, got) if k <= last_tick else None
+            if msg is not None:
+                u = msg.velocity[None].astype(float)
+            elif k <= last_tick:
+                late += 1
+        if k in ticks:
+            base.step(u)
+            path.append(base.position[0].copy())
+        if k >= last_tick + 3:  # past the crossing: the catcher has seen the throw end
+            break
+    for seq in published:  # the answers to the samples past the last tick
+        if _wait_command(endpoint, seq, time.perf_counter() + 0.05, got) is None:
+            break
+    latency = [(got[s].received - published[s]) * 1e3 for s in published if s in got]
+    frac = np.clip((case.t_impact - case.t_ticks[-1]) / robot.dt, 0.0, 1.0)
+    at_impact = path[-2] + frac * (path[-1] - path[-2])
+    return ThrowReplay(float(np.linalg.norm(at_impact - case.impact)), latency, late,
+                       sum(s not in got for s in published), injected)
+
+
+def back_to_back(trajs: list[Trajectory], pause: float = 0.5) -> list[Trajectory]:
+    """The throws on one clock: throw i's stamps continue ``pause`` s after throw i-1's last one.
+
+    The replay streams these stamps and the offline reference is computed on them too, so
+    both see bitwise the same inputs.
+    """
+    out, end = [], 0.0
+    for traj in trajs:
+        shifted = traj.evolve(t=traj.t - traj.t[0] + end)
+        out.append(shifted)
+        end = shifted.t[-1] + pause
+    return out
+
+
+def replay(endpoint: SourceEndpoint, trajs: list[Trajectory], cases: list[ThrowCase], starts: list[np.ndarray],
+           robot: RobotConfig, *, rate: float = 1.0, faults: Faults | None = None, seed: int = 0,
+           pause: float = 0.5) -> list[ThrowReplay]:
+    """Replay every throw in turn (their stamps as given, e.g. by :func:`back_to_back`)."""
+    faults = faults or Faults()
+    rng = np.random.default_rng(seed)
+    out, seq = [], 0
+    for traj, case, start in tqdm(list(zip(trajs, cases, starts, strict=True)), desc="replay", unit="throw"):
+        out.append(replay_throw(endpoint, traj, case, start, robot, rate=rate, seq0=seq, faults=faults, rng=rng))
+        seq += traj.n
+        if rate > 0:
+            time.sleep(pause / rate)
+    return out

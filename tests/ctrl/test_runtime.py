@@ -1,0 +1,248 @@
+"""The online catcher: the same commands as the offline closed loop, re-arming, faults."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from oipp_ctrl.catching import CatchConfig, predict_cases, prepare_case, simulate_throw, smooth_predictions
+from oipp_ctrl.protocol import load_protocol, make_controller, robot_config
+from oipp_ctrl.registry import make_predictor
+from oipp_ctrl.runtime.catcher import CATCHING, DONE, TRACKING, Catcher, CatcherConfig
+from oipp_est.data.loaders import load
+from oipp_est.ekf import EKFConfig, observe_many
+from oipp_est.types import ImpactEstimate
+from oipp_est.world.builtin import generate
+
+PLANE = 0.63
+
+
+class Recorder:
+    """Wraps a controller and keeps every command it gave (batch 1)."""
+
+    def __init__(self, inner) -> None:
+        self.inner, self.name, self.commands = inner, inner.name, []
+
+    def reset(self, batch: int) -> None:
+        self.inner.reset(batch)
+
+    def command(self, inp):
+        u = self.inner.command(inp)
+        self.commands.append(u[0].copy())
+        return u
+
+
+@pytest.fixture(scope="module")
+def sim_throws():
+    """Four simulated throws of different objects (truth known, measurement noise and glitches)."""
+    ds = generate(1, seed=3)
+    return [ds[i] for i in (0, 4, 9, 17)]
+
+
+def offline_commands(predictor, ctrl_name, protocol, trajs, config, ekf, rng):
+    """The offline closed loop's commands per throw (batched predictions, one trial each)."""
+    robot = robot_config(protocol)
+    cases = [prepare_case(tr, "seen", config) for tr in trajs]
+    obs = observe_many(trajs, ekf)
+    preds = predict_cases(predictor, cases, obs, config.plane_height)
+    out = []
+    for case, pred in zip(cases, preds, strict=True):
+        pred = smooth_predictions(case, pred, config.target_smoothing)
+        start = case.impact + rng.uniform(-0.5, 0.5, 2)
+        rec = Recorder(make_controller(ctrl_name, robot, protocol))
+        simulate_throw(case, pred, rec, robot, start[None])
+        out.append((case, start, np.array(rec.commands)))
+    return out
+
+
+def catcher_commands(predictor, ctrl_name, protocol, traj, case, start, config, ekf):
+    """The catcher's commands at the offline ticks of one throw (simulated base from ``start``)."""
+    robot = robot_config(protocol)
+    catcher = Catcher(predictor, make_controller(ctrl_name, robot, protocol), robot,
+                      CatcherConfig(plane_height=config.plane_height, history=config.history,
+                                    target_smoothing=config.target_smoothing, ekf=ekf))
+    catcher.reset(base_position=start)
+    got = {}
+    for k in range(traj.n):
+        cmd = catcher.step(traj.t[k], traj.p[k])
+        if cmd.status == CATCHING:
+            got[k] = cmd.velocity
+        if cmd.status == DONE:
+            break
+    return np.array([got[k] for k in case.ticks if k in got]), sum(k in got for k in case.ticks)
+
+
+CLASSICAL = ["newton", "ekf-physics"]
+LEARNED = ["nae", "dpe", "oipp-nae", "oipp-dpe", "oipp-nae-fc", "oipp-nae-tr", "residual"]
+
+
+@pytest.mark.parametrize("ctrl_name", ["pid", "pid-paper", "p", "mpc"])
+@pytest.mark.parametrize("protocol_name", ["paper", "quadruped"])
+def test_catcher_commands_equal_offline_loop_ekf_physics(sim_throws, ctrl_name, protocol_name):
+    """EKF-physics with every controller under both protocols: the same commands to 1e-9."""
+    check_equal("ekf-physics", ctrl_name, protocol_name, sim_throws, EKFConfig.preset("sim"), tol=1e-9)
+
+
+@pytest.mark.parametrize("name", ["newton", "svr"] + LEARNED)
+def test_catcher_commands_equal_offline_loop_every_predictor(sim_throws, name, svr_train):
+    """Every predictor through the quadruped MPC (the PID variants share its input path)."""
+    tol = 1e-9 if name in ("newton", "svr") else 2e-3
+    check_equal(name, "mpc", "quadruped", sim_throws, EKFConfig.preset("sim"), tol=tol, train=svr_train)
+
+
+@pytest.fixture(scope="module")
+def svr_train():
+    return generate(1, seed=11)
+
+
+def check_equal(name, ctrl_name, protocol_name, trajs, ekf, tol, train=None, smoothing=0.0):
+    protocol = load_protocol(protocol_name)
+    config = CatchConfig(plane_height=PLANE, target_smoothing=smoothing)
+    kwargs = {"train": train} if name == "svr" else {}
+    predictor = make_predictor(name, ekf=ekf, **kwargs)
+    rng = np.random.default_rng(0)
+    for traj, (case, start, ref) in zip(trajs, offline_commands(predictor, ctrl_name, protocol, trajs, config, ekf,
+                                                                rng), strict=True):
+        got, covered = catcher_commands(predictor, ctrl_name, protocol, traj, case, start, config, ekf)
+        assert covered >= case.ticks.size - 1, f"{traj.label}: catcher stopped early ({covered}/{case.ticks.size})"
+        np.testing.assert_allclose(got, ref[: got.shape[0]], atol=tol, rtol=0, err_msg=f"{name} {traj.label}")
+
+
+def test_catcher_equal_offline_with_target_smoothing(sim_throws):
+    check_equal("newton", "mpc", "quadruped", sim_throws, EKFConfig.preset("sim"), tol=1e-9, smoothing=0.05)
+
+
+def test_catcher_equal_offline_on_real_recordings(oipp_real):
+    """Real-format throws (y-up CSV, timing glitches): same commands as the offline loop."""
+    ds = load(oipp_real, "oipp-csv", plane_height=PLANE).dataset
+    trajs = [ds[i] for i in np.linspace(0, len(ds) - 1, 4).round().astype(int)]
+    for name in ("newton", "ekf-physics", "oipp-nae"):
+        check_equal(name, "mpc", "quadruped", trajs, EKFConfig(), tol=1e-9 if name != "oipp-nae" else 2e-3)
+
+
+def stream(catcher, traj, offset=0.0):
+    return [catcher.step(t + offset, p) for t, p in zip(traj.t, traj.p, strict=True)]
+
+
+def test_catcher_rearms_between_throws(sim_throws):
+    """Two throws streamed back to back: each is tracked, caught and ended; the second as by a fresh catcher."""
+    catcher = Catcher.from_names("newton", "pid", "paper")
+    catcher.reset(base_position=np.zeros(2))
+    first = stream(catcher, sim_throws[0])
+    between = catcher.base
+    offset = sim_throws[0].t[-1] + 1.0
+    second = stream(catcher, sim_throws[1], offset=offset)
+    for cmds in (first, second):
+        statuses = [c.status for c in cmds]
+        assert statuses[0] == TRACKING and DONE in statuses
+        assert statuses.index(CATCHING) == 14
+    assert first[0].throw == 1 and second[0].throw == 2 and catcher.throws == 2
+    assert np.array_equal(between[1], np.zeros(2))
+    fresh = Catcher.from_names("newton", "pid", "paper")
+    fresh.reset(base_position=between[0])
+    again = stream(fresh, sim_throws[1], offset=offset)
+    np.testing.assert_array_equal([c.velocity for c in again], [c.velocity for c in second])
+
+
+class Raising:
+    name = "raising"
+
+    def __init__(self, every: int) -> None:
+        self.every, self.calls = every, 0
+
+    def predict(self, obs, end, plane_height):
+        self.calls += 1
+        if self.calls % self.every == 0:
+            raise RuntimeError("boom")
+        if self.calls % self.every == 1:
+            return ImpactEstimate(np.full(3, np.nan), np.nan)
+        return ImpactEstimate(np.array([obs.p[end, 0] + 0.5, obs.p[end, 1], PLANE]), 0.4)
+
+    def predict_many(self, queries, plane_height):
+        raise NotImplementedError
+
+
+def limits_hold(cmds, robot):
+    for c in cmds:
+        assert np.isfinite(c.velocity).all()
+        assert np.linalg.norm(c.velocity) <= robot.max_speed + 1e-12
+
+
+@pytest.mark.parametrize("ctrl_name", ["pid", "mpc"])
+@pytest.mark.parametrize("protocol_name", ["paper", "quadruped"])
+def test_faults_never_stop_or_poison_the_catcher(sim_throws, ctrl_name, protocol_name):
+    protocol = load_protocol(protocol_name)
+    robot = robot_config(protocol)
+    traj = sim_throws[0]
+    rng = np.random.default_rng(1)
+    t, p = traj.t.copy(), traj.p.copy()
+    p[20] = np.nan  # missing frame
+    p[22] = [np.inf, 0, 1]  # infinite
+    p[24] = [1e3, 0, 1]  # absurd
+    p[30] += [5.0, 0, 0]  # outlier
+    catcher = Catcher(make_predictor("ekf-physics", ekf=EKFConfig.preset("sim")),
+                      make_controller(ctrl_name, robot, protocol), robot, CatcherConfig(ekf=EKFConfig.preset("sim")))
+    catcher.reset(base_position=traj.p[-1, :2] + rng.uniform(-0.5, 0.5, 2))
+    cmds = []
+    for k in range(traj.n):
+        cmds.append(catcher.step(t[k], p[k]))
+        if k == 26:
+            cmds.append(catcher.step(t[k], p[k]))  # duplicated stamp
+            cmds.append(catcher.step(t[k - 3], p[k - 3]))  # out of order
+    limits_hold(cmds, robot)
+    ev = catcher.events
+    assert ev["bad_sample"] == 3 and ev["stale_stamp"] == 2
+    assert DONE in [c.status for c in cmds]
+    # a predictor that raises or answers NaN, and NaN base states, on a measured base
+    catcher = Catcher(Raising(5), make_controller(ctrl_name, robot, protocol), robot)
+    cmds = []
+    for k in range(traj.n):
+        base = (np.full(2, np.nan), np.zeros(2)) if k == 40 else (np.zeros(2), np.zeros(2))
+        cmds.append(catcher.step(t[k], p[k], *base))
+    limits_hold(cmds, robot)
+    assert catcher.events["predictor_fault"] > 0 and catcher.events["predictor_nan"] > 0
+    assert catcher.events["bad_base"] == 1
+    assert any(c.status == CATCHING and np.linalg.norm(c.velocity) > 0 for c in cmds)
+
+
+class Failing:
+    name = "failing"
+
+    def reset(self, batch):
+        pass
+
+    def command(self, inp):
+        raise np.linalg.LinAlgError("solver failed")
+
+
+def test_controller_failure_gives_a_stop_command(sim_throws):
+    robot = robot_config(load_protocol("quadruped"))
+    catcher = Catcher(make_predictor("newton"), Failing(), robot)
+    catcher.reset(base_position=np.zeros(2))
+    cmds = stream(catcher, sim_throws[0])
+    assert catcher.events["controller_fault"] > 0
+    assert all(np.array_equal(c.velocity, np.zeros(2)) for c in cmds)
+
+
+def test_no_base_state_means_stand():
+    catcher = Catcher.from_names("newton", "pid", "paper")
+    t = np.arange(40) / 120
+    p = np.column_stack([t, 0 * t, 2.0 - t])
+    cmds = [catcher.step(tk, pk) for tk, pk in zip(t, p, strict=True)]
+    assert catcher.events["no_base"] == 40 - 14
+    assert all(np.array_equal(c.velocity, np.zeros(2)) for c in cmds)
+
+
+def test_timing_split_and_config_errors():
+    with pytest.raises(ValueError, match="history"):
+        CatcherConfig(history=1)
+    with pytest.raises(ValueError, match="max_gap"):
+        CatcherConfig(max_gap=float("nan"))
+    catcher = Catcher.from_names("ekf-physics", "mpc", "quadruped")
+    catcher.reset(base_position=np.zeros(2))
+    t = np.arange(40) / 120
+    p = np.column_stack([t, 0 * t, 2.0 - t])
+    cmd = [catcher.step(tk, pk) for tk, pk in zip(t, p, strict=True)][-1]
+    assert cmd.status == CATCHING and cmd.timing.predict_ms > 0 and cmd.timing.control_ms > 0
+    assert cmd.timing.total_ms >= cmd.timing.filter_ms + cmd.timing.predict_ms + cmd.timing.control_ms
+    assert cmd.cov is not None and cmd.cov.shape == (2, 2)
