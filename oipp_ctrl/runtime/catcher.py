@@ -26,7 +26,10 @@ Faults never stop or poison the catcher. Each is counted in :attr:`Catcher.event
 in the tick's :attr:`Command.events`:
 
 ``bad_sample`` (NaN, inf or farther than ``max_position`` from the origin: treated as a
-missing frame), ``stale_stamp`` (a stamp not after the previous one: the sample is ignored and
+missing frame), ``gated`` (a sample the filter's innovation gate rejected, e.g. an outlier),
+``frame_gap`` (one or more frames missing before this one: the filter bridges the gap),
+``bad_base`` (a non-finite or malformed measured base state: the last good one is used),
+``stale_stamp`` (a stamp not after the previous one: the sample is ignored and
 the last command repeated), ``gap`` (a stamp more than ``max_gap`` s after the previous one:
 the throw is dropped and a new one may start), ``filter_fault`` (the filter raised or became
 non-finite: the throw is dropped), ``predictor_fault`` / ``predictor_nan`` (the previous
@@ -259,9 +262,12 @@ class Catcher:
         if z.shape != (3,) or not np.isfinite(z).all() or float(np.abs(z).max()) > self.config.max_position:
             events.append("bad_sample")
             z = np.full(3, np.nan)
-        if self.status in (TRACKING, CATCHING) and self._t is not None and t - self._t > self.config.max_gap:
-            events.append("gap")
-            self._end_throw(IDLE)
+        if self.status in (TRACKING, CATCHING) and self._t is not None:
+            if t - self._t > self.config.max_gap:
+                events.append("gap")
+                self._end_throw(IDLE)
+            elif t - self._t > 1.5 * self.robot.dt:
+                events.append("frame_gap")
         valid = bool(np.isfinite(z).all())
         if self.status in (IDLE, DONE) and valid and z[2] > self.config.plane_height:
             self._start_throw(t)
@@ -274,6 +280,8 @@ class Catcher:
         if post is None:
             return self._finish(t, self._zero, events, t0, t2 - t1, 0, 0)
         self._n += 1
+        if valid and not post.accepted:
+            events.append("gated")
         h = self.config.plane_height
         if post.accepted and z[2] <= h < self._z_last:
             self._end_throw(DONE)

@@ -199,7 +199,10 @@ def run_replay(args) -> int:
     protocol = load_protocol(args.protocol)
     robot = robot_config(protocol)
     config, _ = catch_config(protocol, _plane(args), args.seed)
-    trajs = back_to_back(_pick_throws(args, config))
+    wire = None
+    if args.transport == "ros2":
+        from oipp_ctrl.runtime.ros2 import wire_stamp as wire
+    trajs = back_to_back(_pick_throws(args, config), wire=wire)
     cases = [prepare_case(tr, "replay", config) for tr in trajs]
     if not cases:
         raise SystemExit("replay: no usable throws (none crosses the plane after the history)")

@@ -19,6 +19,7 @@ bursts), outliers of 1-5 m, jittered stamps.
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -97,16 +98,21 @@ class ThrowReplay:
     """Faults injected into this throw."""
 
 
-def _wait_command(endpoint: SourceEndpoint, seq: int, until: float, got: dict[int, CommandMsg]) -> CommandMsg | None:
-    """Poll until the command answering ``seq`` arrived or ``until`` (perf_counter) passed."""
-    while seq not in got:
+def _wait_command(endpoint: SourceEndpoint, stamp: float, until: float,
+                  got: dict[float, CommandMsg]) -> CommandMsg | None:
+    """Poll until the command answering the sample stamped ``stamp`` arrived or ``until`` (perf_counter) passed.
+
+    Commands are paired with samples by stamp: every transport echoes it (ROS 2 carries no
+    sequence number), and the replayed stamps are exactly representable on the wire.
+    """
+    while stamp not in got:
         left = until - time.perf_counter()
         if left <= 0:
             return None
         for msg in endpoint.poll(min(left, 0.002)):
             if isinstance(msg, CommandMsg):
-                got[msg.seq] = msg
-    return got[seq]
+                got[msg.stamp] = msg
+    return got[stamp]
 
 
 def replay_throw(endpoint: SourceEndpoint, traj: Trajectory, case: ThrowCase, start: np.ndarray,
@@ -119,8 +125,8 @@ def replay_throw(endpoint: SourceEndpoint, traj: Trajectory, case: ThrowCase, st
     last_tick = int(case.ticks[-1])
     path = [base.position[0].copy()]
     u = np.zeros((1, 2))
-    got: dict[int, CommandMsg] = {}
-    published: dict[int, float] = {}
+    got: dict[float, CommandMsg] = {}
+    published: dict[float, float] = {}
     late, t_wall0 = 0, time.perf_counter()
     for k in range(traj.n):
         due_next = t_wall0 + (traj.t[min(k + 1, traj.n - 1)] - traj.t[0]) / rate if rate > 0 else None
@@ -130,10 +136,10 @@ def replay_throw(endpoint: SourceEndpoint, traj: Trajectory, case: ThrowCase, st
         seq = seq0 + k
         if sent[k]:
             endpoint.publish_base(stamps[k], base.position[0], base.velocity[0])
-            published[seq] = time.perf_counter()
+            published[stamps[k]] = time.perf_counter()
             endpoint.publish_sample(stamps[k], pos[k], seq)
             until = due_next if due_next is not None else time.perf_counter() + timeout
-            msg = _wait_command(endpoint, seq, until, got) if k <= last_tick else None
+            msg = _wait_command(endpoint, stamps[k], until, got) if k <= last_tick else None
             if msg is not None:
                 u = msg.velocity[None].astype(float)
             elif k <= last_tick:
@@ -143,8 +149,8 @@ def replay_throw(endpoint: SourceEndpoint, traj: Trajectory, case: ThrowCase, st
             path.append(base.position[0].copy())
         if k >= last_tick + 3:  # past the crossing: the catcher has seen the throw end
             break
-    for seq in published:  # the answers to the samples past the last tick
-        if _wait_command(endpoint, seq, time.perf_counter() + 0.05, got) is None:
+    for stamp in published:  # the answers to the samples past the last tick
+        if _wait_command(endpoint, stamp, time.perf_counter() + 0.05, got) is None:
             break
     latency = [(got[s].received - published[s]) * 1e3 for s in published if s in got]
     frac = np.clip((case.t_impact - case.t_ticks[-1]) / robot.dt, 0.0, 1.0)
@@ -153,15 +159,20 @@ def replay_throw(endpoint: SourceEndpoint, traj: Trajectory, case: ThrowCase, st
                        sum(s not in got for s in published), injected)
 
 
-def back_to_back(trajs: list[Trajectory], pause: float = 0.5) -> list[Trajectory]:
+def back_to_back(trajs: list[Trajectory], pause: float = 0.5,
+                 wire: Callable[[float], float] | None = None) -> list[Trajectory]:
     """The throws on one clock: throw i's stamps continue ``pause`` s after throw i-1's last one.
 
-    The replay streams these stamps and the offline reference is computed on them too, so
-    both see bitwise the same inputs.
+    ``wire`` rounds a stamp to what the transport delivers (ROS 2: whole nanoseconds), so the
+    stamps stream unchanged. The replay streams these stamps and the offline reference is
+    computed on them too: both see bitwise the same inputs.
     """
     out, end = [], 0.0
     for traj in trajs:
-        shifted = traj.evolve(t=traj.t - traj.t[0] + end)
+        t = traj.t - traj.t[0] + end
+        if wire is not None:
+            t = np.array([wire(float(s)) for s in t])
+        shifted = traj.evolve(t=t)
         out.append(shifted)
         end = shifted.t[-1] + pause
     return out

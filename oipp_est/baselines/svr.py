@@ -16,7 +16,10 @@ Choices the papers leave open (all in :class:`SVRConfig`):
 - training samples are subsampled (seeded) to ``max_samples`` so that the grid search
   fits within about a minute on two cores;
 - prediction evaluates the RBF expansions in numpy on all queries at once (exactly the
-  sklearn decision function), RK4 with ``step``.
+  sklearn decision function), RK4 with ``step``. The three axes' support vectors are
+  subsets of the same training samples: axes of equal ``gamma`` share one kernel evaluation
+  per distinct support vector (:class:`MergedField`), which is the same sum to round-off.
+  :meth:`SVRPredictor.rollout_single` is the one-state fast path of the online loop.
 """
 
 from __future__ import annotations
@@ -94,6 +97,81 @@ class AxisModel:
     C: float
 
 
+@dataclass(frozen=True)
+class MergedField:
+    """The three axes' RBF expansions as one: distinct support vectors with a column of dual
+    coefficients per axis (0 where an axis does not use the vector), grouped by ``gamma``.
+
+    ``a_std = exp(-gamma_i max(|X - s_i|^2, 0)) @ alpha + intercept`` at the standardised input X,
+    ``a = a_std * y_scale + y_mean``, m/s^2.
+
+    Attributes
+    ----------
+    support : (M, 6) float
+        Distinct support vectors of each gamma group, standardised.
+    sq_norm : (M,) float
+        Their squared norms.
+    neg_gamma : (M,) float
+        ``-gamma`` of each vector's group, 1/std^2.
+    alpha : (M, 3) float
+        Dual coefficients per axis.
+    intercept : (3,) float
+        Per-axis intercepts, standardised.
+    x_mean, x_scale : (6,) float
+        Input standardisation ``X = (x - x_mean) / x_scale``.
+    y_mean, y_scale : (3,) float
+        Target standardisation.
+    exponent : (M, 8) float, Fortran order
+        ``[2 gamma s_i, -gamma, -gamma |s_i|^2]``: ``exponent @ [X, |X|^2, 1]`` is the kernel
+        exponent ``-gamma |X - s_i|^2`` in one matrix-vector product (the one-state path).
+    alpha_t : (3, M) float
+        ``alpha`` transposed, contiguous.
+    """
+
+    support: np.ndarray
+    sq_norm: np.ndarray
+    neg_gamma: np.ndarray
+    alpha: np.ndarray
+    intercept: np.ndarray
+    x_mean: np.ndarray
+    x_scale: np.ndarray
+    y_mean: np.ndarray
+    y_scale: np.ndarray
+    exponent: np.ndarray
+    alpha_t: np.ndarray
+
+    @classmethod
+    def build(cls, axes: Sequence[AxisModel], x_scaler: StandardScaler, y_scaler: StandardScaler) -> MergedField:
+        """Merge three fitted axes and the scalers (``StandardScaler.transform`` arithmetic)."""
+        support, alpha, gamma = [], [], []
+        for g in dict.fromkeys(ax.gamma for ax in axes):
+            ks = [k for k, ax in enumerate(axes) if ax.gamma == g]
+            rows, inverse = np.unique(np.concatenate([axes[k].support for k in ks]), axis=0, return_inverse=True)
+            inverse = inverse.ravel()
+            coef = np.zeros((rows.shape[0], len(axes)))
+            lo = 0
+            for k in ks:
+                n = axes[k].alpha.size
+                np.add.at(coef[:, k], inverse[lo : lo + n], axes[k].alpha)
+                lo += n
+            support.append(rows)
+            alpha.append(coef)
+            gamma.append(np.full(rows.shape[0], g))
+        S, A, G = np.concatenate(support), np.concatenate(alpha), np.concatenate(gamma)
+        sq = (S**2).sum(1)
+        exponent = np.asfortranarray(np.column_stack([2.0 * G[:, None] * S, -G, -G * sq]))
+
+        def stats(scaler: StandardScaler, n: int) -> tuple[np.ndarray, np.ndarray]:
+            mean = scaler.mean_ if scaler.with_mean else np.zeros(n)
+            scale = scaler.scale_ if scaler.with_std else np.ones(n)
+            return np.asarray(mean, dtype=float), np.asarray(scale, dtype=float)
+
+        x_mean, x_scale = stats(x_scaler, S.shape[1])
+        y_mean, y_scale = stats(y_scaler, len(axes))
+        return cls(S, sq, -G, A, np.array([ax.intercept for ax in axes]), x_mean, x_scale, y_mean, y_scale,
+                   exponent, np.ascontiguousarray(A.T))
+
+
 class SVRPredictor:
     """SVR acceleration field integrated to the plane (see the module docstring).
 
@@ -106,6 +184,9 @@ class SVRPredictor:
                  config: SVRConfig, ekf: EKFConfig | None = None) -> None:
         self.x_scaler, self.y_scaler, self.axes = x_scaler, y_scaler, tuple(axes)
         self.config, self.ekf = config, ekf
+        self.field = MergedField.build(self.axes, x_scaler, y_scaler)
+        self._x_mean, self._x_scale = self.field.x_mean.tolist(), self.field.x_scale.tolist()
+        self._y_affine = (self.field.intercept.tolist(), self.field.y_scale.tolist(), self.field.y_mean.tolist())
 
     @classmethod
     def fit(cls, train: Dataset, val: Dataset | None = None, config: SVRConfig | None = None,
@@ -150,12 +231,29 @@ class SVRPredictor:
 
     def acceleration(self, state: np.ndarray) -> np.ndarray:
         """Learned acceleration (B, 3), m/s^2, at states [p, v] (B, 6)."""
-        X = self.x_scaler.transform(state)
-        out = np.empty((state.shape[0], 3))
-        for k, ax in enumerate(self.axes):
-            d2 = (X**2).sum(1)[:, None] - 2.0 * X @ ax.support.T + (ax.support**2).sum(1)[None, :]
-            out[:, k] = np.exp(-ax.gamma * np.maximum(d2, 0.0)) @ ax.alpha + ax.intercept
-        return self.y_scaler.inverse_transform(out)
+        f = self.field
+        X = (np.asarray(state, dtype=float) - f.x_mean) / f.x_scale
+        d2 = (X**2).sum(1)[:, None] - 2.0 * X @ f.support.T + f.sq_norm[None, :]
+        out = np.exp(f.neg_gamma * np.maximum(d2, 0.0)) @ f.alpha + f.intercept
+        return out * f.y_scale + f.y_mean
+
+    def _acceleration_single(self, x: list[float], work: np.ndarray) -> list[float]:
+        """:meth:`acceleration` of one state [p, v] (list of 6 floats), m/s^2, equal to round-off.
+
+        ``work`` is a (M,) float scratch array for the kernel values.
+        """
+        f = self.field
+        p0, p1, p2, v0, v1, v2 = x
+        m0, m1, m2, m3, m4, m5 = self._x_mean
+        s0, s1, s2, s3, s4, s5 = self._x_scale
+        X0, X1, X2 = (p0 - m0) / s0, (p1 - m1) / s1, (p2 - m2) / s2
+        X3, X4, X5 = (v0 - m3) / s3, (v1 - m4) / s4, (v2 - m5) / s5
+        sq = X0 * X0 + X1 * X1 + X2 * X2 + X3 * X3 + X4 * X4 + X5 * X5
+        np.dot(f.exponent, np.array((X0, X1, X2, X3, X4, X5, sq, 1.0)), out=work)
+        np.exp(work, out=work)  # the batch's clip of |X - s_i|^2 at 0 only removes round-off: left out
+        a0, a1, a2 = np.dot(f.alpha_t, work).tolist()
+        (b0, b1, b2), (t0, t1, t2), (c0, c1, c2) = self._y_affine
+        return [(a0 + b0) * t0 + c0, (a1 + b1) * t1 + c1, (a2 + b2) * t2 + c2]
 
     def _rollout(self, s: np.ndarray, plane_height: float) -> tuple[np.ndarray, np.ndarray]:
         h = self.config.step
@@ -186,6 +284,66 @@ class SVRPredictor:
         if todo.size:
             points[todo], tti[todo] = parabola_impact(s[todo, :3], s[todo, 3:6], plane_height)
         return points, tti
+
+    def rollout_single(self, s: np.ndarray, plane_height: float) -> tuple[np.ndarray, float]:
+        """The rollout of one state to the plane (fast path for the online loop).
+
+        The RK4 arithmetic of the batched rollout on Python floats, with one matrix-vector
+        product, one ``exp`` and one product with the dual coefficients per field evaluation
+        (:class:`MergedField`); equal to the batched rollout to round-off.
+
+        Parameters
+        ----------
+        s : (6,) float
+            State [p, v], m and m/s.
+        plane_height : float
+            Plane height h, m.
+
+        Returns
+        -------
+        point : (3,) float
+            Impact point, m (z = h); a state at or below the plane gives its own horizontal
+            position, and a path that has not crossed within the horizon the ballistic parabola's.
+        time_to_impact : float
+            Time to impact, s.
+        """
+        x = np.asarray(s, dtype=float).tolist()
+        if len(x) != 6:
+            raise ValueError(f"rollout_single: state of length 6 expected, got {len(x)}")
+        h = float(plane_height)
+        if x[2] <= h:
+            return np.array([x[0], x[1], h]), 0.0
+        step = self.config.step
+        half, sixth = 0.5 * step, step / 6.0
+        acc, work = self._acceleration_single, np.empty(self.field.support.shape[0])
+        cur = x
+        for i in range(int(np.ceil(self.config.horizon / step))):
+            k1 = cur[3:] + acc(cur, work)
+            x2 = [c + half * k for c, k in zip(cur, k1, strict=True)]
+            k2 = x2[3:] + acc(x2, work)
+            x3 = [c + half * k for c, k in zip(cur, k2, strict=True)]
+            k3 = x3[3:] + acc(x3, work)
+            x4 = [c + step * k for c, k in zip(cur, k3, strict=True)]
+            k4 = x4[3:] + acc(x4, work)
+            nxt = [c + sixth * (a + 2 * b + 2 * d + e) for c, a, b, d, e in zip(cur, k1, k2, k3, k4, strict=True)]
+            if nxt[2] <= h:
+                w = (cur[2] - h) / (cur[2] - nxt[2])
+                point = np.array([cur[0] + w * (nxt[0] - cur[0]), cur[1] + w * (nxt[1] - cur[1]), h])
+                return point, (i + w) * step
+            cur = nxt
+        points, tti = parabola_impact(np.array([x[:3]]), np.array([x[3:]]), h)
+        return points[0], float(tti[0])
+
+    def predict_state(self, s: np.ndarray, plane_height: float) -> ImpactEstimate:
+        """Impact estimate of one filtered state [p, v] (6,) (the online loop's fast path).
+
+        Returns
+        -------
+        ImpactEstimate
+            Point (3,) m and time to impact s (:meth:`rollout_single`), no covariance.
+        """
+        point, tti = self.rollout_single(s, plane_height)
+        return ImpactEstimate(point, tti)
 
     def predict_many(self, queries: Sequence[Query], plane_height: float) -> ImpactBatch:
         """Impact estimates of many queries from their EKF states [p, v] at ``end``."""

@@ -51,25 +51,26 @@ def offline_commands(predictor, ctrl_name, protocol, trajs, config, ekf, rng):
         start = case.impact + rng.uniform(-0.5, 0.5, 2)
         rec = Recorder(make_controller(ctrl_name, robot, protocol))
         simulate_throw(case, pred, rec, robot, start[None])
-        out.append((case, start, np.array(rec.commands)))
+        out.append((case, start, np.array(rec.commands), pred.points))
     return out
 
 
 def catcher_commands(predictor, ctrl_name, protocol, traj, case, start, config, ekf):
-    """The catcher's commands at the offline ticks of one throw (simulated base from ``start``)."""
+    """The catcher's commands and targets at the offline ticks of one throw (simulated base from ``start``)."""
     robot = robot_config(protocol)
     catcher = Catcher(predictor, make_controller(ctrl_name, robot, protocol), robot,
                       CatcherConfig(plane_height=config.plane_height, history=config.history,
                                     target_smoothing=config.target_smoothing, ekf=ekf))
     catcher.reset(base_position=start)
-    got = {}
+    got, points = {}, {}
     for k in range(traj.n):
         cmd = catcher.step(traj.t[k], traj.p[k])
         if cmd.status == CATCHING:
-            got[k] = cmd.velocity
+            got[k], points[k] = cmd.velocity, cmd.impact[:2]
         if cmd.status == DONE:
             break
-    return np.array([got[k] for k in case.ticks if k in got]), sum(k in got for k in case.ticks)
+    ticks = [k for k in case.ticks if k in got]
+    return np.array([got[k] for k in ticks]), len(ticks), np.array([points[k] for k in ticks])
 
 
 CLASSICAL = ["newton", "ekf-physics"]
@@ -80,14 +81,27 @@ LEARNED = ["nae", "dpe", "oipp-nae", "oipp-dpe", "oipp-nae-fc", "oipp-nae-tr", "
 @pytest.mark.parametrize("protocol_name", ["paper", "quadruped"])
 def test_catcher_commands_equal_offline_loop_ekf_physics(sim_throws, ctrl_name, protocol_name):
     """EKF-physics with every controller under both protocols: the same commands to 1e-9."""
-    check_equal("ekf-physics", ctrl_name, protocol_name, sim_throws, EKFConfig.preset("sim"), tol=1e-9)
+    check_equal("ekf-physics", ctrl_name, protocol_name, sim_throws, EKFConfig.preset("sim"), tol=1e-9,
+                point_tol=1e-9)
 
 
 @pytest.mark.parametrize("name", ["newton", "svr"] + LEARNED)
 def test_catcher_commands_equal_offline_loop_every_predictor(sim_throws, name, svr_train):
-    """Every predictor through the quadruped MPC (the PID variants share its input path)."""
-    tol = 1e-9 if name in ("newton", "svr") else 2e-3
-    check_equal(name, "mpc", "quadruped", sim_throws, EKFConfig.preset("sim"), tol=tol, train=svr_train)
+    """Every predictor through the quadruped PID: its online predictions and the commands equal the offline ones.
+
+    Classical predictions agree to round-off (commands to 1e-9); the learned ones to float32
+    round-off (1e-4 m), which the PID's gain carries into the command.
+    """
+    tol = 1e-9 if name in ("newton", "svr") else 1e-3
+    check_equal(name, "pid", "quadruped", sim_throws, EKFConfig.preset("sim"), tol=tol, train=svr_train,
+                point_tol=1e-9 if name in ("newton", "svr") else 1e-4)
+
+
+@pytest.mark.parametrize("name", ["svr", "oipp-nae", "oipp-dpe"])
+def test_catcher_commands_close_to_offline_loop_with_mpc(sim_throws, name, svr_train):
+    """With the MPC, predictions equal to round-off give commands equal to OSQP's tolerance:
+    the solver's termination test turns 1e-14 input differences into up to ~1e-5 m/s."""
+    check_equal(name, "mpc", "quadruped", sim_throws, EKFConfig.preset("sim"), tol=5e-3, train=svr_train)
 
 
 @pytest.fixture(scope="module")
@@ -95,15 +109,17 @@ def svr_train():
     return generate(1, seed=11)
 
 
-def check_equal(name, ctrl_name, protocol_name, trajs, ekf, tol, train=None, smoothing=0.0):
+def check_equal(name, ctrl_name, protocol_name, trajs, ekf, tol, train=None, smoothing=0.0, point_tol=None):
     protocol = load_protocol(protocol_name)
     config = CatchConfig(plane_height=PLANE, target_smoothing=smoothing)
     kwargs = {"train": train} if name == "svr" else {}
     predictor = make_predictor(name, ekf=ekf, **kwargs)
     rng = np.random.default_rng(0)
-    for traj, (case, start, ref) in zip(trajs, offline_commands(predictor, ctrl_name, protocol, trajs, config, ekf,
-                                                                rng), strict=True):
-        got, covered = catcher_commands(predictor, ctrl_name, protocol, traj, case, start, config, ekf)
+    offline = offline_commands(predictor, ctrl_name, protocol, trajs, config, ekf, rng)
+    for traj, (case, start, ref, ref_points) in zip(trajs, offline, strict=True):
+        got, covered, points = catcher_commands(predictor, ctrl_name, protocol, traj, case, start, config, ekf)
+        if point_tol is not None:
+            np.testing.assert_allclose(points, ref_points[: points.shape[0]], atol=point_tol, rtol=0)
         assert covered >= case.ticks.size - 1, f"{traj.label}: catcher stopped early ({covered}/{case.ticks.size})"
         np.testing.assert_allclose(got, ref[: got.shape[0]], atol=tol, rtol=0, err_msg=f"{name} {traj.label}")
 

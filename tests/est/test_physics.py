@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from oipp_est.baselines.physics import PhysicsConfig, PhysicsPredictor, rollout_to_plane
-from oipp_est.ekf import EKFConfig, observe
+from oipp_est.baselines.physics import PhysicsConfig, PhysicsPredictor, rollout_single, rollout_to_plane
+from oipp_est.ekf import EKFConfig, observe, run_filter
 from oipp_est.impact import path_impact
 from oipp_est.types import DT
 from tests.est.helpers import P0, PLANE, V0, drag_throw, parabola, parabola_impact, trajectory
@@ -80,3 +80,88 @@ def test_many_equals_single_and_state_below_plane(rng):
     assert np.allclose(low.points[0], [1.0, 2.0, PLANE]) and low.time_to_impact[0] == 0.0
     with pytest.raises(IndexError):
         pred.predict(obs, t.size + 3, PLANE)
+
+
+def _assert_single_equals_batched(x, P, config, plane=PLANE):
+    """rollout_single of one state equals the batched rollout of that state alone to 1e-9."""
+    batch = rollout_to_plane(x[None], None if P is None else P[None], plane, config)
+    point, tti, cov = rollout_single(x, P, plane, config)
+    np.testing.assert_allclose(point, batch.points[0], rtol=0, atol=1e-9)
+    assert abs(tti - batch.time_to_impact[0]) <= 1e-9
+    if P is None:
+        assert cov is None
+    else:
+        assert cov.shape == (2, 2)
+        np.testing.assert_allclose(cov, batch.cov[0], rtol=0, atol=1e-9)  # NaN where the batch's is NaN
+    return point, tti, cov
+
+
+def _filtered_throws(rng, n_throws=3):
+    """Filter runs of a few noisy drag-plus-lift throws (every tick, the first at rest included)."""
+    cfg = EKFConfig.preset("sim")
+    runs = []
+    for kd, lift in zip((0.1, 0.3, 0.0), ((0.0, 0.05, 0.1), (0.05, -0.05, 0.0), (0.0, 0.0, 0.0)), strict=True):
+        v0 = V0 + rng.uniform(-0.5, 0.5, 3)
+        p, _ = drag_throw(kd, n=130, v0=v0, lift=lift)
+        t = np.arange(p.shape[0]) * DT
+        runs.append(run_filter(t, p + 0.002 * rng.standard_normal(p.shape), cfg))
+    return PhysicsConfig(ekf=cfg), runs[:n_throws]
+
+
+def test_single_rollout_equals_batched_over_every_tick(rng):
+    config, runs = _filtered_throws(rng)
+    n_below = 0
+    for run in runs:
+        assert np.all(run.x[0, 3:6] == 0.0)  # the first tick rolls out from rest
+        for x, P in zip(run.x, run.P, strict=True):
+            _, tti, cov = _assert_single_equals_batched(x, P, config)
+            _assert_single_equals_batched(x, None, config)
+            if tti == 0.0:
+                n_below += 1
+                assert np.isnan(cov).all()
+            else:
+                assert np.isfinite(cov).all()
+    assert n_below > 0  # the last ticks of each throw are below the plane
+
+
+def test_single_rollout_clipping_horizon_and_plane_cases(rng):
+    config, runs = _filtered_throws(rng, 1)
+    x, P = runs[0].x[40], runs[0].P[40]
+    for kd in (-5.0, 50.0, np.inf):  # clipped to [0, max_drag]
+        xc = x.copy()
+        xc[6] = kd
+        _assert_single_equals_batched(xc, P, config)
+    xc = x.copy()
+    xc[7:10] = (30.0, -20.0, 5.0)  # lift norm clipped to max_lift
+    _assert_single_equals_batched(xc, P, config)
+    low = np.array([1.0, 2.0, 0.2, 1.0, 0.0, -1.0, 0.0, 0.0, 0.0, 0.0])
+    point, tti, cov = _assert_single_equals_batched(low, P, config)
+    assert np.allclose(point, [1.0, 2.0, PLANE]) and tti == 0.0 and np.isnan(cov).all()
+    # parabola fallback past the horizon: the steps the batch takes to cross, then a horizon just
+    # short of them (fallback, cov NaN) and just long enough (crossing, cov finite)
+    _, tti, _ = _assert_single_equals_batched(x, P, config)
+    steps = int(np.ceil(tti / config.step))  # the crossing is in step number `steps` (1-based)
+    for extra, finite in ((-1.5, False), (-0.5, True)):
+        short = PhysicsConfig(ekf=config.ekf, horizon=(steps + extra) * config.step)
+        _, _, cov = _assert_single_equals_batched(x, P, short)
+        assert np.isfinite(cov).all() == finite
+    high = np.array([0.0, 0.0, 50.0, 1.0, 0.5, 2.0, 0.1, 0.0, 0.0, 0.0])  # > 3 s to fall
+    _, _, cov = _assert_single_equals_batched(high, P, config)
+    assert np.isnan(cov).all()
+
+
+def test_predict_state_equals_predict(rng):
+    p, _ = drag_throw(0.2)
+    t = np.arange(p.shape[0]) * DT
+    obs = observe(trajectory(t, p + 0.002 * rng.standard_normal(p.shape)))
+    pred = PhysicsPredictor()
+    for end in (10, 50, 90):
+        ref = pred.predict(obs, end, PLANE)
+        x, P = pred.filtered_states([(obs, end)])
+        est = pred.predict_state(x[0], P[0], PLANE)
+        np.testing.assert_allclose(est.point, ref.point, rtol=0, atol=1e-9)
+        np.testing.assert_allclose(est.cov, ref.cov, rtol=0, atol=1e-9)
+        assert est.time_to_impact == pytest.approx(ref.time_to_impact, abs=1e-9)
+    assert pred.predict_state(x[0], None, PLANE).cov is None
+    with pytest.raises(ValueError):
+        rollout_single(np.zeros(6), None, PLANE, pred.config)

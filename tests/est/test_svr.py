@@ -2,9 +2,13 @@
 
 from __future__ import annotations
 
-import numpy as np
+from dataclasses import replace
 
-from oipp_est.baselines.svr import SVRConfig, SVRPredictor
+import numpy as np
+import pytest
+
+from oipp_est.baselines.newton import parabola_impact as ballistic_impact
+from oipp_est.baselines.svr import AxisModel, SVRConfig, SVRPredictor
 from oipp_est.ekf import EKFConfig, observe
 from oipp_est.impact import path_impact
 from oipp_est.types import DT, GRAVITY, Dataset
@@ -50,3 +54,75 @@ def test_svr_on_pure_parabolas_hits_impact_within_1mm(rng):
         est = model.predict(obs, end, PLANE)
         assert np.linalg.norm(est.point - truth) < 1e-3
         assert abs(est.time_to_impact - (t_hit - t[end])) < 0.01
+
+
+def _reference_acceleration(model, state):
+    """The per-axis RBF expansions through the sklearn scalers (the sklearn decision functions)."""
+    X = model.x_scaler.transform(state)
+    out = np.empty((state.shape[0], 3))
+    for k, ax in enumerate(model.axes):
+        d2 = (X**2).sum(1)[:, None] - 2.0 * X @ ax.support.T + (ax.support**2).sum(1)[None, :]
+        out[:, k] = np.exp(-ax.gamma * np.maximum(d2, 0.0)) @ ax.alpha + ax.intercept
+    return model.y_scaler.inverse_transform(out)
+
+
+def _assert_single_equals_batched(model, s, plane=PLANE):
+    points, tti = model._rollout(s[None], plane)
+    point, t = model.rollout_single(s, plane)
+    np.testing.assert_allclose(point, points[0], rtol=0, atol=1e-9)
+    assert abs(t - tti[0]) <= 1e-9
+    return point, t
+
+
+@pytest.fixture(scope="module")
+def drag_model():
+    rng = np.random.default_rng(7)
+    data = _throws(0.3, rng)
+    model = SVRPredictor.fit(Dataset(tuple(tr for tr, _ in data[:10])), None, SMALL)
+    return model, [observe(tr) for tr, _ in data[10:]]
+
+
+def test_merged_field_equals_the_per_axis_expansions(drag_model):
+    model, obs = drag_model
+    states = np.concatenate([o.states[:, :6] for o in obs])
+    assert model.field.support.shape[0] < sum(ax.support.shape[0] for ax in model.axes)  # shared vectors
+    np.testing.assert_allclose(model.acceleration(states), _reference_acceleration(model, states), rtol=0,
+                               atol=1e-12)
+    # axes of different gamma: each group keeps its own vectors
+    axes = [AxisModel(ax.support, ax.alpha, ax.intercept, ax.gamma * f, ax.C)
+            for ax, f in zip(model.axes, (1.0, 0.5, 1.0), strict=True)]
+    mixed = SVRPredictor(model.x_scaler, model.y_scaler, axes, model.config)
+    np.testing.assert_allclose(mixed.acceleration(states), _reference_acceleration(mixed, states), rtol=0,
+                               atol=1e-12)
+    for s in states[::10]:
+        _assert_single_equals_batched(mixed, s)
+
+
+def test_single_rollout_equals_batched_over_every_tick(drag_model):
+    model, obs = drag_model
+    n_below = 0
+    for o in obs:
+        for s in o.states[:, :6]:
+            _, t = _assert_single_equals_batched(model, s)
+            n_below += t == 0.0
+    assert n_below > 0
+    point, t = _assert_single_equals_batched(model, np.array([1.0, 2.0, 0.2, 1.0, 0.0, -1.0]))
+    assert np.allclose(point, [1.0, 2.0, PLANE]) and t == 0.0
+    est = model.predict_state(obs[0].states[30, :6], PLANE)
+    ref = model.predict(obs[0], 30, PLANE)
+    np.testing.assert_allclose(est.point, ref.point, rtol=0, atol=1e-9)
+    assert est.time_to_impact == pytest.approx(ref.time_to_impact, abs=1e-9)
+
+
+def test_single_rollout_past_the_horizon(drag_model):
+    model, obs = drag_model
+    s = obs[0].states[30, :6]
+    full, t = _assert_single_equals_batched(model, s)
+    parabola_point, _ = ballistic_impact(s[None, :3], s[None, 3:], PLANE)
+    assert np.linalg.norm(full - parabola_point[0]) > 1e-3  # the field is not the parabola
+    steps = int(np.ceil(t / model.config.step))  # the crossing is in step number `steps` (1-based)
+    for extra, expected in ((-1.5, parabola_point[0]), (-0.5, full)):  # just short of it, just long enough
+        short = SVRPredictor(model.x_scaler, model.y_scaler, model.axes,
+                             replace(model.config, horizon=(steps + extra) * model.config.step))
+        point, _ = _assert_single_equals_batched(short, s)
+        np.testing.assert_allclose(point, expected, rtol=0, atol=1e-12)

@@ -1,0 +1,101 @@
+"""``oipp replay`` into an ``oipp serve`` process on loopback: UDP and ROS 2, the JSON, faults."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+
+import numpy as np
+import pytest
+
+from oipp_ctrl.cli import main
+from oipp_ctrl.runtime.replay import Faults, back_to_back
+from oipp_est.data.store import save_dataset
+from oipp_est.types import Dataset
+from oipp_est.world.builtin import generate
+
+KEYS = {"throws", "trials", "success", "offline_success", "latency_ms", "deadline_misses", "dropped", "faults",
+        "catcher", "config"}
+RADII = ["0.05", "0.10", "0.15", "0.20"]
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def sim_folder(tmp_path_factory):
+    """Six simulated throws in the project format."""
+    ds = generate(1, seed=5)
+    out = tmp_path_factory.mktemp("sim")
+    save_dataset(Dataset(tuple(ds[i] for i in (0, 2, 4, 6, 8, 10)), "six"), out)
+    return out
+
+
+def run_replay(folder, tmp_path, *extra, predictor="ekf-physics", controller="pid"):
+    out = tmp_path / "replay.json"
+    args = ["replay", "--data", str(folder), "--format", "oipp", "--throws", "4", "--rate", "0",
+            "--predictor", predictor, "--controller", controller, "--protocol", "quadruped", "--json", str(out), *extra]
+    assert main(args) == 0
+    return json.loads(out.read_text())
+
+
+def udp_ports():
+    return ["--catcher-port", str(free_port()), "--source-port", str(free_port())]
+
+
+def test_udp_replay_matches_the_offline_loop(sim_folder, tmp_path):
+    res = run_replay(sim_folder, tmp_path, *udp_ports())
+    assert KEYS <= set(res)
+    assert res["throws"] == res["trials"] == 4
+    assert set(res["success"]) == set(res["offline_success"]) == set(RADII)
+    assert res["success"] == res["offline_success"]
+    assert res["max_miss_difference_m"] < 1e-9
+    assert res["dropped"] == 0
+    assert set(res["latency_ms"]) == {"median", "p99", "max"}
+    assert res["catcher"]["throws"] == 4 and res["catcher"]["samples"] > 4 * 15
+    assert res["config"]["transport"]["host"] == "127.0.0.1"
+
+
+def test_ros2_replay_matches_the_offline_loop(sim_folder, tmp_path):
+    pytest.importorskip("cyclonedds", reason="the ROS 2 transport needs the optional 'ros2' extra")
+    domain = 100 + os.getpid() % 100
+    res = run_replay(sim_folder, tmp_path, "--transport", "ros2", "--domain-id", str(domain))
+    assert res["throws"] == 4 and res["dropped"] == 0
+    assert res["success"] == res["offline_success"]
+    assert res["max_miss_difference_m"] < 1e-6  # stamps travel as whole nanoseconds
+
+
+def test_replay_with_faults_counts_them_and_keeps_catching(sim_folder, tmp_path):
+    res = run_replay(sim_folder, tmp_path, *udp_ports(), "--faults", "dropout=0.1,outliers=0.05,burst=2")
+    assert res["faults"]["dropped"] > 0 and res["faults"]["outliers"] > 0
+    events = res["catcher"]["events"]
+    assert events.get("frame_gap", 0) > 0 and events.get("gated", 0) > 0
+    assert res["success"]["0.20"] >= res["offline_success"]["0.20"] - 0.5
+
+
+def test_fault_spec_parsing_and_injection():
+    f = Faults.parse("dropout=0.2,outliers=0.1,jitter=0.001,burst=3")
+    assert (f.dropout, f.outliers, f.jitter, f.burst) == (0.2, 0.1, 0.001, 3)
+    assert Faults.parse(None) == Faults()
+    for bad in ("dropout", "drop=0.1", "dropout=x", "dropout=1.5", "burst=0"):
+        with pytest.raises(ValueError, match="--faults"):
+            Faults.parse(bad)
+    traj = generate(1, seed=5)[0]
+    stamps, pos, sent, counts = Faults(dropout=0.3, outliers=0.2, burst=2).apply(traj, np.random.default_rng(0))
+    assert counts["dropped"] == int((~sent).sum()) > 0
+    moved = np.linalg.norm(pos - traj.p, axis=1)
+    assert counts["outliers"] == int((moved > 0).sum()) > 0
+    assert moved[moved > 0].min() >= 1.0 - 1e-12 and moved.max() <= 5.0 + 1e-12
+    np.testing.assert_array_equal(stamps, traj.t)
+
+
+def test_back_to_back_puts_throws_on_one_clock():
+    ds = generate(1, seed=5)
+    shifted = back_to_back([ds[0], ds[1]], pause=0.5)
+    assert shifted[0].t[0] == 0.0
+    assert shifted[1].t[0] == pytest.approx(shifted[0].t[-1] + 0.5)
+    np.testing.assert_allclose(np.diff(shifted[1].t), np.diff(ds[1].t), atol=1e-12)
