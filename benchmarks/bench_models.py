@@ -1,15 +1,23 @@
 """Speed of the learned predictors on one CPU thread, against naive references in the same run.
 
-Measures (median of repeats, milliseconds):
-- OIPP-DPE prediction at batch 1 (DESIGN target <= 0.3 ms),
-- OIPP-NAE rollout of 120 steps at batch 1 (target <= 2 ms): ``torch.lstm_cell`` loop (ours)
+Measures (milliseconds):
+- OIPP-DPE prediction at batch 1 (target <= 0.3 ms),
+- OIPP-NAE rollout of 120 steps at batch 1: the torch model's ``torch.lstm_cell`` loop
   against stepping ``nn.LSTM`` one call per step (naive),
 - ``predict_many`` over 1,000 queries in one batched pass against a Python loop of ``predict``,
 - the shipped OIPP-NAE's ``predict_many`` over 8,000 queries in height-sorted chunks against
-  one chunk of all queries.
+  one chunk of all queries,
+- every shipped model's batch-1 ``predict`` (target <= 1.5 ms median), the torch predictor
+  against the numpy fast path (:func:`oipp_learn.fast_rollout.fast_predictor`), median and
+  p99 over every tick of a few simulated throws (samples 14 to the last above the plane,
+  states of the default ``EKFConfig()``; one predictor at a time over a throw's ticks, as in
+  the tick loop) with the largest difference of their impact points,
+- the shipped OIPP-NAE's 120-step rollout at batch 1 without a plane (target < 2 ms median):
+  naive ``nn.LSTM`` per step, the torch model and the fast path (median and p99, the three
+  in alternating blocks), and each shipped rollout model's torch model against its fast path.
 
-Run: ``python benchmarks/bench_models.py [--repeats N]``. Untrained weights (timing only),
-except the shipped checkpoint of the last line.
+Run: ``taskset -c 0 python benchmarks/bench_models.py [--repeats N] [--throws N] [--fast-only]``.
+Untrained weights (timing only) for the first four lines, the shipped checkpoints after.
 """
 
 from __future__ import annotations
@@ -20,10 +28,16 @@ import time
 import numpy as np
 import torch
 
+from oipp_est.data.loaders import load
+from oipp_est.ekf import observe
 from oipp_est.types import DT, GRAVITY, Observation
-from oipp_learn.models import build_model
+from oipp_learn.fast_rollout import fast_predictor
+from oipp_learn.models import MODEL_SPECS, build_model
 from oipp_learn.predictor import LearnedPredictor, load_predictor
-from oipp_learn.windows import Normalizer, WindowConfig
+from oipp_learn.windows import Normalizer, WindowConfig, history_from_states
+
+PLANE = 0.63
+"""Catching plane of the shipped models, m."""
 
 
 def median_ms(fn, repeats: int) -> float:
@@ -48,6 +62,64 @@ def naive_rollout(model, hist: torch.Tensor, steps: int) -> torch.Tensor:
     return torch.cat(preds, dim=1)
 
 
+def interleaved_ms(fns: dict, repeats: int, block: int = 10) -> dict[str, np.ndarray]:
+    """Wall times in ms of each of ``fns`` (name -> callable), ``repeats`` calls each.
+
+    The callables take turns in blocks of ``block`` consecutive calls (each block after one
+    untimed call): every one is timed with its own data in the caches, as a predictor called
+    tick after tick, and all see the same drift of a shared machine.
+    """
+    out: dict[str, list[float]] = {name: [] for name in fns}
+    for _ in range(-(-repeats // block)):
+        for name, fn in fns.items():
+            fn()
+            for _ in range(block):
+                t0 = time.perf_counter()
+                fn()
+                out[name].append(1e3 * (time.perf_counter() - t0))
+    return {name: np.asarray(t) for name, t in out.items()}
+
+
+def sim_throws(n: int) -> list[Observation]:
+    """``n`` simulated throws spread over the built-in dataset, filtered with the default ``EKFConfig()``."""
+    trajs = load(None, "sim", plane_height=PLANE).dataset.trajectories
+    return [observe(trajs[int(i)]) for i in np.linspace(0, len(trajs) - 1, n).round()]
+
+
+def predict_ticks(name: str, throws: list[Observation]) -> dict[str, np.ndarray]:
+    """Batch-1 ``predict`` times (ms) of one shipped model over every tick, torch and fast path.
+
+    As in the tick loop, one predictor answers all ticks of a throw in turn; the two run
+    throw by throw, alternating which goes first. ``diff``: largest impact point difference
+    per tick, m.
+    """
+    learned = load_predictor(name)
+    paths = {"torch": learned, "fast": fast_predictor(learned)}
+    times: dict[str, list[float]] = {key: [] for key in paths}
+    diff: list[float] = []
+    for pred in paths.values():
+        pred.predict(throws[0], 20, PLANE)  # warm-up (first-call costs)
+    for i, obs in enumerate(throws):
+        last = int(np.nonzero(obs.states[:, 2] > PLANE)[0].max())
+        ticks = range(14, last + 1)
+        points = {}
+        for key in sorted(paths, reverse=i % 2 == 1):
+            pts = []
+            for end in ticks:
+                t0 = time.perf_counter()
+                est = paths[key].predict(obs, end, PLANE)
+                times[key].append(1e3 * (time.perf_counter() - t0))
+                pts.append(est.point)
+            points[key] = np.asarray(pts)
+        diff.extend(np.abs(points["fast"] - points["torch"]).max(axis=1))
+    return {key: np.asarray(val) for key, val in times.items()} | {"diff": np.asarray(diff)}
+
+
+def stats(ms: np.ndarray) -> str:
+    """``median / p99`` of times in ms."""
+    return f"{np.median(ms):7.3f} / {np.percentile(ms, 99):7.3f}"
+
+
 def flight(n: int = 130) -> Observation:
     """A ballistic flight's exact states (queries for predict_many)."""
     t = np.arange(n) * DT
@@ -60,19 +132,29 @@ def flight(n: int = 130) -> Observation:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=30)
+    parser.add_argument("--throws", type=int, default=3, help="simulated throws of the per-tick predict timing")
+    parser.add_argument("--rollout-repeats", type=int, default=200, help="repeats of the 120-step rollouts")
+    parser.add_argument("--fast-only", action="store_true", help="only the shipped models' batch-1 sections")
     args = parser.parse_args()
     torch.set_num_threads(1)
+    if not args.fast_only:
+        batched(args)
+    fast_paths(args)
+
+
+def batched(args: argparse.Namespace) -> None:
+    """The untrained models' batch-1 timings and the batched ``predict_many`` sections."""
     norm = Normalizer(np.zeros(9), np.ones(9), np.zeros(3), np.ones(3), 0.5, 0.2)
     torch.manual_seed(0)
     dpe, nae = build_model("oipp-dpe", norm).eval(), build_model("oipp-nae", norm).eval()
     h1 = torch.randn(1, 15, 9)
     with torch.inference_mode():
         t_dpe = median_ms(lambda: dpe.direct(h1), args.repeats)
-        t_fast = median_ms(lambda: nae.rollout(h1, 120), args.repeats)
+        t_torch = median_ms(lambda: nae.rollout(h1, 120), args.repeats)
         t_naive = median_ms(lambda: naive_rollout(nae, h1, 120), args.repeats)
     print(f"OIPP-DPE prediction, batch 1:          {t_dpe:8.3f} ms   (target <= 0.3 ms)")
-    print(f"OIPP-NAE rollout 120 steps, batch 1:   {t_fast:8.3f} ms   (target <= 2 ms)")
-    print(f"  naive nn.LSTM per step:              {t_naive:8.3f} ms   ratio naive/ours {t_naive / t_fast:5.1f}x")
+    print(f"OIPP-NAE rollout 120 steps, batch 1, torch model: {t_torch:8.3f} ms")
+    print(f"  naive nn.LSTM per step:              {t_naive:8.3f} ms   ratio naive/torch {t_naive / t_torch:5.1f}x")
     window = WindowConfig(max_future=120)
     obs = flight()
     queries = [(obs, int(e)) for e in np.random.default_rng(0).integers(14, 100, 1000)]
@@ -95,6 +177,42 @@ def main() -> None:
     t_sorted = median_ms(lambda: shipped.predict_many(many, 0.63), reps)
     print(f"shipped OIPP-NAE predict_many, {len(many)} queries: sorted chunks of 1024 {t_sorted:8.1f} ms   "
           f"one chunk {t_one:8.1f} ms   ratio {t_one / t_sorted:5.1f}x")
+
+
+def fast_paths(args: argparse.Namespace) -> None:
+    """The shipped models' batch-1 predict over simulated ticks and the 120-step rollouts: torch against fast."""
+    throws = sim_throws(args.throws)
+    print(f"\nshipped models, batch-1 predict over every tick of {args.throws} simulated throws "
+          "(target <= 1.5 ms median), ms:")
+    print(f"  {'model':12s} {'ticks':>5s}   {'torch median / p99':>19s}   {'fast median / p99':>19s}   "
+          f"{'ratio':>6s}   max |dpoint|")
+    for name in sorted(MODEL_SPECS):
+        t = predict_ticks(name, throws)
+        print(f"  {name:12s} {t['fast'].size:5d}   {stats(t['torch'])}   {stats(t['fast'])}   "
+              f"{np.median(t['torch']) / np.median(t['fast']):5.1f}x   {t['diff'].max():.1e} m")
+
+    shipped = load_predictor("oipp-nae")
+    fast = fast_predictor(shipped)
+    hist_np = history_from_states(throws[0].states, 30, shipped.window.history)
+    hist = torch.as_tensor(hist_np)[None]
+    with torch.inference_mode():
+        roll = interleaved_ms({"naive nn.LSTM per step": lambda: naive_rollout(shipped.model, hist, 120),
+                               "torch model": lambda: shipped.model.rollout(hist, 120),
+                               "fast path": lambda: fast.fast.rollout(hist_np, 120)}, args.rollout_repeats)
+    print(f"\nshipped OIPP-NAE rollout, 120 steps, batch 1, no plane (target < 2 ms median), "
+          f"{args.rollout_repeats} repeats, median / p99 ms:")
+    naive = np.median(roll["naive nn.LSTM per step"])
+    for key, ms in roll.items():
+        print(f"  {key:24s} {stats(ms)}   naive / this {naive / np.median(ms):5.1f}x")
+    print("  every shipped rollout model, torch model / fast path, median ms:")
+    for name in sorted(n for n, spec in MODEL_SPECS.items() if spec.kind == "rollout"):
+        learned = load_predictor(name)
+        engine = fast_predictor(learned).fast
+        with torch.inference_mode():
+            t = interleaved_ms({"torch": lambda m=learned.model: m.rollout(hist, 120),
+                                "fast": lambda e=engine: e.rollout(hist_np, 120)}, max(10, args.rollout_repeats // 4))
+        print(f"  {name:12s} torch {np.median(t['torch']):7.3f}   fast {np.median(t['fast']):7.3f}   "
+              f"ratio {np.median(t['torch']) / np.median(t['fast']):5.1f}x")
 
 
 if __name__ == "__main__":

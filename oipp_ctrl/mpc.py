@@ -66,10 +66,48 @@ The issued command is projected onto the acceleration and speed norms (the solve
 the polygons only to its tolerance). On any status other than solved, the controller falls
 back to its previous plan shifted by one tick (on the first tick, which has none, to the
 unconverged iterate) and counts the fallback.
+
+Per-tick cost: a solve of this QP takes tens of microseconds, so the work around it is kept
+small. OSQP is driven through its extension object (the Python wrapper rebuilds dictionaries
+and namespaces on every ``update`` and ``solve``); the casadi Function is evaluated through
+its buffer interface into arrays kept for it (no casadi matrices in or out), and only when the
+impact node or W changes; the covariance-free weight's key is known without forming the
+rotated weight; the constant upper bounds are not sent again and the moving ones live in one
+buffer updated in place; OSQP is not handed back the duals it already holds; the scalar
+bookkeeping (impact node, target clipping, projection of the command) runs on Python floats.
+Each numerical step that feeds the QP keeps the exact operation of the plain formulation (the
+same numpy dot and matrix products, the same casadi evaluation), so the commands are bit for
+bit those of forming everything afresh each tick. A cache of the Hessian per impact node would
+not hit: the rotated identity weight differs from tick to tick in its last bits, and rounding
+it away would give up that identity.
+
+Faults (per trial of the batch, counted in ``faults``; a runtime must never be poisoned by one
+bad tick):
+
+* a non-finite entry in the trial's position, velocity, pending velocities, target or time to
+  go (or entries so large that their sum overflows): no solve; the command comes from the
+  previous plan shifted by one tick, or, without a plan, is a safe stop (towards zero
+  velocity, by at most one acceleration step); both count as fallbacks. The plan and the duals
+  kept for the warm start stay those of the last good solve (shifted), so no later solve
+  starts from a non-finite iterate;
+* a covariance that is non-finite or not symmetric positive semi-definite (to round-off) is
+  treated as absent: identity weight, and the QP is solved;
+* a solve that returns a non-finite iterate counts as failed (fallback) and OSQP is set up
+  afresh, so neither its iterate nor its step size carries the non-finite values on;
+* OSQP catches SIGINT during a solve (it returns status "interrupted" instead of letting
+  Ctrl-C through); the controller re-raises the signal, so the handler in place (by default
+  Python's, which raises ``KeyboardInterrupt``) runs as if the solve had not caught it.
+
+Every issued command is finite, inside the speed norm and, with an acceleration limit,
+within one acceleration step of the velocity the base will have when it applies (of the
+trial's previous command where that velocity is not finite).
 """
 
 from __future__ import annotations
 
+import bisect
+import math
+import signal
 from dataclasses import dataclass
 
 import casadi as ca
@@ -78,7 +116,7 @@ import osqp
 import scipy.sparse as sp
 
 from oipp_ctrl.interface import ControlInput
-from oipp_ctrl.robot import RobotConfig, polygon_halfplanes, saturate_norm
+from oipp_ctrl.robot import RobotConfig, polygon_halfplanes
 
 
 @dataclass(frozen=True)
@@ -159,12 +197,120 @@ class MPCConfig:
 _SETUP_WEIGHT = np.array([[1.0, 0.5], [0.5, 1.0]])
 """Covariance weight used at setup: non-zero off-diagonal so OSQP keeps the full pattern."""
 
+_EYE = np.eye(2)
+"""The weight without (or with an invalid) covariance."""
 
-def _cov_weight(cov: np.ndarray | None, scale: float) -> np.ndarray:
-    """Weight matrix ``s^2 (Sigma + s^2 I)^{-1}`` (2, 2), identity without a covariance."""
-    if cov is None or not np.isfinite(cov).all():
-        return np.eye(2)
+_SOLVED = int(osqp.SolverStatus.OSQP_SOLVED)
+_INTERRUPTED = int(osqp.SolverStatus.OSQP_SIGINT)
+
+_NODE_BISECT_LIMIT = 1e3
+"""Below this |time to go| (s) a bisection finds exactly the node the argmin over the node
+distances finds: no two of them round to the same value there, so the nearest is a neighbour."""
+
+_COV_TOL = 1e-9
+"""Relative round-off allowed in a covariance's symmetry and smallest eigenvalue."""
+
+_TINY = float(np.finfo(float).tiny)
+
+
+def _valid_cov(cov: np.ndarray) -> bool:
+    """Whether a (2, 2) covariance is finite, symmetric and positive semi-definite, to round-off."""
+    (a, b), (c, d) = np.asarray(cov, dtype=float).tolist()
+    if not math.isfinite(a + b + c + d):
+        return False
+    tol = _COV_TOL * (abs(a) + abs(d))
+    if abs(b - c) > tol:
+        return False
+    # smallest eigenvalue of the symmetric part
+    return 0.5 * (a + d) - math.hypot(0.5 * (a - d), 0.5 * (b + c)) >= -tol
+
+
+def _cov_weight(cov: np.ndarray | None, scale: float) -> np.ndarray | None:
+    """Weight matrix ``s^2 (Sigma + s^2 I)^{-1}`` (2, 2); None (identity) without a valid covariance."""
+    if cov is None or not _valid_cov(cov):
+        return None
     return scale**2 * np.linalg.inv(cov + scale**2 * np.eye(2))
+
+
+def _saturate(x: float, y: float, limit: float) -> tuple[float, float]:
+    """:func:`oipp_ctrl.robot.saturate_norm` of one row, on floats (the same operations, bit for bit)."""
+    if limit == math.inf:
+        return x, y
+    scale = min(1.0, limit / max(math.sqrt(x * x + y * y), _TINY))
+    return x * scale, y * scale
+
+
+class _MatrixEvaluator:
+    """Evaluates the casadi Function ``weights -> (Hessian, gain)`` into numpy arrays kept for it.
+
+    Through casadi's buffer interface where it has one (no DM in or out: the conversions cost
+    more than the evaluation), else through a plain call; the numbers are the same.
+    """
+
+    def __init__(self, function: ca.Function) -> None:
+        self._function = function
+        self.arg = np.zeros(function.sparsity_in(0).nnz())
+        """The weights, to fill before a call."""
+        self.hess = np.zeros(function.sparsity_out(0).nnz())
+        """Hessian nonzeros (upper triangle, OSQP's order) of the last call."""
+        gain = function.sparsity_out(1)
+        self._gain_nz = np.zeros(gain.nnz())
+        self._gain_at = (np.asarray(gain.row()), np.asarray(gain.get_col()))
+        self.gain = np.zeros(gain.shape)
+        """Dense gain of the last call (structural zeros stay zero)."""
+        self._eval = None
+        if hasattr(function, "buffer"):
+            self._buffer, self._eval = function.buffer()
+            self._buffer.set_arg(0, memoryview(self.arg))
+            self._buffer.set_res(0, memoryview(self.hess))
+            self._buffer.set_res(1, memoryview(self._gain_nz))
+
+    def __call__(self) -> None:
+        if self._eval is not None:
+            self._eval()
+        else:
+            hess, gain = self._function(self.arg)
+            self.hess[:] = hess.nonzeros()
+            self._gain_nz[:] = gain.nonzeros()
+        self.gain[self._gain_at] = self._gain_nz
+
+
+class _WrapperSolver:
+    """The calls the controller makes on OSQP's extension solver, through the public wrapper.
+
+    Used where the wrapper does not expose its extension object (another osqp release).
+    """
+
+    def __init__(self, solver: osqp.OSQP) -> None:
+        self._solver = solver
+        self.info = None
+        self.solution = None
+
+    def update_data_vec(self, q, l, u) -> None:  # noqa: E741 (OSQP's names)
+        self._solver.update(**{k: v for k, v in (("q", q), ("l", l), ("u", u)) if v is not None})
+
+    def update_data_mat(self, P_x, P_i, A_x, A_i) -> None:  # noqa: N803 (OSQP's names)
+        self._solver.update(Px=P_x)
+
+    def warm_start(self, x, y) -> None:
+        self._solver.warm_start(x=x, y=y)
+
+    def update_rho(self, rho: float) -> None:
+        self._solver.update_settings(rho=rho)
+
+    def solve(self) -> None:
+        res = self._solver.solve(raise_error=False)
+        self.info, self.solution = res.info, res
+
+
+def _extension_solver(solver: osqp.OSQP):
+    """OSQP's extension solver behind the wrapper (the same C calls without the per-call
+    dictionaries and namespaces the wrapper builds), or an adapter over the public wrapper."""
+    ext = getattr(solver, "_solver", None)
+    needed = ("update_data_vec", "update_data_mat", "warm_start", "update_rho", "solve", "info", "solution")
+    if ext is not None and all(hasattr(ext, name) for name in needed):
+        return ext
+    return _WrapperSolver(solver)
 
 
 class MPCController:
@@ -185,13 +331,17 @@ class MPCController:
         self.robot = robot
         self.name = name
         self.fallbacks = 0
-        """Solves that did not return 'solved' (the shifted previous plan was used)."""
+        """Commands not taken from a solved QP: failed solves and bad-input ticks (shifted
+        previous plan, unconverged iterate or safe stop)."""
         self.solves = 0
         """QP solves attempted."""
+        self.faults = 0
+        """Trial ticks with a bad input (non-finite state, target or time to go; invalid covariance)."""
         self.tau = config.stage_ticks * robot.dt
         """Stage lengths, s, ``(S,)``."""
         self.node_times = np.cumsum(self.tau)
         """Time of the nodes p_1..p_S after the plan's start, s, ``(S,)``."""
+        self._node_list = self.node_times.tolist()
         self._build()
         self.reset(1)
 
@@ -199,6 +349,11 @@ class MPCController:
     def n_stages(self) -> int:
         """Number of stages S."""
         return int(self.tau.size)
+
+    @property
+    def last_info(self):
+        """OSQP's info of the latest solve (``iter``, ``solve_time``, ``status_val``, ...)."""
+        return self._qp.info
 
     # -- construction (once) -------------------------------------------------------------
     def _build(self) -> None:
@@ -260,24 +415,54 @@ class MPCController:
         if self.has_accel:
             lo.append(np.full(self._accel_bound.size, -np.inf))
             hi.append(self._accel_bound)
-        self._upper = np.concatenate(hi)  # the lower bounds (-inf) never change: set once here
+        self._lower = np.concatenate(lo)  # the lower bounds (-inf) never change: set once at setup
+        self._upper = np.concatenate(hi)
         self._first_accel_rows = slice(self._speed_bound.size * n, self._speed_bound.size * n + cfg.accel_sides)
-        hess0, _ = self._matrices(self._weights(n, _SETUP_WEIGHT))
+        # per tick only the first acceleration rows of the upper bounds move (with v0): one buffer
+        self._hi = self._upper.copy()
+        self._hi_first = self._hi[self._first_accel_rows]
+        self._upper_first = self._upper[self._first_accel_rows]
+        self._P_setup = _to_csc(self._matrices(self._weights(n, _SETUP_WEIGHT))[0])
+        self._state = np.zeros(6)  # [p0, v0, target] in the planning frame (p0 is its origin)
+        self._state_v0, self._state_target = self._state[2:4], self._state[4:6]
+        self._rot = np.eye(2)
+        self._warm = np.zeros((n, 2))  # the warm start turned into the planning frame
+        self._identity_keys = [(node, 1.0, 0.0, 0.0, 1.0) for node in range(n + 1)]
+        self._evaluate = _MatrixEvaluator(self._matrices)
+        self._node_weights = [None] + [self._weights(node, _EYE)[:-3] for node in range(1, n + 1)]
+        self._setup_solver()
+
+    def _setup_solver(self) -> None:
+        """A fresh OSQP (no iterate, initial step size); the weights are loaded at the next solve."""
+        cfg = self.config
         self._solver = osqp.OSQP()
         self._solver.setup(
-            _to_csc(hess0), np.zeros(self.n_var), self._A, np.concatenate(lo), self._upper,
+            self._P_setup, np.zeros(self.n_var), self._A, self._lower, self._upper,
             verbose=False, eps_abs=cfg.eps_abs, eps_rel=cfg.eps_rel, max_iter=cfg.max_iter,
             polishing=False, warm_starting=True, check_termination=cfg.check_termination,
             scaling=cfg.scaling, rho=cfg.rho, sigma=cfg.sigma, alpha=cfg.alpha,
             adaptive_rho_interval=cfg.adaptive_rho_interval,
         )
+        self._qp = _extension_solver(self._solver)
+        self._dirty = False  # whether OSQP holds anything but its set-up state
+        self._cold_x, self._cold_y = np.zeros(self.n_var), np.zeros(self.n_con)
         self._weights_key: tuple | None = None
+        self._last_solved = -1
 
     # -- per tick -------------------------------------------------------------------------
     def impact_node(self, time_to_go: float) -> int:
         """Node (1..S) whose time is nearest to ``time_to_go``; the last node when it is beyond."""
-        if not np.isfinite(time_to_go):
+        if not math.isfinite(time_to_go):
             return self.n_stages
+        t = float(time_to_go)
+        if -_NODE_BISECT_LIMIT < t < _NODE_BISECT_LIMIT:
+            nt = self._node_list
+            i = bisect.bisect_right(nt, t)  # nt[i-1] <= t < nt[i]
+            if i == 0:
+                return 1
+            if i == len(nt):
+                return i
+            return i if abs(nt[i - 1] - t) <= abs(nt[i] - t) else i + 1  # a tie: the earlier node
         return int(np.argmin(np.abs(self.node_times - time_to_go))) + 1
 
     def _weights(self, node: int, weight: np.ndarray) -> np.ndarray:
@@ -291,88 +476,167 @@ class MPCController:
         w_vel[node - 1 :] = cfg.arrival_weight
         return np.concatenate([w_pos, w_vel, [weight[0, 0], weight[0, 1], weight[1, 1]]])
 
-    def _upper_bounds(self, v0: np.ndarray) -> np.ndarray:
-        """Constraint upper bounds; the first acceleration rows are relative to ``v0``."""
-        if not self.has_accel:
-            return self._upper
-        hi = self._upper.copy()
-        hi[self._first_accel_rows] += self._acc_normals @ v0
-        return hi
-
-    def _clip_target(self, p0: np.ndarray, v0: np.ndarray, target: np.ndarray, t: float) -> np.ndarray:
-        """The target moved onto the disc the base can reach in ``t`` s, when it is beyond it."""
-        if not self.config.clip_target:
-            return target
-        offset = target - p0
-        dist = float(np.linalg.norm(offset))
-        if dist == 0.0:
-            return target
-        rob = self.robot
-        s0 = float(np.clip(v0 @ offset / dist, 0.0, rob.max_speed))
-        if rob.accel_limit is None:
-            reach = rob.max_speed * t
-        else:
-            t_top = min(t, (rob.max_speed - s0) / rob.accel_limit)
-            reach = s0 * t_top + 0.5 * rob.accel_limit * t_top**2 + rob.max_speed * (t - t_top)
-        reach *= self.config.clip_margin
-        return target if dist <= reach else p0 + offset * (reach / dist)
+    def _load_weights(self, node: int, weight: np.ndarray, key: tuple) -> None:
+        """Give OSQP the Hessian for an impact node and a 2x2 weight, and keep the gain."""
+        ev = self._evaluate
+        ev.arg[:-3] = self._node_weights[node]
+        ev.arg[-3:] = weight[0, 0], weight[0, 1], weight[1, 1]  # what _weights(node, weight) gives
+        ev()
+        self._qp.update_data_mat(ev.hess, None, None, None)
+        self._gain = ev.gain
+        self._weights_key = key
 
     def reset(self, batch: int) -> None:
         """Forget the plans and warm starts; prepare for B trials."""
         self._x = np.zeros((batch, self.n_var))
         self._y = np.zeros((batch, self.n_con))
-        self._has_plan = np.zeros(batch, dtype=bool)
-        self._heading = np.zeros(batch)
-
-    def _frame(self, b: int, offset: np.ndarray) -> np.ndarray:
-        """Rotation (2, 2) from the world into trial b's planning frame (x towards the target)."""
-        if np.linalg.norm(offset) > self.config.heading_min_distance:
-            self._heading[b] = np.arctan2(offset[1], offset[0])
-        c, s = np.cos(self._heading[b]), np.sin(self._heading[b])
-        return np.array([[c, s], [-s, c]])
+        self._has_plan = [False] * batch
+        self._cos_sin = [(1.0, 0.0)] * batch  # of each trial's heading (x axis of its planning frame)
+        self._last_u = [(0.0, 0.0)] * batch
+        self._last_solved = -1  # the trial whose solution OSQP holds as its iterate (-1: none)
 
     def command(self, inp: ControlInput) -> np.ndarray:
         """Velocity commands ``(B, 2)`` m/s: u_0 of each trial's plan (zero without target)."""
         batch = inp.position.shape[0]
         d = inp.pending.shape[0]
-        out = np.zeros((batch, 2))
-        for b in np.flatnonzero(inp.has_target):
-            p0 = inp.position[b] + self.robot.dt * inp.pending[:, b].sum(axis=0)
-            v0 = inp.pending[-1, b] if d else inp.velocity[b]
-            cov = None if inp.cov is None or not self.config.use_cov else inp.cov[b]
-            node = self.impact_node(float(inp.time_to_go[b]) - d * self.robot.dt)
-            target = self._clip_target(p0, v0, inp.target[b], self.node_times[node - 1])
-            # plan in a frame whose x axis points at the target, with p0 at its origin
-            rot = self._frame(b, target - p0)
-            v0_f = rot @ v0
-            weight = rot @ _cov_weight(cov, self.config.cov_scale) @ rot.T
+        rows = [(0.0, 0.0)] * batch
+        for b, has in enumerate(np.asarray(inp.has_target).tolist()):
+            if has:
+                rows[b] = self._trial(inp, b, d)
+        self._last_u = rows
+        return np.array(rows, dtype=float).reshape(batch, 2)
+
+    def _trial(self, inp: ControlInput, b: int, d: int) -> tuple[float, float]:
+        """Command of trial b: from a solve, or from the fallback on a bad input or failed solve."""
+        cfg, rob = self.config, self.robot
+        dt = rob.dt
+        px, py = inp.position[b].tolist()
+        tx, ty = inp.target[b].tolist()
+        vx, vy = inp.velocity[b].tolist()
+        t_go = float(inp.time_to_go[b])
+        sx = sy = 0.0
+        if d:
+            pending = inp.pending[:, b]
+            rows = pending.tolist()
+            sx, sy = rows[0]
+            for rx, ry in rows[1:]:  # the order of numpy's sum over the first axis
+                sx += rx
+                sy += ry
+            v0 = pending[-1]
+            v0x, v0y = rows[-1]
+        else:
+            v0 = inp.velocity[b]
+            v0x, v0y = vx, vy
+        if not math.isfinite(px + py + tx + ty + vx + vy + sx + sy + t_go):
+            self.faults += 1
+            if not math.isfinite(v0x + v0y):
+                v0x, v0y = self._last_u[b]
+            return self._fallback(b, v0x, v0y)
+        weight_world = None
+        if inp.cov is not None and cfg.use_cov:
+            weight_world = _cov_weight(inp.cov[b], cfg.cov_scale)
+            if weight_world is None:
+                self.faults += 1  # an invalid covariance: planned as without one
+
+        p0x, p0y = px + dt * sx, py + dt * sy
+        node = self.impact_node(t_go - d * dt)
+        ox, oy = tx - p0x, ty - p0y
+        offset = np.array((ox, oy))
+        dist = math.sqrt(offset.dot(offset))  # np.linalg.norm of a vector
+        if cfg.clip_target and dist != 0.0:
+            # the target moved onto the disc the base can reach by the impact node, when beyond it
+            t = self._node_list[node - 1]
+            vmax = rob.max_speed
+            s0 = min(max(float(v0.dot(offset)) / dist, 0.0), vmax)
+            if rob.accel_limit is None:
+                reach = vmax * t
+            else:
+                t_top = min(t, (vmax - s0) / rob.accel_limit)
+                reach = s0 * t_top + 0.5 * rob.accel_limit * (t_top * t_top) + vmax * (t - t_top)
+            reach *= cfg.clip_margin
+            if not dist <= reach:
+                k = reach / dist
+                ox, oy = (p0x + ox * k) - p0x, (p0y + oy * k) - p0y
+                offset = np.array((ox, oy))
+                dist = math.sqrt(offset.dot(offset))
+        # plan in a frame whose x axis points at the target, with p0 at its origin
+        if dist > cfg.heading_min_distance:
+            heading = np.arctan2(oy, ox)
+            self._cos_sin[b] = (float(np.cos(heading)), float(np.sin(heading)))
+        c, s = self._cos_sin[b]
+        rot = self._rot  # world -> planning frame
+        rot[0, 0] = c
+        rot[0, 1] = s
+        rot[1, 0] = -s
+        rot[1, 1] = c
+        v0_f = np.matmul(rot, v0, out=self._state_v0)
+        np.matmul(rot, offset, out=self._state_target)
+        if weight_world is None:
+            key = self._identity_keys[node]  # the rotated identity always rounds to it
+            if key != self._weights_key:
+                self._load_weights(node, rot @ _EYE @ rot.T, key)
+        else:
+            weight = rot @ weight_world @ rot.T
             key = (node, *np.round(weight.ravel(), 12))
             if key != self._weights_key:  # the Hessian and the gain depend on the impact node and W only
-                hess, gain = self._matrices(self._weights(node, weight))
-                self._solver.update(Px=np.asarray(hess.nonzeros()))
-                self._gain = np.asarray(gain.full())
-                self._weights_key = key
-            q = self._gain @ np.concatenate([np.zeros(2), v0_f, rot @ (target - p0)])
-            self._solver.update(q=q, u=self._upper_bounds(v0_f))
-            if self._has_plan[b]:
-                self._solver.warm_start(x=(self._x[b].reshape(-1, 2) @ rot.T).ravel(), y=self._y[b])
-            self.solves += 1
-            res = self._solver.solve(raise_error=False)
-            solved = res.info.status_val == osqp.SolverStatus.OSQP_SOLVED
-            if not solved:
-                self.fallbacks += 1
-            if solved or (not self._has_plan[b] and np.isfinite(res.x).all()):
-                # (without a previous plan to shift, take the unconverged iterate: projected below)
-                self._x[b] = (res.x.reshape(-1, 2) @ rot).ravel()  # back to the world frame
-                self._y[b] = res.y
-                self._has_plan[b] = True
-            elif self._has_plan[b]:
-                self._x[b] = _shift_plan(self._x[b])
-            else:
-                continue
-            # project away the solver's tolerance: inside the acceleration and speed norms
-            out[b] = v0 + saturate_norm(self._x[b][:2] - v0, self.robot.max_dv)
-        return saturate_norm(out, self.robot.max_speed)
+                self._load_weights(node, weight, key)
+        qp = self._qp
+        if self.has_accel:  # the first acceleration rows are relative to v0
+            np.add(self._upper_first, self._acc_normals @ v0_f, out=self._hi_first)
+            qp.update_data_vec(self._gain @ self._state, None, self._hi)
+        else:  # constant upper bounds, given at setup
+            qp.update_data_vec(self._gain @ self._state, None, None)
+        has_plan = self._has_plan[b]
+        if has_plan:
+            warm = np.matmul(self._x[b].reshape(-1, 2), rot.T, out=self._warm)
+            # the duals need no frame change; they are OSQP's own when this trial was the last solved
+            qp.warm_start(warm.ravel(), None if self._last_solved == b else self._y[b])
+        elif self._dirty:
+            # a trial's first solve starts as a fresh controller's would (zero iterate, initial step
+            # size), not from another trial's solution: a trial's commands never depend on the others
+            qp.warm_start(self._cold_x, self._cold_y)
+            qp.update_rho(cfg.rho)
+        self._dirty = True
+        self.solves += 1
+        qp.solve()
+        status = qp.info.status_val
+        if status == _INTERRUPTED:  # OSQP caught a Ctrl-C: hand it to the handler in place
+            signal.raise_signal(signal.SIGINT)
+        solution = qp.solution
+        x, y = solution.x, solution.y
+        finite = math.isfinite(x.dot(x) + y.dot(y))
+        if not finite:
+            self._setup_solver()
+        solved = finite and status == _SOLVED
+        if not solved:
+            self.fallbacks += 1
+        self._last_solved = -1
+        if solved or (finite and not has_plan):
+            # (without a previous plan to shift, take the unconverged iterate: projected below)
+            np.matmul(x.reshape(-1, 2), rot, out=self._x[b].reshape(-1, 2))  # back to the world frame
+            self._y[b] = y
+            self._last_solved = b
+            self._has_plan[b] = True
+        elif has_plan:
+            self._x[b] = _shift_plan(self._x[b])
+        else:
+            return self._project(0.0, 0.0, v0x, v0y)  # safe stop
+        ux, uy = self._x[b, :2].tolist()
+        return self._project(ux, uy, v0x, v0y)
+
+    def _fallback(self, b: int, v0x: float, v0y: float) -> tuple[float, float]:
+        """Command without a solve: the previous plan shifted by one tick, or a safe stop."""
+        self.fallbacks += 1
+        if not self._has_plan[b]:
+            return self._project(0.0, 0.0, v0x, v0y)
+        self._x[b] = _shift_plan(self._x[b])
+        ux, uy = self._x[b, :2].tolist()
+        return self._project(ux, uy, v0x, v0y)
+
+    def _project(self, ux: float, uy: float, v0x: float, v0y: float) -> tuple[float, float]:
+        """The planned velocity within one acceleration step of ``v0`` and within the speed norm."""
+        dx, dy = _saturate(ux - v0x, uy - v0y, self.robot.max_dv)
+        return _saturate(v0x + dx, v0y + dy, self.robot.max_speed)
 
     def plan(self, b: int = 0) -> np.ndarray:
         """Last planned stage velocities of trial b, ``(S, 2)`` m/s."""

@@ -17,6 +17,23 @@ and in :class:`PIDConfig`:
 * a plain P controller (:func:`p_controller`, gain 20) is the same class with Ki = Kd = 0.
 
 The controller is vectorised over a batch of B trials.
+
+Faults: the PID reads the measured position of every trial and the target of those that have
+one (the velocity only for the safe stop below; the time to go, the pending commands and the
+covariance not at all). A trial whose position, or target where it has one, is not finite
+counts in ``faults`` and, for that tick:
+
+* commands a safe stop: towards zero velocity by at most one acceleration step from the
+  velocity the base will have when the command applies (the last pending one, else the
+  measured one, else the trial's previous command), so exactly zero, like a trial without
+  target, on the paper's robot;
+* does not integrate: its integrator is left as it was (a bad target is a tick without
+  target for the integrator);
+* with a bad position, keeps its previous (finite) measurement, and its next good tick has no
+  derivative term, as the first tick after :meth:`PIDController.reset`.
+
+The faults of one tick thus leave no trace but the integrator's missing tick (bad target: none
+at all, a tick without target has the same effect) and one derivative-free tick.
 """
 
 from __future__ import annotations
@@ -80,20 +97,33 @@ class PIDController:
         self._kp = np.asarray(config.kp)
         self._ki = np.asarray(config.ki)
         self._kd = np.asarray(config.kd)
-        self.integral = np.zeros((0, 2))
-        self._last_y: np.ndarray | None = None
+        self.faults = 0
+        """Trial ticks with a non-finite position, or target where the trial has one."""
+        self.reset(0)
 
     def reset(self, batch: int) -> None:
         """Start a new batch of B trials: zero integrator, no previous measurement."""
         self.integral = np.zeros((batch, 2))
-        self._last_y = None
+        self._last_y: np.ndarray | None = None
+        self._fresh = np.zeros(batch, dtype=bool)  # trials whose previous measurement was bad
+        self._last_u = np.zeros((batch, 2))
 
     def command(self, inp: ControlInput) -> np.ndarray:
         """Velocity commands ``(B, 2)`` m/s towards ``inp.target``; trials without target hold still."""
         y = inp.position
         dt = self.robot.dt
-        error = np.where(inp.has_target[:, None], inp.target - y, 0.0)
+        has = inp.has_target
+        position_ok = np.isfinite(y).all(axis=1)
+        fault = ~position_ok | (has & ~np.isfinite(inp.target).all(axis=1))
+        if fault.any():
+            self.faults += int(fault.sum())
+            # a tick without target (zero error: nothing integrated), on the previous measurement
+            y = np.where(position_ok[:, None], y, 0.0 if self._last_y is None else self._last_y)
+            has = has & ~fault
+        error = np.where(has[:, None], inp.target - y, 0.0)
         deriv = np.zeros_like(y) if self._last_y is None else (y - self._last_y) / dt
+        if self._fresh.any():
+            deriv = np.where(self._fresh[:, None], 0.0, deriv)
         integral = self.integral + error * dt
         raw = self._kp * error + self._ki * integral - self._kd * deriv
         if self.config.anti_windup:
@@ -103,5 +133,16 @@ class PIDController:
             integral = np.where(freeze, self.integral, integral)
             raw = self._kp * error + self._ki * integral - self._kd * deriv
         self.integral = integral
-        self._last_y = y.copy()
-        return np.where(inp.has_target[:, None], saturate_norm(raw, self.robot.max_speed), 0.0)
+        self._last_y = np.array(y, dtype=float)
+        self._fresh = ~position_ok
+        out = np.where(has[:, None], saturate_norm(raw, self.robot.max_speed), 0.0)
+        if fault.any():
+            out[fault] = self._safe_stop(inp)[fault]
+        self._last_u = out.copy()
+        return out
+
+    def _safe_stop(self, inp: ControlInput) -> np.ndarray:
+        """Commands ``(B, 2)`` towards zero velocity by at most one acceleration step each."""
+        v = inp.pending[-1] if inp.pending.shape[0] else inp.velocity
+        v = np.where(np.isfinite(v).all(axis=1)[:, None], v, self._last_u)
+        return saturate_norm(v + saturate_norm(-v, self.robot.max_dv), self.robot.max_speed)

@@ -1,1 +1,24 @@
-"""The online catcher: one motion-capture sample in, one base command out, every tick."""
+"""The online catcher: one motion-capture sample in, one base command out, every tick.
+
+``from oipp_ctrl.runtime import Catcher`` is the entry point (see ``docs/runtime.md``); the
+transports are in :mod:`oipp_ctrl.runtime.transport`. Names are imported on first use, so
+that the command line starts without loading the predictors.
+"""
+
+from __future__ import annotations
+
+import importlib
+
+_NAMES = {
+    "Catcher": "catcher", "CatcherConfig": "catcher", "Command": "catcher", "TickTiming": "catcher",
+    "TransportConfig": "transport", "open_catcher": "transport", "open_source": "transport",
+    "serve": "serve", "replay": "replay", "Faults": "replay",
+}
+
+__all__ = sorted(_NAMES)
+
+
+def __getattr__(name: str):
+    if name not in _NAMES:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(importlib.import_module(f"{__name__}.{_NAMES[name]}"), name)

@@ -68,7 +68,8 @@ def test_bad_config_value_names_the_field(field, value):
 
 
 def test_missing_cyclonedds_gives_the_install_hint(monkeypatch):
-    monkeypatch.setitem(sys.modules, "cyclonedds", None)  # makes `import cyclonedds` fail
+    for name in [m for m in sys.modules if m == "cyclonedds" or m.startswith("cyclonedds.")] + ["cyclonedds"]:
+        monkeypatch.setitem(sys.modules, name, None)  # makes `import cyclonedds[.sub]` fail
     monkeypatch.delitem(sys.modules, "oipp_ctrl.runtime.ros2", raising=False)
     with pytest.raises(TransportError, match=r"pip install 'oipp\[ros2\]'"):
         open_catcher(TransportConfig(kind="ros2"))
