@@ -34,7 +34,7 @@ from oipp_learn.fast_models import FastDirect, FastNAE, FastResidual, fast_engin
 from oipp_learn.predictor import LearnedPredictor, load_predictor
 from oipp_learn.windows import history_from_states
 
-__all__ = ["FastDirect", "FastNAE", "FastNAEPredictor", "FastPredictor", "FastResidual", "fast_predictor",
+__all__ = ["FastDirect", "FastNAE", "FastPredictor", "FastResidual", "fast_predictor",
            "load_fast_predictor"]
 
 
@@ -98,10 +98,6 @@ class FastPredictor:
     def predict_many(self, queries: Sequence[Query], plane_height: float) -> ImpactBatch:
         """Many queries in one batched torch pass (``LearnedPredictor.predict_many``)."""
         return self.learned.predict_many(queries, plane_height)
-
-
-FastNAEPredictor = FastPredictor
-"""Former name of :class:`FastPredictor` (from when only OIPP-NAE-type models had a fast path)."""
 
 
 def fast_predictor(learned: LearnedPredictor) -> FastPredictor:

@@ -376,13 +376,14 @@ def _check_limits(u: np.ndarray, fields: dict, last_u: np.ndarray, robot_cfg: Ro
     assert np.linalg.norm(u[0] - v_ref) <= robot_cfg.max_dv * (1 + 1e-12)
 
 
-@pytest.mark.parametrize("accel", [False, True])
-@pytest.mark.parametrize(("field", "value"), STATE_FAULTS)
+FAULT_CASES = [(accel, field, value) for accel in (False, True) for field, value in STATE_FAULTS
+               if accel or field != "pending"]  # the paper robot has no pending commands
+
+
+@pytest.mark.parametrize(("accel", "field", "value"), FAULT_CASES)
 @pytest.mark.parametrize("bad_tick", [0, 30])
 def test_bad_state_input_falls_back_and_recovers(accel, field, value, bad_tick):
     robot_cfg = QUADRUPED if accel else PAPER
-    if field == "pending" and not robot_cfg.delay_ticks:
-        pytest.skip("the paper robot has no pending commands")
     ctrl = _controller(accel)
     robot = Robot(robot_cfg, np.zeros((1, 2)))
     target, t_go = np.array([0.6, -0.2]), 0.75

@@ -146,6 +146,7 @@ def test_catcher_equal_offline_with_target_smoothing(sim_throws):
     check_equal("newton", "mpc", "quadruped", sim_throws, EKFConfig.preset("sim"), tol=1e-9, smoothing=0.05)
 
 
+@pytest.mark.filterwarnings("ignore:excluded")
 def test_catcher_equal_offline_on_real_recordings(oipp_real):
     """Real-format throws (y-up CSV, timing glitches): same commands as the offline loop."""
     ds = load(oipp_real, "oipp-csv", plane_height=PLANE).dataset
