@@ -27,7 +27,9 @@ in the tick's :attr:`Command.events`:
 
 ``bad_sample`` (NaN, inf or farther than ``max_position`` from the origin: treated as a
 missing frame), ``gated`` (a sample the filter's innovation gate rejected, e.g. an outlier),
-``frame_gap`` (one or more frames missing before this one: the filter bridges the gap),
+``frame_gap`` (one or more frames missing before this one: the filter bridges the gap, and the
+queue of pending commands, like the simulated base, takes the last command as held through the
+missing ticks, as a robot that gets no new command does),
 ``bad_base`` (a non-finite or malformed measured base state: the last good one is used),
 ``stale_stamp`` (a stamp not after the previous one: the sample is ignored and
 the last command repeated), ``gap`` (a stamp more than ``max_gap`` s after the previous one:
@@ -189,6 +191,21 @@ class Catcher:
                     "target_smoothing": catch.target_smoothing, "ekf": ekf}
         return cls(pred, make_controller(controller, robot, spec), robot, CatcherConfig(**{**defaults, **config}))
 
+    def warm_up(self) -> None:
+        """Run one synthetic ballistic throw through the chain, then forget it (counters included).
+
+        The first call of each part builds what it caches (the rollout's compiled steps, the
+        solver's factorisation), which would otherwise land on the first real tick.
+        """
+        t = np.arange(60) / 120.0
+        p = np.column_stack([2.0 * t, 0.2 * t, self.config.plane_height + 1.0 + 3.0 * t - 4.905 * t**2])
+        self.reset(base_position=p[-1, :2])
+        for tk, pk in zip(t, p, strict=True):
+            self.step(tk, pk)
+        self.events.clear()
+        self.throws = self.ticks = 0
+        self.reset()
+
     # -- state --------------------------------------------------------------------------
     def reset(self, base_position: np.ndarray | None = None) -> None:
         """Forget the throw, the pending commands and the base; optionally place a simulated base.
@@ -268,6 +285,7 @@ class Catcher:
                 self._end_throw(IDLE)
             elif t - self._t > 1.5 * self.robot.dt:
                 events.append("frame_gap")
+                self._hold(round((t - self._t) / self.robot.dt) - 1)
         valid = bool(np.isfinite(z).all())
         if self.status in (IDLE, DONE) and valid and z[2] > self.config.plane_height:
             self._start_throw(t)
@@ -296,6 +314,15 @@ class Catcher:
         u = self._control(t, events)
         t4 = time.perf_counter_ns()
         return self._finish(t, u, events, t0, t2 - t1, t3 - t2, t4 - t3)
+
+    def _hold(self, ticks: int) -> None:
+        """Account for ``ticks`` frames that never came: the robot held the last command through them."""
+        for _ in range(ticks):
+            if self.robot.delay_ticks:
+                self._queue.append(self._last_command)
+                self._queue.popleft()
+            if self._sim is not None:
+                self._sim.step(self._last_command[None])
 
     def _filter(self, t: float, z: np.ndarray, events: list[str]) -> Posterior | None:
         try:

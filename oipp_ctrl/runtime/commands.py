@@ -118,6 +118,7 @@ def run_serve(args) -> int:
     from oipp_ctrl.runtime.transport import open_catcher
 
     catcher = build_catcher(args)
+    catcher.warm_up()
     stopping = []
     signal.signal(signal.SIGTERM, lambda *_: stopping.append(True))
     with open_catcher(_transport_config(args)) as endpoint:
@@ -240,7 +241,8 @@ def run_replay(args) -> int:
         "max_miss_difference_m": float(np.max(np.abs(misses - offline))),
         "latency_ms": {"median": float(np.median(lat)), "p99": float(np.percentile(lat, 99)), "max": float(lat.max())}
         if lat.size else None,
-        "deadline_misses": int((lat > deadline_ms).sum() + sum(r.late for r in runs)),
+        "deadline_misses": int((lat > deadline_ms).sum() + sum(r.unanswered for r in runs)),
+        "late_ticks": int(sum(r.late for r in runs)),
         "dropped": int(sum(r.unanswered for r in runs)),
         "faults": {k: int(sum(r.injected[k] for r in runs)) for k in ("dropped", "outliers", "jittered")},
         "catcher": serve_stats,

@@ -18,6 +18,7 @@ bursts), outliers of 1-5 m, jittered stamps.
 
 from __future__ import annotations
 
+import gc
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -29,6 +30,9 @@ from oipp_ctrl.catching import ThrowCase
 from oipp_ctrl.robot import Robot, RobotConfig
 from oipp_ctrl.runtime.transport import CommandMsg, SourceEndpoint
 from oipp_est.types import Trajectory
+
+SPIN = 0.0015
+"""The last this many seconds before a sample is due are busy-waited, s."""
 
 
 @dataclass(frozen=True)
@@ -91,7 +95,7 @@ class ThrowReplay:
     latency_ms: list[float]
     """Per answered sample: published -> command received, ms."""
     late: int
-    """Commands that came after the next sample was due (or never, in lock-step: after the timeout)."""
+    """Control ticks whose command had not come when the next sample was due (the base held the previous one)."""
     unanswered: int
     """Samples sent that got no command."""
     injected: dict
@@ -131,8 +135,11 @@ def replay_throw(endpoint: SourceEndpoint, traj: Trajectory, case: ThrowCase, st
     for k in range(traj.n):
         due_next = t_wall0 + (traj.t[min(k + 1, traj.n - 1)] - traj.t[0]) / rate if rate > 0 else None
         if rate > 0:
-            while time.perf_counter() < t_wall0 + (traj.t[k] - traj.t[0]) / rate:
-                pass  # busy-wait: sleep's granularity is too coarse for 8.3 ms frames
+            due = t_wall0 + (traj.t[k] - traj.t[0]) / rate
+            if due - time.perf_counter() > SPIN:
+                time.sleep(due - time.perf_counter() - SPIN)
+            while time.perf_counter() < due:
+                pass  # the last SPIN s busy-waited: sleep alone overshoots by up to a millisecond
         seq = seq0 + k
         if sent[k]:
             endpoint.publish_base(stamps[k], base.position[0], base.velocity[0])
@@ -185,9 +192,16 @@ def replay(endpoint: SourceEndpoint, trajs: list[Trajectory], cases: list[ThrowC
     faults = faults or Faults()
     rng = np.random.default_rng(seed)
     out, seq = [], 0
-    for traj, case, start in tqdm(list(zip(trajs, cases, starts, strict=True)), desc="replay", unit="throw"):
-        out.append(replay_throw(endpoint, traj, case, start, robot, rate=rate, seq0=seq, faults=faults, rng=rng))
-        seq += traj.n
-        if rate > 0:
-            time.sleep(pause / rate)
+    gc_was_enabled = gc.isenabled()
+    try:
+        for traj, case, start in tqdm(list(zip(trajs, cases, starts, strict=True)), desc="replay", unit="throw"):
+            gc.disable()  # no collection pauses inside a throw: the replay's clock is the robot's
+            out.append(replay_throw(endpoint, traj, case, start, robot, rate=rate, seq0=seq, faults=faults, rng=rng))
+            seq += traj.n
+            gc.collect()
+            if rate > 0:
+                time.sleep(pause / rate)
+    finally:
+        if gc_was_enabled:
+            gc.enable()
     return out

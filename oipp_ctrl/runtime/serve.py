@@ -4,12 +4,14 @@
 object sample to :meth:`Catcher.step` in arrival order and publishes the command (and the
 impact estimate, when there is one) at once. With a measured base, a sample whose base
 state has not arrived yet (the two come on separate topics) waits for it at most
-``base_wait`` s, then goes on with the last one. It runs until ``stop()`` returns True, a
+``base_wait`` s, then goes on with the last one. Python's garbage collector is off while it
+serves and runs only after ``IDLE_COLLECT`` s without a message. It runs until ``stop()`` returns True, a
 ``duration`` has passed or nothing arrived for ``idle_exit`` s, and returns its statistics.
 """
 
 from __future__ import annotations
 
+import gc
 import time
 from collections import deque
 from collections.abc import Callable
@@ -19,6 +21,9 @@ import numpy as np
 
 from oipp_ctrl.runtime.catcher import Catcher
 from oipp_ctrl.runtime.transport import BaseState, CatcherEndpoint, Sample
+
+IDLE_COLLECT = 0.05
+"""Seconds without a message after which the garbage collector runs (once per idle spell)."""
 
 
 @dataclass
@@ -48,9 +53,20 @@ def serve(catcher: Catcher, endpoint: CatcherEndpoint, *, measured_base: bool = 
           stop: Callable[[], bool] = lambda: False) -> ServeStats:
     """Run ``catcher`` on ``endpoint`` (see the module docstring)."""
     stats = ServeStats()
+    gc_was_enabled = gc.isenabled()
+    gc.disable()  # a collection can take tens of ms: collect only while idle (between throws)
+    try:
+        return _loop(catcher, endpoint, stats, measured_base, base_wait, duration, idle_exit, stop)
+    finally:
+        if gc_was_enabled:
+            gc.enable()
+
+
+def _loop(catcher, endpoint, stats, measured_base, base_wait, duration, idle_exit, stop) -> ServeStats:
     queue: deque[Sample] = deque()
     base: BaseState | None = None
     t_start = t_last = time.perf_counter()
+    collected = False
     deadline_ms = catcher.config.deadline * 1e3
     while not stop():
         now = time.perf_counter()
@@ -58,8 +74,13 @@ def serve(catcher: Catcher, endpoint: CatcherEndpoint, *, measured_base: bool = 
             break
         if idle_exit is not None and not queue and now - t_last > idle_exit:
             break
-        for msg in endpoint.poll(0.0005 if queue else 0.05):
+        msgs = endpoint.poll(0.0005 if queue else 0.05)
+        if not msgs and not queue and now - t_last > IDLE_COLLECT and not collected:
+            gc.collect()
+            collected = True
+        for msg in msgs:
             t_last = time.perf_counter()
+            collected = False
             if isinstance(msg, BaseState):
                 base = msg
             else:

@@ -81,7 +81,7 @@ LEARNED = ["nae", "dpe", "oipp-nae", "oipp-dpe", "oipp-nae-fc", "oipp-nae-tr", "
 @pytest.mark.parametrize("ctrl_name", ["pid", "pid-paper", "p", "mpc"])
 @pytest.mark.parametrize("protocol_name", ["paper", "quadruped"])
 def test_catcher_commands_equal_offline_loop_ekf_physics(sim_throws, ctrl_name, protocol_name):
-    """EKF-physics with every controller under both protocols: the same commands to 1e-9."""
+    """EKF-physics with every controller under both protocols: the same predictions and commands to 1e-9."""
     check_equal("ekf-physics", ctrl_name, protocol_name, sim_throws, EKFConfig.preset("sim"), tol=1e-9,
                 point_tol=1e-9)
 
