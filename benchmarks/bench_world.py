@@ -3,7 +3,7 @@
 Measures (wall clock, this machine):
 1. the full dataset, 20 objects x 100 throws simulated as vectorised batches plus 3 rigid
    augmentation copies each (``oipp_est.data.split.augment``): 8,000 trajectories (target <= 30 s);
-2. 8,000 distinct throws simulated directly (DESIGN section 5: "simulate 8,000 throws <= 30 s");
+2. 8,000 distinct throws simulated directly (target: "simulate 8,000 throws <= 30 s");
 3. the naive reference: the same force model integrated throw by throw with
    ``scipy.integrate.solve_ivp`` (RK45, rtol 1e-8, dense output sampled at 120 Hz) on a subset,
    scaled to 2,000 throws; the ratio against the batched integration of 2,000 throws is printed.

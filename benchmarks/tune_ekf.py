@@ -28,7 +28,7 @@ TUNED = ("pos_std", "timing_std", "accel_std", "drag_rw_std", "lift_rw_std", "in
 KS = (60, 30, 10)
 """Steps to impact the objective averages over."""
 HISTORY = 15
-"""Fewest samples before a query (DESIGN section 2)."""
+"""Fewest samples before a query."""
 
 
 def build_queries(trajs, h):

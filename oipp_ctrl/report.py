@@ -1,6 +1,6 @@
 """Catching results as a Table-I-like Markdown table, JSON and PNG plots (Agg backend).
 
-JSON layout (issue 6)::
+JSON layout::
 
     {"radii": [0.05, ...],
      "results": {"<predictor>/<controller>": {"seen": {"0.05": sr, ...}, "unseen": {...}}},

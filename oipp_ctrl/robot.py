@@ -1,8 +1,8 @@
-"""Planar robot base of the catching simulation (paper Sec. IV-F, DESIGN section 2).
+"""Planar robot base of the catching simulation (paper Sec. IV-F).
 
 The base moves in the horizontal plane at the catching height. The paper models it as a
 single integrator at 120 Hz whose speed *norm* is at most 2.5 m/s. Two optional effects
-bring it closer to a real legged base (the quadruped protocol of issue 6):
+bring it closer to a real legged base (the quadruped protocol):
 
 * an acceleration limit: the velocity moves towards the commanded one by at most
   ``accel_limit * dt`` (norm) per tick;

@@ -4,7 +4,7 @@ The filter tracks the augmented state ``x = [p, v, k_d, c]`` of :mod:`oipp_est.d
 from position measurements. It is built on :class:`filterpy.kalman.ExtendedKalmanFilter`
 with its linear ``predict`` overridden by the RK4 model (``F`` set to the exact RK4
 Jacobian each step) and filterpy's own ``update`` (Joseph form); filterpy's
-``predict_update`` is never used (DESIGN section 4).
+``predict_update`` is never used.
 
 .. math::
 

@@ -26,7 +26,7 @@ DEFAULT_KS = (1, 2, 3, *range(5, 81, 5))
 """Steps to impact of the IE curve."""
 
 TABLE_KS = (60, 30, 10)
-"""Steps to impact of the summary table (DESIGN section 3)."""
+"""Steps to impact of the summary table."""
 
 
 @dataclass(frozen=True)
@@ -38,7 +38,7 @@ class EvalConfig:
     ks: tuple[int, ...] = DEFAULT_KS
     """Steps to impact evaluated."""
     history: int = 15
-    """Fewest observed samples of a query (DESIGN section 2)."""
+    """Fewest observed samples of a query."""
     alpha: float = 0.05
     """Significance level of the Wilcoxon tests."""
 

@@ -1,4 +1,4 @@
-"""Impact point and impact time on the catching plane z = h (DESIGN section 2).
+"""Impact point and impact time on the catching plane z = h.
 
 The impact is the first crossing of z = h while descending, linearly interpolated between the
 two samples that straddle the plane. ``steps to impact`` k counts samples from the last

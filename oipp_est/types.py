@@ -1,6 +1,6 @@
 """Shared types of the whole stack: the one place where they live.
 
-Conventions (DESIGN section 2): right-handed world frame, z up, SI units; arrays are
+Conventions: right-handed world frame, z up, SI units; arrays are
 rows-in-time ``(T, n)``, batches ``(B, T, n)``, vectors 1-D ``(n,)``.
 """
 
@@ -257,7 +257,7 @@ def stack_estimates(estimates: Sequence[ImpactEstimate]) -> ImpactBatch:
 
 @dataclass(frozen=True)
 class Split:
-    """Object lists and per-object throw ids of a train/val/test split (DESIGN section 2)."""
+    """Object lists and per-object throw ids of a train/val/test split."""
 
     seen: tuple[str, ...]
     unseen: tuple[str, ...]

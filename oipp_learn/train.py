@@ -1,7 +1,7 @@
 """Training: data preparation (split, augmentation, causal EKF), the loop, early stopping, resume.
 
-Data: the seen objects' *train* throws, augmented (``augment_copies`` rigid copies each, DESIGN
-section 2), run through the causal EKF (``oipp_est.ekf.observe_many`` with the default
+Data: the seen objects' *train* throws, augmented (``augment_copies`` rigid copies each),
+run through the causal EKF (``oipp_est.ekf.observe_many`` with the default
 ``EKFConfig()``, the one ``oipp evaluate`` uses); validation on the seen objects' *val* throws (not augmented).
 The split (objects and throw ids) is stored in the checkpoint.
 

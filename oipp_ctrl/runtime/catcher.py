@@ -222,9 +222,14 @@ class Catcher:
         self._last_command = self._zero
 
     def _end_throw(self, status: str) -> None:
+        """End the throw in progress; a ``done`` throw keeps its last estimate for the commands that follow."""
         self.status = status
         self._n = 0
         self._z_last = -math.inf
+        if status != DONE:
+            self._forget_target()
+
+    def _forget_target(self) -> None:
         self._raw: tuple[np.ndarray, float, np.ndarray | None] | None = None
         self._target: np.ndarray | None = None
         self._instant = math.nan
@@ -232,12 +237,14 @@ class Catcher:
         self._t_tick_prev = math.nan
 
     def _start_throw(self, t: float) -> None:
+        self._forget_target()
         self.ekf.reset()
         self.online.reset()
         self.controller.reset(1)
         self.throws += 1
         self.status = TRACKING
         self._n = 0
+        self._t_first, self._frames = t, 1  # the throw's frame clock: frames received or held
         if t - self._t_last_command > self.robot.latency + self.robot.dt:
             self._queue = deque([self._zero] * self.robot.delay_ticks)  # the pending commands were applied
 
@@ -283,9 +290,13 @@ class Catcher:
             if t - self._t > self.config.max_gap:
                 events.append("gap")
                 self._end_throw(IDLE)
-            elif t - self._t > 1.5 * self.robot.dt:
-                events.append("frame_gap")
-                self._hold(round((t - self._t) / self.robot.dt) - 1)
+            else:
+                missing = round((t - self._t_first) / self.robot.dt) - self._frames
+                if missing >= 1:  # counted on the throw's frame clock: a jittered stamp is no gap
+                    events.append("frame_gap")
+                    self._hold(missing)
+                    self._frames += missing
+                self._frames += 1
         valid = bool(np.isfinite(z).all())
         if self.status in (IDLE, DONE) and valid and z[2] > self.config.plane_height:
             self._start_throw(t)

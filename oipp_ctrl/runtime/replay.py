@@ -136,8 +136,9 @@ def replay_throw(endpoint: SourceEndpoint, traj: Trajectory, case: ThrowCase, st
         due_next = t_wall0 + (traj.t[min(k + 1, traj.n - 1)] - traj.t[0]) / rate if rate > 0 else None
         if rate > 0:
             due = t_wall0 + (traj.t[k] - traj.t[0]) / rate
-            if due - time.perf_counter() > SPIN:
-                time.sleep(due - time.perf_counter() - SPIN)
+            wait = due - time.perf_counter() - SPIN
+            if wait > 0:
+                time.sleep(wait)
             while time.perf_counter() < due:
                 pass  # the last SPIN s busy-waited: sleep alone overshoots by up to a millisecond
         seq = seq0 + k

@@ -31,10 +31,10 @@ from oipp_est.types import DT, DataError, Dataset, Trajectory
 FORMATS = ("oipp-csv", "nae-npz", "oipp", "sim")
 DEFAULT_UP_AXIS = {"oipp-csv": "y", "nae-npz": "y", "oipp": "z", "sim": "z"}
 DEFAULT_PLANE_HEIGHT = {"oipp-csv": 0.63, "nae-npz": 1.0, "oipp": 0.63, "sim": 0.63}
-"""Catching plane per format, m (DESIGN section 2: 0.63 m for OIPP data and the simulator)."""
+"""Catching plane per format, m (0.63 m for OIPP data and the simulator)."""
 
 MIN_SAMPLES = 15
-"""Fewest samples a throw may have: one history of T = 15 samples (DESIGN section 2)."""
+"""Fewest samples a throw may have: one history of T = 15 samples."""
 
 GAP_FACTOR = 1.5
 """A step longer than this many nominal periods is reported as a gap."""

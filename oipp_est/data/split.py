@@ -1,6 +1,6 @@
 """Seen/unseen object lists, per-object train/val/test splits by throw, and augmentation.
 
-DESIGN section 2: per seen object the *throws* are split 80/10/10 first and augmented after,
+Per seen object the *throws* are split 80/10/10 first and augmented after,
 so that all copies of one throw stay in one split (augmenting first leaks test throws into
 training). Unseen objects are held out whole: every throw of theirs is a test throw.
 Augmentation follows the paper (Sec. IV-A): 3 rigid copies per throw, horizontal translation

@@ -1,7 +1,7 @@
 """Throw sampler: release states and per-throw force coefficients, plus the gust.
 
 A throw starts at a release point drawn around ``release_xy`` at a height between 1.45 and
-1.8 m (DESIGN section 3), heads along +x within ``heading_spread``, and leaves the hand with the
+1.8 m, heads along +x within ``heading_spread``, and leaves the hand with the
 object's own speed and elevation ranges (``ObjectSpec.speed``, ``ObjectSpec.elevation``: a
 thrower adapts to the object, as in the real recordings). Spin, attitude, tumbling rate,
 bank and flutter phase are drawn per throw from the catalogue's ranges. The gust is an
@@ -30,7 +30,7 @@ class ThrowConfig:
     release_spread: float = 0.15
     """Half-width of the uniform horizontal release offset, m."""
     release_height: tuple[float, float] = (1.45, 1.8)
-    """Release height range, m (DESIGN section 3)."""
+    """Release height range, m."""
     heading_spread: float = 10.0
     """Half-width of the uniform heading about +x, deg."""
     air_density: float = 1.204

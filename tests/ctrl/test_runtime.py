@@ -12,7 +12,7 @@ from oipp_ctrl.robot import Robot
 from oipp_ctrl.runtime.catcher import CATCHING, DONE, TRACKING, Catcher, CatcherConfig
 from oipp_est.data.loaders import load
 from oipp_est.ekf import EKFConfig, observe_many
-from oipp_est.types import ImpactEstimate
+from oipp_est.types import DT, ImpactEstimate
 from oipp_est.world.builtin import generate
 
 PLANE = 0.63
@@ -282,3 +282,25 @@ def test_timing_split_and_config_errors():
     assert cmd.status == CATCHING and cmd.timing.predict_ms > 0 and cmd.timing.control_ms > 0
     assert cmd.timing.total_ms >= cmd.timing.filter_ms + cmd.timing.predict_ms + cmd.timing.control_ms
     assert cmd.cov is not None and cmd.cov.shape == (2, 2)
+
+
+def test_missing_frames_are_held_and_jitter_is_not_a_gap(sim_throws):
+    """A dropped frame: the base held the last command through it; a jittered stamp is no gap."""
+    traj = sim_throws[0]
+    keep = np.ones(traj.n, dtype=bool)
+    keep[[30, 31]] = False
+    catcher = Catcher.from_names("newton", "pid", "paper")
+    catcher.reset(base_position=traj.p[-1, :2] + 0.4)
+    for k in np.flatnonzero(keep)[:31]:  # samples 0..29, then 32
+        cmd = catcher.step(traj.t[k], traj.p[k])
+        if k == 29:
+            before, held = catcher.base[0], cmd.velocity
+    assert catcher.events["frame_gap"] == 1
+    # after sample 32: ticks 30 and 31 held the command of 29, then tick 32's own command
+    np.testing.assert_allclose(catcher.base[0], before + 2 * held * DT + cmd.velocity * DT, atol=1e-12)
+    jittered = Catcher.from_names("newton", "pid", "paper")
+    jittered.reset(base_position=np.zeros(2))
+    noise = np.random.default_rng(0).uniform(-0.4, 0.4, traj.n) * DT
+    for k in range(traj.n):
+        jittered.step(traj.t[k] + noise[k], traj.p[k])
+    assert jittered.events["frame_gap"] == 0

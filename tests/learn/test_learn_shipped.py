@@ -12,7 +12,7 @@ from oipp_learn.models import MODEL_SPECS
 from oipp_learn.predictor import load_predictor, shipped_checkpoint
 
 MAX_BYTES = 2 * 1024 * 1024
-"""Size limit of a shipped checkpoint (issue 5)."""
+"""Size limit of a shipped checkpoint."""
 
 EARLY_IE = 0.5
 """Largest acceptable impact error 60 steps before impact on a plain drag flight, m (untrained
