@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -117,6 +118,8 @@ def run_serve(args) -> int:
     from oipp_ctrl.runtime.serve import serve
     from oipp_ctrl.runtime.transport import open_catcher
 
+    if args.cpu is not None:
+        os.sched_setaffinity(0, {args.cpu})  # a core of its own: no migration, no sharing with the source
     catcher = build_catcher(args)
     catcher.warm_up()
     stopping = []
@@ -143,6 +146,8 @@ def _serve_argv(args, stats: Path) -> list[str]:
         argv += ["--checkpoint", ck]
     if args.network:
         argv.append("--network")
+    if args.serve_cpu is not None:
+        argv += ["--cpu", str(args.serve_cpu)]
     return argv
 
 
@@ -322,6 +327,7 @@ def register(subparsers) -> None:
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     p.add_argument("--idle-exit", type=float, default=None, help="stop after this many seconds without a message")
     p.add_argument("--stats", default=None, help="write the run's statistics (JSON) here on exit")
+    p.add_argument("--cpu", type=int, default=None, help="pin the catcher to this CPU core (default: not pinned)")
     p.set_defaults(func=run_serve)
 
     p = subparsers.add_parser("replay", help="stream recorded throws into a catcher and score the catches",
@@ -335,6 +341,8 @@ def register(subparsers) -> None:
                         "(default: %(default)s)")
     p.add_argument("--faults", default=None, help="dropout=P,outliers=P[,jitter=S,burst=N] (default: none)")
     p.add_argument("--connect", action="store_true", help="use a catcher already serving instead of starting one")
+    p.add_argument("--serve-cpu", type=int, default=None,
+                   help="pin the catcher it starts to this CPU core (default: not pinned)")
     p.add_argument("--json", default="out/replay.json", help="result file (default: %(default)s)")
     p.set_defaults(func=run_replay)
 
