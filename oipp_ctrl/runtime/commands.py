@@ -37,7 +37,8 @@ def _add_catcher_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--controller", default="mpc", help="pid | pid-paper | p | mpc (default: %(default)s)")
     p.add_argument("--format", default=DEFAULT_FORMAT,
                    help="data format: sets the filter preset and the plane (default: %(default)s)")
-    p.add_argument("--data", default=None, help="dataset folder (SVR training throws; unused for --format sim)")
+    p.add_argument("--data", default=None,
+                   help="dataset folder: the throws replayed, the SVR's training throws (unused for --format sim)")
     p.add_argument("--plane-height", type=float, default=None, help="catching plane, m (default: per format)")
     p.add_argument("--seed", type=int, default=0, help="seed of the split and the predictors (default: 0)")
 
