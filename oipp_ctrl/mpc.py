@@ -61,7 +61,9 @@ positions (and velocity changes) as variables and the dynamics as equalities nee
 no Ruiz scaling (measured: more iterations), tolerances 1e-3 on a cost scaled by 1/dt^2
 (millimetre plans: 1 mm at the impact in the closed-loop tests). OSQP is set up once and per
 tick only updated (``Px`` when the impact node or the
-weight changes, ``q``, ``u``) and warm-started from each trial's previous solution.
+weight changes, ``q``, ``u``) and warm-started from each trial's previous solution; a trial's
+first solve starts from OSQP's set-up state (zero iterate, initial ``rho``), so a trial's
+commands never depend on the trials solved before it.
 The issued command is projected onto the acceleration and speed norms (the solver meets
 the polygons only to its tolerance). On any status other than solved, the controller falls
 back to its previous plan shifted by one tick (on the first tick, which has none, to the
