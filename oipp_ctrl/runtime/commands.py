@@ -287,7 +287,7 @@ def run_bench_tick(args) -> int:
     ekf = _ekf(args.format)
     ds = load(args.data, args.format, plane_height=h).dataset
     split = make_split(ds, None, None, seed=args.seed)
-    test = [tr for tr in subset(ds, split, "test", "seen") if tr.copy_id == 0]
+    test = [tr for tr in subset(ds, split, "test", "seen") if tr.copy_id == 0] or [tr for tr in ds if tr.copy_id == 0]
     throws = [test[i] for i in np.linspace(0, len(test) - 1, min(args.throws, len(test))).round().astype(int)]
     config = CatcherConfig(plane_height=h, history=catch.history, target_smoothing=catch.target_smoothing, ekf=ekf)
     results = {}

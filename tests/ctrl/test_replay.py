@@ -99,3 +99,15 @@ def test_back_to_back_puts_throws_on_one_clock():
     assert shifted[0].t[0] == 0.0
     assert shifted[1].t[0] == pytest.approx(shifted[0].t[-1] + 0.5)
     np.testing.assert_allclose(np.diff(shifted[1].t), np.diff(ds[1].t), atol=1e-12)
+
+
+def test_bench_tick_writes_the_documented_json(sim_folder, tmp_path):
+    out = tmp_path / "tick.json"
+    assert main(["bench", "tick", "--data", str(sim_folder), "--format", "oipp", "--predictors", "newton,ekf-physics",
+                 "--controller", "pid", "--protocol", "paper", "--throws", "1", "--json", str(out)]) == 0
+    res = json.loads(out.read_text())
+    assert set(res) == {"newton", "ekf-physics"}
+    for stats in res.values():
+        assert {"median_ms", "p99_ms", "filter_ms", "predict_ms", "control_ms", "reference", "ratio"} <= set(stats)
+        assert stats["ticks"] > 0 and stats["median_ms"] > 0 and stats["ratio"] > 0
+    assert "machine" in json.loads(out.with_suffix(".config.json").read_text())
