@@ -147,11 +147,12 @@ def replay_throw(endpoint: SourceEndpoint, traj: Trajectory, case: ThrowCase, st
             published[stamps[k]] = time.perf_counter()
             endpoint.publish_sample(stamps[k], pos[k], seq)
             until = due_next if due_next is not None else time.perf_counter() + timeout
-            msg = _wait_command(endpoint, stamps[k], until, got) if k <= last_tick else None
-            if msg is not None:
-                u = msg.velocity[None].astype(float)
-            elif k <= last_tick:
-                late += 1
+            msg = _wait_command(endpoint, stamps[k], until, got)
+            if k <= last_tick:
+                if msg is not None:
+                    u = msg.velocity[None].astype(float)
+                else:
+                    late += 1
         if k in ticks:
             base.step(u)
             path.append(base.position[0].copy())
