@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import importlib
 import math
+from abc import ABC, abstractmethod
 from dataclasses import dataclass
 from typing import Protocol, Self
 
@@ -224,11 +225,12 @@ class SourceEndpoint(Protocol):
     def __exit__(self, *exc: object) -> None: ...
 
 
-class EndpointBase:
+class EndpointBase(ABC):
     """Context-manager plumbing shared by the endpoint implementations."""
 
-    def close(self) -> None:  # pragma: no cover - overridden
-        raise NotImplementedError
+    @abstractmethod
+    def close(self) -> None:
+        """Release the sockets / DDS entities."""
 
     def __enter__(self) -> Self:
         return self

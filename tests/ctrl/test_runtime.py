@@ -12,7 +12,7 @@ from oipp_ctrl.robot import Robot
 from oipp_ctrl.runtime.catcher import CATCHING, DONE, TRACKING, Catcher, CatcherConfig
 from oipp_est.data.loaders import load
 from oipp_est.ekf import EKFConfig, observe_many
-from oipp_est.types import DT, ImpactEstimate
+from oipp_est.types import DT, ImpactEstimate, stack_estimates
 from oipp_est.world.builtin import generate
 
 PLANE = 0.63
@@ -195,7 +195,7 @@ class Raising:
         return ImpactEstimate(np.array([obs.p[end, 0] + 0.5, obs.p[end, 1], PLANE]), 0.4)
 
     def predict_many(self, queries, plane_height):
-        raise NotImplementedError
+        return stack_estimates([self.predict(obs, end, plane_height) for obs, end in queries])
 
 
 def limits_hold(cmds, robot):
