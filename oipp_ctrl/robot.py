@@ -74,6 +74,13 @@ def saturate_norm(v: np.ndarray, limit: float) -> np.ndarray:
     return v * scale
 
 
+def next_velocity(config: RobotConfig, v: np.ndarray, cmd: np.ndarray) -> np.ndarray:
+    """Velocity after one tick from ``v`` under command ``cmd`` (both ``(..., 2)`` m/s): the
+    command saturated to the speed norm, approached by at most ``max_dv``."""
+    target = saturate_norm(cmd, config.max_speed)
+    return v + saturate_norm(target - v, config.max_dv)
+
+
 def polygon_halfplanes(n_sides: int, radius: float) -> tuple[np.ndarray, np.ndarray]:
     """Half-planes ``G u <= h`` of the regular polygon inscribed in the disc of ``radius``.
 
@@ -125,13 +132,10 @@ class Robot:
         v = self.velocity.copy()
         out = np.empty_like(self._queue)
         for i, cmd in enumerate(self._queue):
-            v = self._next_velocity(v, cmd)
+            v = next_velocity(self.config, v, cmd)
             out[i] = v
         return out
 
-    def _next_velocity(self, v: np.ndarray, cmd: np.ndarray) -> np.ndarray:
-        target = saturate_norm(cmd, self.config.max_speed)
-        return v + saturate_norm(target - v, self.config.max_dv)
 
     def step(self, command: np.ndarray) -> np.ndarray:
         """Issue ``command (B, 2)`` m/s, advance one tick, return the new positions ``(B, 2)``."""
@@ -143,7 +147,7 @@ class Robot:
             self._queue = np.concatenate([self._queue[1:], command[None]], axis=0)
         else:
             applied = command
-        self.velocity = self._next_velocity(self.velocity, applied)
+        self.velocity = next_velocity(self.config, self.velocity, applied)
         self.position = self.position + self.config.dt * self.velocity
         return self.position.copy()
 

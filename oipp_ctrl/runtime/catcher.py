@@ -50,7 +50,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from oipp_ctrl.interface import ControlInput, Controller
-from oipp_ctrl.robot import Robot, RobotConfig, saturate_norm
+from oipp_ctrl.robot import Robot, RobotConfig, next_velocity, saturate_norm
 from oipp_est.ekf import EKFConfig
 from oipp_est.ekf_online import OnlineEKF, Posterior
 from oipp_est.online import OnlinePredictor, online_form
@@ -400,8 +400,7 @@ class Catcher:
         out = np.empty((len(self._queue), 1, 2))
         v = velocity
         for i, cmd in enumerate(self._queue):
-            target = saturate_norm(cmd, self.robot.max_speed)
-            v = v + saturate_norm(target - v, self.robot.max_dv)
+            v = next_velocity(self.robot, v, cmd)
             out[i, 0] = v
         return out
 

@@ -31,9 +31,7 @@ class ServeStats:
     """What a serving catcher did."""
 
     samples: int = 0
-    """Object samples handled."""
-    commands: int = 0
-    """Commands published."""
+    """Object samples handled (each answered by one published command)."""
     overruns: int = 0
     """Samples whose handling (received -> command published) took longer than the deadline."""
     handling_ms: list[float] = field(default_factory=list)
@@ -42,7 +40,7 @@ class ServeStats:
     def to_dict(self, catcher: Catcher) -> dict:
         """JSON-ready summary with the catcher's event counters."""
         ms = np.asarray(self.handling_ms) if self.handling_ms else np.zeros(1)
-        return {"samples": self.samples, "commands": self.commands, "overruns": self.overruns,
+        return {"samples": self.samples, "overruns": self.overruns,
                 "throws": catcher.throws, "events": dict(sorted(catcher.events.items())),
                 "handling_ms": {"median": float(np.median(ms)), "p99": float(np.percentile(ms, 99)),
                                 "max": float(ms.max())}}
@@ -98,7 +96,6 @@ def _loop(catcher, endpoint, stats, measured_base, base_wait, duration, idle_exi
                 endpoint.publish_impact(sample.stamp, cmd.impact, cmd.time_to_impact)
             handled = (time.perf_counter() - sample.received) * 1e3
             stats.samples += 1
-            stats.commands += 1
             stats.handling_ms.append(handled)
             stats.overruns += handled > deadline_ms
     return stats
