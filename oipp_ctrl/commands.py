@@ -154,7 +154,7 @@ def _robot_and_config(args, protocol: dict, plane_height: float) -> tuple[RobotC
 def run_catch(args) -> int:
     """The ``catch`` command."""
     from oipp_est.data.loaders import DEFAULT_PLANE_HEIGHT, load
-    from oipp_est.data.split import augment, make_split, similar_seen_first, subset
+    from oipp_est.data.split import augment, describe_split, make_split, similar_seen_first, subset
     from oipp_est.ekf import EKFConfig, observe_many
 
     protocol = load_protocol(args.protocol)
@@ -166,6 +166,7 @@ def run_catch(args) -> int:
         raise SystemExit(f"unknown controller(s) {bad}; choose from {CONTROLLERS}")
     ds = load(args.data, args.format, plane_height=h).dataset
     split = make_split(ds, _names(args.seen), _names(args.unseen), seed=args.seed)
+    print(describe_split(ds, split, _names(args.seen), _names(args.unseen)))
     groups = {"seen": similar_seen_first(split), "unseen": split.unseen}
     if per_group > 0:
         groups = {g: objs[:per_group] for g, objs in groups.items()}

@@ -23,7 +23,7 @@ import numpy as np
 
 from oipp_ctrl.registry import make_predictor
 from oipp_est.data.loaders import DEFAULT_PLANE_HEIGHT, FORMATS, load
-from oipp_est.data.split import augment, make_split, subset
+from oipp_est.data.split import augment, describe_split, make_split, subset
 from oipp_est.ekf import EKFConfig
 from oipp_est.evaluation import DEFAULT_KS, EvalConfig, evaluate, plot, table
 
@@ -73,7 +73,7 @@ def register(subparsers) -> None:
     p.add_argument("--checkpoint", action="append", default=[], metavar="NAME=PATH",
                    help="checkpoint of a learned predictor (repeatable)")
     p.add_argument("--plane-height", type=float, default=None,
-                   help="catching plane z = h, m (default 0.63; 1.0 for nae-npz)")
+                   help="catching plane z = h, m (default 0.63; 1.5 for nae-npz)")
     p.add_argument("--seen", default=None, help="seen objects A,B (default: the documented split; '' for none)")
     p.add_argument("--unseen", default=None, help="unseen objects C,D or 'all' (all objects not seen)")
     p.add_argument("--ks", type=parse_ks, default=DEFAULT_KS, help="steps to impact, e.g. 60,30,10 or 1:80")
@@ -97,9 +97,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"excluded {label}: {reason}")
     ds = loaded.dataset
     seen, unseen = _names(args.seen), _names(args.unseen)
-    if seen is not None and unseen is None:
-        unseen = ()
     split = make_split(ds, seen, unseen, seed=args.seed)
+    print(describe_split(ds, split, seen, unseen))
     names = _names(args.predictors) or ()
     checkpoints = parse_checkpoints(args.checkpoint)
     train = val = None

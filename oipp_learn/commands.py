@@ -31,7 +31,7 @@ def _load(data: str, fmt: str, plane_height: float):
 
 def run_train(args: argparse.Namespace) -> int:
     """Entry point of ``oipp train``."""
-    from oipp_est.data.split import make_split
+    from oipp_est.data.split import describe_split, make_split
     from oipp_learn.train import TrainConfig, default_observe, prepare_data, train_model
 
     cfg = TrainConfig.named(args.config)
@@ -40,6 +40,7 @@ def run_train(args: argparse.Namespace) -> int:
     result = _load(args.data, args.format, cfg.plane_height)
     ds = result.dataset
     split = make_split(ds, _names(args.seen), _names(args.unseen), seed=args.split_seed)
+    print(describe_split(ds, split, _names(args.seen), _names(args.unseen)))
     observe, key = default_observe(args.format)
     data = prepare_data(ds, split, cfg, args.seed, observe, key, Path(args.cache) if args.cache else None)
     data.source.update({"path": str(args.data), "format": args.format, "loader_excluded": result.excluded,

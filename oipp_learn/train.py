@@ -12,8 +12,11 @@ batch costs its own longest K rather than the global one. After each epoch the m
 error (m) of a fixed random sample of ``val_windows`` validation windows is measured with the
 prediction code itself; the learning rate is multiplied by ``lr_factor`` after ``lr_patience``
 epochs without improvement (``ReduceLROnPlateau``), the best weights are kept and training
-stops after ``patience`` epochs without improvement, after ``max_epochs``, or when
-``max_minutes`` of wall time have passed in this invocation (the CPU budget; 0 = no limit).
+stops after ``patience`` epochs without improvement or after ``max_epochs``: both count
+epochs, so the same config, data and seed give the same checkpoint, byte for byte, on any
+machine at any load. ``max_minutes`` (0 = none, the shipped configs) is only a safety stop:
+when it ends a run, the run is reported as cut short by the clock (``stop_reason``
+``"safety time cap"``, a warning), since its result then depends on the machine's speed.
 
 Outputs beside the checkpoint ``CKPT``: ``CKPT`` (best weights, no optimiser state),
 ``CKPT.state.pt`` (resume state: last weights, optimiser, history, best weights), the loss curves
@@ -27,6 +30,7 @@ import hashlib
 import json
 import time
 import tomllib
+import warnings
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -64,16 +68,16 @@ class TrainConfig:
     """Adam learning rate of DPE and OIPP-* models (and residual)."""
     lr_nae: float = 2e-3
     """Adam learning rate of the NAE baseline."""
-    max_epochs: int = 400
-    """Most epochs."""
+    max_epochs: int = 60
+    """Most epochs (the normal end of a run that does not stop early)."""
     windows_per_epoch: int = 2048
     """Training windows drawn per epoch; 0 = every window once."""
     val_windows: int = 256
     """Validation windows scored after each epoch (fixed random sample); 0 = all."""
     patience: int = 25
     """Epochs without validation improvement before stopping."""
-    max_minutes: float = 3.5
-    """Wall-clock cap of one invocation, minutes; 0 = none."""
+    max_minutes: float = 0.0
+    """Safety stop on the wall clock of one invocation, minutes; 0 = none (see module docstring)."""
     augment_copies: int = 3
     """Rigid copies per training throw (paper: 3)."""
     norm_windows: int = 8192
@@ -303,7 +307,7 @@ def train_model(
         model.eval()
         val_ie = validation_ie(model, val, val_ids, cfg.max_future)
         history.append({"epoch": epoch, "loss": sum(sums.values()), "terms": sums, "val_ie": val_ie,
-                        "lr": opt.param_groups[0]["lr"], "minutes": (time.monotonic() - t0) / 60})
+                        "lr": opt.param_groups[0]["lr"]})
         if cfg.lr_factor < 1.0:
             sched.step(val_ie)
         if val_ie < best:
@@ -318,7 +322,9 @@ def train_model(
             stop_reason = "early stopping"
             break
         if cfg.max_minutes > 0 and time.monotonic() - t0 > 60 * cfg.max_minutes:
-            stop_reason = "time cap"
+            stop_reason = "safety time cap"
+            warnings.warn(f"{model_name}: stopped by the {cfg.max_minutes} min safety cap after {epoch + 1} epochs; "
+                          "the checkpoint depends on this machine's speed", RuntimeWarning, stacklevel=2)
             break
     model.load_state_dict(best_state)
     summary = {

@@ -30,8 +30,10 @@ from oipp_est.types import DT, DataError, Dataset, Trajectory
 
 FORMATS = ("oipp-csv", "nae-npz", "oipp", "sim")
 DEFAULT_UP_AXIS = {"oipp-csv": "y", "nae-npz": "y", "oipp": "z", "sim": "z"}
-DEFAULT_PLANE_HEIGHT = {"oipp-csv": 0.63, "nae-npz": 1.0, "oipp": 0.63, "sim": 0.63}
-"""Catching plane per format, m (0.63 m for OIPP data and the simulator)."""
+DEFAULT_PLANE_HEIGHT = {"oipp-csv": 0.63, "nae-npz": 1.5, "oipp": 0.63, "sim": 0.63}
+"""Catching plane per format, m: 0.63 m for OIPP data and the simulator; 1.5 m for the NAE
+recordings, whose trimmed throws end at a median height of 1.3 m (of the 422 recordings in the
+shared data, a 1.0 m plane keeps 64 and 1.5 m keeps 315)."""
 
 MIN_SAMPLES = 15
 """Fewest samples a throw may have: one history of T = 15 samples."""

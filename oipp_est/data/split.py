@@ -10,6 +10,7 @@ the first sample.
 
 from __future__ import annotations
 
+import zlib
 from collections.abc import Sequence
 from typing import Literal
 
@@ -34,22 +35,44 @@ FRACTIONS = (0.8, 0.1, 0.1)
 """Train / validation / test fractions of each seen object's throws."""
 
 
-def default_split_objects(objects: Sequence[str]) -> tuple[tuple[str, ...], tuple[str, ...]]:
-    """The documented (seen, unseen) lists for a dataset's objects.
+def choose_objects(objects: Sequence[str]) -> tuple[tuple[str, ...], tuple[str, ...], str]:
+    """The documented (seen, unseen) lists for a dataset's objects, and a line saying why.
 
-    The simulator's catalogue fixes its own 15 + 5; the real OIPP recordings use 9 + 3
-    (:data:`OIPP_REAL_UNSEEN`); any other set of objects is all seen.
+    Documented unseen objects: the simulator catalogue's ``UNSEEN_OBJECTS`` and the real OIPP
+    recordings' :data:`OIPP_REAL_UNSEEN`. Those present are unseen, every other object is
+    seen (undocumented names included, and named in the reason); without any of them every
+    object is seen and the reason says so.
     """
-    names = list(objects)
-    present = set(names)
-    if present <= set(OIPP_REAL_OBJECTS):
-        unseen = tuple(o for o in OIPP_REAL_UNSEEN if o in present)
-        return tuple(o for o in names if o not in unseen), unseen
     from oipp_est.world.catalogue import SEEN_OBJECTS, UNSEEN_OBJECTS
 
-    if present <= set(SEEN_OBJECTS) | set(UNSEEN_OBJECTS):
-        return (tuple(o for o in SEEN_OBJECTS if o in present), tuple(o for o in UNSEEN_OBJECTS if o in present))
-    return tuple(names), ()
+    names = list(dict.fromkeys(objects))
+    present = set(names)
+    for documented, known, label in ((OIPP_REAL_UNSEEN, OIPP_REAL_OBJECTS, "the real OIPP recordings"),
+                                     (UNSEEN_OBJECTS, SEEN_OBJECTS + UNSEEN_OBJECTS, "the simulator catalogue")):
+        unseen = tuple(o for o in documented if o in present)
+        if unseen:
+            seen = tuple(o for o in known if o in present and o not in unseen)
+            seen += tuple(o for o in names if o not in known)
+            extra = [o for o in names if o not in known]
+            reason = f"documented split of {label}: unseen {', '.join(unseen)}"
+            if extra:
+                reason += f"; objects outside it counted as seen: {', '.join(extra)}"
+            return seen, unseen, reason
+    return tuple(names), (), (f"no documented unseen object among {', '.join(names)}: every object seen, "
+                              "none unseen (pass --unseen to hold objects out)")
+
+
+def default_split_objects(objects: Sequence[str]) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """The documented (seen, unseen) lists of :func:`choose_objects`, without the reason."""
+    seen, unseen, _ = choose_objects(objects)
+    return seen, unseen
+
+
+def describe_split(ds: Dataset, split: Split, seen: Sequence[str] | None, unseen: Sequence[str] | None) -> str:
+    """One line saying which objects ``make_split(ds, seen, unseen)`` made seen and unseen, and why."""
+    why = choose_objects(ds.objects)[2] if seen is None and unseen is None else "objects as named"
+    return (f"split ({why}): seen {', '.join(split.seen) or 'none'}; "
+            f"unseen {', '.join(split.unseen) or 'none'}")
 
 
 def similar_seen_first(split: Split) -> tuple[str, ...]:
@@ -78,19 +101,25 @@ def make_split(ds: Dataset, seen: Sequence[str] | None = None, unseen: Sequence[
     ds : Dataset
         Trajectories; copies of one throw (same object and throw_id) always share a part.
     seen, unseen : sequences of str or None
-        Object lists; None takes :func:`default_split_objects`. ``unseen=("all",)`` makes
+        Object lists. Both None: :func:`choose_objects`. Only ``seen`` given: no object is
+        unseen. Only ``unseen`` given: every other object is seen. ``unseen=("all",)`` makes
         every object not in ``seen`` unseen.
     seed : int
-        Seed of the throw shuffle.
+        Seed of the throw shuffle. Each object's throws are shuffled by their own generator,
+        seeded by ``seed`` and the object's name, so an object's train / val / test throws do
+        not depend on the order in which objects are named nor on which other objects are in
+        the split.
     fractions : (3,) float
         Train, validation and test fractions (sum 1).
     """
     if abs(sum(fractions) - 1.0) > 1e-9 or min(fractions) < 0:
         raise ValueError(f"fractions must be non-negative and sum to 1, got {fractions}")
-    if seen is None or unseen is None:
-        d_seen, d_unseen = default_split_objects(ds.objects)
-        seen = d_seen if seen is None else seen
-        unseen = d_unseen if unseen is None else unseen
+    if seen is None and unseen is None:
+        seen, unseen = default_split_objects(ds.objects)
+    elif unseen is None:
+        unseen = ()
+    elif seen is None:
+        seen = tuple(o for o in ds.objects if o not in tuple(unseen))
     seen = tuple(seen)
     unseen = tuple(o for o in ds.objects if o not in seen) if tuple(unseen) == ("all",) else tuple(unseen)
     known = set(ds.objects)
@@ -100,12 +129,11 @@ def make_split(ds: Dataset, seen: Sequence[str] | None = None, unseen: Sequence[
             raise DataError(f"{role} object(s) {missing} not in dataset {ds.name!r} (has {sorted(known)})")
     if set(seen) & set(unseen):
         raise DataError(f"objects both seen and unseen: {sorted(set(seen) & set(unseen))}")
-    rng = np.random.default_rng(seed)
     throws = {o: sorted({tr.throw_id for tr in trs}) for o, trs in ds.by_object().items()}
     train, val, test = {}, {}, {}
     for obj in seen:
         ids = np.array(throws[obj])
-        rng.shuffle(ids)
+        np.random.default_rng([seed, zlib.crc32(obj.encode())]).shuffle(ids)
         n_train = int(round(fractions[0] * ids.size))
         n_val = int(round(fractions[1] * ids.size))
         train[obj] = tuple(sorted(int(i) for i in ids[:n_train]))

@@ -10,7 +10,7 @@ import pytest
 
 from oipp_est.data.analysis import glitch_rate, parabola_residuals, pds
 from oipp_est.data.loaders import load, y_up_to_z_up
-from oipp_est.data.split import augment, make_split, rigid_copy, subset
+from oipp_est.data.split import augment, describe_split, make_split, rigid_copy, subset
 from oipp_est.data.store import load_dataset, save_dataset
 from oipp_est.impact import path_impact, steps_to_impact
 from oipp_est.types import DT, GRAVITY, DataError, Dataset, Trajectory
@@ -236,6 +236,32 @@ def test_split_is_disjoint_by_throw_and_copies_follow_their_throw():
         make_split(ds, seen=("a", "zzz"), unseen=())
     assert make_split(ds, seen=("a",), unseen=("all",)).unseen == ("b", "c")
     assert make_split(ds, seen=("a",), unseen=()).unseen == ()
+    assert make_split(ds, seen=("a",)).unseen == ()
+    assert make_split(ds, unseen=("c",)).seen == ("a", "b")
+
+
+def test_split_does_not_depend_on_the_order_or_the_company_of_objects():
+    ds = Dataset(tuple(make_traj(o, i) for o in ("a", "b", "c") for i in range(20)))
+    ab = make_split(ds, ("a", "b"), ("c",), seed=2)
+    ba = make_split(ds, ("b", "a"), ("c",), seed=2)
+    for part in ("train", "val", "test"):
+        assert getattr(ab, part)["a"] == getattr(ba, part)["a"]
+        assert getattr(ab, part)["b"] == getattr(ba, part)["b"]
+    alone = make_split(ds, ("b",), ("a", "c"), seed=2)
+    assert alone.train["b"] == ab.train["b"] and alone.test["b"] == ab.test["b"]
+    assert set(ab.seen).isdisjoint(ab.unseen) and ab.train["c"] == () and ab.test["c"] == tuple(range(20))
+
+
+def test_default_split_says_what_it_chose():
+    real = Dataset(tuple(make_traj(o, i) for o in ("ball", "boomerang", "mystery") for i in range(10)))
+    split = make_split(real)
+    assert split.unseen == ("boomerang",) and split.seen == ("ball", "mystery")
+    line = describe_split(real, split, None, None)
+    assert "real OIPP" in line and "mystery" in line and "unseen boomerang" in line
+    other = Dataset(tuple(make_traj(o, i) for o in ("x", "y") for i in range(10)))
+    split = make_split(other)
+    assert split.unseen == () and "every object seen" in describe_split(other, split, None, None)
+    assert "as named" in describe_split(other, make_split(other, ("x",)), ("x",), None)
 
 
 # --- PDS ----------------------------------------------------------------------------------

@@ -77,13 +77,32 @@ def test_train_writes_checkpoint_and_resumes(flights, tmp_path):
     assert [h["epoch"] for h in load_checkpoint(out)[2]["history"]] == [0, 1, 2]
 
 
-def test_training_is_seeded(flights, tmp_path):
+@pytest.mark.parametrize("name", ["dpe", "oipp-nae"])
+def test_same_config_gives_the_same_checkpoint_bytes(flights, tmp_path, name):
     split = make_split(flights, ("ball", "box"), ("leaf",), seed=0)
-    cfg = replace(TINY, max_epochs=1)
+    cfg = replace(TINY, max_epochs=2)
     data = prepare_data(flights, split, cfg, seed=0, observe=truth_observe)
-    a = train_model(data, "dpe", cfg, tmp_path / "a.pt", seed=3, progress=False)
-    b = train_model(data, "dpe", cfg, tmp_path / "b.pt", seed=3, progress=False)
-    assert a["best_val_ie"] == b["best_val_ie"]
+    (tmp_path / "a").mkdir(), (tmp_path / "b").mkdir()
+    a = train_model(data, name, cfg, tmp_path / "a" / "m.pt", seed=3, progress=False)
+    b = train_model(data, name, cfg, tmp_path / "b" / "m.pt", seed=3, progress=False)
+    assert a["best_val_ie"] == b["best_val_ie"] and a["stop_reason"] == "max_epochs"
+    assert (tmp_path / "a" / "m.pt").read_bytes() == (tmp_path / "b" / "m.pt").read_bytes()
+    c = train_model(data, name, cfg, tmp_path / "c.pt", seed=4, progress=False)
+    assert c["best_val_ie"] != a["best_val_ie"]
+
+
+def test_the_safety_time_cap_is_reported_as_such(flights, tmp_path):
+    split = make_split(flights, ("ball", "box"), ("leaf",), seed=0)
+    cfg = replace(TINY, max_epochs=50, max_minutes=1e-9)
+    data = prepare_data(flights, split, cfg, seed=0, observe=truth_observe)
+    with pytest.warns(RuntimeWarning, match="safety cap"):
+        summary = train_model(data, "dpe", cfg, tmp_path / "m.pt", seed=0, progress=False)
+    assert summary["stop_reason"] == "safety time cap" and summary["epochs"] == 1
+
+
+def test_shipped_cpu_config_ends_by_epochs():
+    cfg = TrainConfig.named("cpu")
+    assert cfg.max_minutes == 0 and cfg.max_epochs >= 1
 
 
 def test_resume_without_state_raises(flights, tmp_path):
