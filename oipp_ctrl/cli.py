@@ -15,6 +15,7 @@ COMMAND_MODULES = (
     "oipp_est.world.commands",  # oipp world generate|calibrate
     "oipp_ctrl.evaluate_command",  # oipp evaluate
     "oipp_learn.commands",  # oipp train, oipp tsne
+    "oipp_learn.cv_command",  # oipp cv
     "oipp_ctrl.commands",  # oipp catch, oipp loop
     "oipp_ctrl.runtime.commands",  # oipp serve, oipp replay, oipp bench
 )

@@ -47,13 +47,16 @@ def choose_objects(objects: Sequence[str]) -> tuple[tuple[str, ...], tuple[str, 
 
     names = list(dict.fromkeys(objects))
     present = set(names)
-    for documented, known, label in ((OIPP_REAL_UNSEEN, OIPP_REAL_OBJECTS, "the real OIPP recordings"),
-                                     (UNSEEN_OBJECTS, SEEN_OBJECTS + UNSEEN_OBJECTS, "the simulator catalogue")):
+    lists = [(OIPP_REAL_UNSEEN, OIPP_REAL_OBJECTS, "the real OIPP recordings"),
+             (UNSEEN_OBJECTS, SEEN_OBJECTS + UNSEEN_OBJECTS, "the simulator catalogue")]
+    # the list that names most of the objects decides (the catalogue shares names with the recordings)
+    lists.sort(key=lambda item: -len(present & set(item[1])))
+    for documented, known, label in lists:
         unseen = tuple(o for o in documented if o in present)
         if unseen:
             seen = tuple(o for o in known if o in present and o not in unseen)
-            seen += tuple(o for o in names if o not in known)
             extra = [o for o in names if o not in known]
+            seen += tuple(extra)
             reason = f"documented split of {label}: unseen {', '.join(unseen)}"
             if extra:
                 reason += f"; objects outside it counted as seen: {', '.join(extra)}"
