@@ -19,8 +19,13 @@ from oipp_est.types import Dataset, Predictor
 CLASSICAL_PREDICTORS = ("newton", "svr", "ekf-physics")
 """Names of the predictors built without a checkpoint."""
 
-LEARNED_PREDICTORS = ("nae", "dpe", "oipp-nae", "oipp-dpe", "oipp-nae-fc", "oipp-nae-tr", "residual")
-"""Names of the shipped learned models (loaded by ``oipp_learn.predictor.load_predictor``)."""
+LEARNED_PREDICTORS = ("nae", "dpe", "oipp-nae", "oipp-dpe", "oipp-nae-fc", "oipp-nae-tr", "residual", "oipp-fusion",
+                      "recommended")
+"""Names of the shipped learned models (loaded by ``oipp_learn.predictor.load_predictor``);
+``"recommended"`` is the alias of ``"oipp-fusion"``, the predictor recommended for unseen objects."""
+
+ALIASES = {"recommended": "oipp-fusion"}
+"""Predictor names that stand for another one."""
 
 
 class UnknownPredictorError(ValueError):
@@ -42,6 +47,7 @@ def make_predictor(
     ----------
     name : str
         ``"newton"``, ``"svr"``, ``"ekf-physics"``, a learned model's name or a checkpoint file.
+        A checkpoint given for a learned model's name must hold that model.
     train : Dataset, optional
         Training throws of the seen objects; required by ``"svr"``.
     checkpoints : dict of str to str, optional
@@ -67,4 +73,8 @@ def make_predictor(
         raise UnknownPredictorError(f"unknown predictor {name!r}; known: {known} (or pass a checkpoint NAME=PATH)")
     from oipp_learn.predictor import load_predictor
 
-    return load_predictor(checkpoints.get(name, name))
+    target = ALIASES.get(name, name)
+    path = checkpoints.get(name) or checkpoints.get(target)
+    if path is None:
+        return load_predictor(name)
+    return load_predictor(path, expect_model=target if target in LEARNED_PREDICTORS else None)

@@ -33,8 +33,13 @@ REQUIRED_KEYS = ("format_version", "model", "spec", "state_dict", "normalizer", 
 """Keys every checkpoint must have."""
 
 
-def save_checkpoint(path: str | Path, model: ImpactNet, window: WindowConfig, **meta: Any) -> Path:
-    """Write ``model`` with its window geometry and ``meta`` (train_config, split, data, history...)."""
+def save_checkpoint(path: str | Path, model: ImpactNet, window: WindowConfig, name: str | None = None,
+                    **meta: Any) -> Path:
+    """Write ``model`` with its window geometry and ``meta`` (train_config, split, data, history...).
+
+    ``name`` is the stored model name (default the network's own; ``"oipp-fusion"`` stores a
+    network with its fusion table in ``meta["fusion"]``).
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     norm = Normalizer(
@@ -47,7 +52,7 @@ def save_checkpoint(path: str | Path, model: ImpactNet, window: WindowConfig, **
     )
     payload = {
         "format_version": FORMAT_VERSION,
-        "model": model.spec.name,
+        "model": name or model.spec.name,
         "spec": model.spec.to_dict(),
         "state_dict": {k: v.detach().clone() for k, v in model.state_dict().items()},
         "normalizer": norm.to_dict(),

@@ -16,7 +16,9 @@ import argparse
 from dataclasses import replace
 from pathlib import Path
 
-from oipp_learn.models import MODEL_SPECS
+TRAINABLE = ("nae", "dpe", "oipp-nae", "oipp-dpe", "oipp-nae-fc", "oipp-nae-tr", "residual", "oipp-fusion",
+             "recommended")
+"""Models ``oipp train`` trains (tests hold it equal to the model registry)."""
 
 
 def _names(text: str | None) -> tuple[str, ...] | None:
@@ -45,7 +47,7 @@ def run_train(args: argparse.Namespace) -> int:
     data = prepare_data(ds, split, cfg, args.seed, observe, key, Path(args.cache) if args.cache else None)
     data.source.update({"path": str(args.data), "format": args.format, "loader_excluded": result.excluded,
                         "split_seed": args.split_seed})
-    summary = train_model(data, args.model, cfg, args.out, seed=args.seed, resume=args.resume)
+    summary = train_model(data, args.model, cfg, args.out, seed=args.seed, resume=args.resume, overwrite=args.overwrite)
     print(f"{args.model}: best validation IE {summary['best_val_ie']:.4f} m after {summary['epochs']} epochs "
           f"({summary['minutes']:.1f} min, {summary['stop_reason']}) -> {args.out}")
     return 0
@@ -77,12 +79,14 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("train", help="train a learned impact predictor")
     p.add_argument("--data", required=True, help="dataset folder (ignored for --format sim)")
     p.add_argument("--format", required=True, help="oipp-csv, nae-npz, oipp or sim")
-    p.add_argument("--model", required=True, choices=sorted(MODEL_SPECS))
+    p.add_argument("--model", required=True, choices=TRAINABLE,
+                   help="model to train; 'recommended' is 'oipp-fusion'")
     p.add_argument("--config", default="cpu", help="cpu, paper or a TOML path")
     p.add_argument("--out", required=True, help="checkpoint file to write")
     p.add_argument("--seen", help="comma-separated seen objects (default: documented split)")
     p.add_argument("--unseen", help="comma-separated unseen objects, or 'all'")
-    p.add_argument("--resume", action="store_true", help="continue from OUT.state.pt")
+    p.add_argument("--resume", action="store_true", help="continue the run at OUT (same model, seed and split)")
+    p.add_argument("--overwrite", action="store_true", help="start again where a run exists at OUT")
     p.add_argument("--seed", type=int, default=0, help="training seed (init, augmentation, sampling)")
     p.add_argument("--split-seed", type=int, default=0, help="seed of the train/val/test split")
     p.add_argument("--plane-height", type=float, default=None, help="override the config's plane, m")

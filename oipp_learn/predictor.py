@@ -185,18 +185,30 @@ def shipped_checkpoint(name: str) -> Path:
     return path
 
 
-def load_predictor(name_or_path: str) -> LearnedPredictor:
+def load_predictor(name_or_path: str, expect_model: str | None = None):
     """A learned predictor from a shipped model name or a checkpoint file path.
 
     Names: ``"nae"``, ``"dpe"``, ``"oipp-nae"``, ``"oipp-dpe"``, ``"oipp-nae-fc"``,
-    ``"oipp-nae-tr"``, ``"residual"`` (weights trained with the ``cpu`` config on the built-in
-    simulated dataset, loaded without network). Anything else is read as a path.
+    ``"oipp-nae-tr"``, ``"residual"`` and ``"oipp-fusion"`` (alias ``"recommended"``; weights
+    trained with the ``cpu`` config on the built-in simulated dataset, loaded without network).
+    Anything else is read as a path; with ``expect_model`` the file must hold that model
+    (``"recommended"`` expects ``"oipp-fusion"``). A fusion checkpoint gives a
+    :class:`oipp_learn.fusion.FusionPredictor`, any other a :class:`LearnedPredictor`.
     """
-    if name_or_path in MODEL_SPECS:
-        model, window, _ = load_checkpoint(shipped_checkpoint(name_or_path), expect_model=name_or_path)
+    from oipp_learn.fusion import FUSION_NAME, RECOMMENDED, load_fusion
+
+    name_or_path = FUSION_NAME if name_or_path == RECOMMENDED else name_or_path
+    expect_model = FUSION_NAME if expect_model == RECOMMENDED else expect_model
+    if name_or_path in MODEL_SPECS or name_or_path == FUSION_NAME:
+        path = shipped_checkpoint(name_or_path)
+        expect_model = name_or_path
     else:
         path = Path(name_or_path)
         if not path.exists():
-            raise CheckpointError(f"{name_or_path!r} is neither a known model {sorted(MODEL_SPECS)} nor a file")
-        model, window, _ = load_checkpoint(path)
-    return LearnedPredictor(model, window)
+            known = sorted([*MODEL_SPECS, FUSION_NAME, RECOMMENDED])
+            raise CheckpointError(f"{name_or_path!r} is neither a known model {known} nor a file")
+    model, window, payload = load_checkpoint(path, expect_model=expect_model)
+    net = LearnedPredictor(model, window)
+    if payload["model"] == FUSION_NAME:
+        return load_fusion(path, payload, net)
+    return net

@@ -39,11 +39,12 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from oipp_est.types import DataError, Dataset, Observation, Split, Trajectory
-from oipp_learn.checkpoint import save_checkpoint
+from oipp_est.types import DataError, Dataset, ImpactBatch, Observation, Split, Trajectory
+from oipp_learn.checkpoint import load_checkpoint, save_checkpoint
+from oipp_learn.fusion import FUSION_NAME, RECOMMENDED, fit_queries, fit_table, inner_groups, inner_split
 from oipp_learn.losses import LossConfig, TorchBatch, compute_loss
 from oipp_learn.models import ImpactNet, build_model
-from oipp_learn.predictor import predict_windows
+from oipp_learn.predictor import LearnedPredictor, predict_windows
 from oipp_learn.windows import Normalizer, ThrowBank, WindowConfig
 
 CONFIG_DIR = Path(__file__).resolve().parent / "configs"
@@ -96,6 +97,10 @@ class TrainConfig:
     """Learning-rate factor after ``lr_patience`` epochs without validation gain; 1 = constant."""
     lr_patience: int = 5
     """Epochs without validation improvement before the learning rate is reduced."""
+    fusion_net: str = "dpe"
+    """Network of the ``oipp-fusion`` model (its early member)."""
+    fusion_groups: int = 3
+    """Groups of seen objects of the fusion's inner leave-objects-out fit."""
 
     def __post_init__(self) -> None:
         for name in ("batch_size", "max_epochs", "history", "max_future"):
@@ -133,12 +138,18 @@ class TrainConfig:
 
 @dataclass
 class PreparedData:
-    """Training and validation windows of one dataset and split."""
+    """Training and validation windows of one dataset and split, and how they were made."""
 
     train: ThrowBank
     val: ThrowBank
     split: Split
     source: dict
+    dataset: Dataset | None = None
+    """The whole dataset (the fusion model prepares inner splits of it)."""
+    observe: ObserveFn | None = None
+    """The filter that made the states."""
+    observe_key: str = ""
+    cache_dir: Path | None = None
 
 
 def split_to_dict(split: Split) -> dict:
@@ -200,7 +211,7 @@ def prepare_data(
     train = ThrowBank(cached_observe(train_ds.trajectories, observe, key, cache_dir), train_ds.trajectories, window)
     val = ThrowBank(cached_observe(val_ds.trajectories, observe, key, cache_dir), val_ds.trajectories, window)
     source = {"dataset": ds.name, "ekf": observe_key, "excluded": train.excluded + val.excluded}
-    return PreparedData(train, val, split, source)
+    return PreparedData(train, val, split, source, ds, observe, observe_key, cache_dir)
 
 
 def epoch_batches(ids: np.ndarray, k: np.ndarray, batch_size: int, bucket: bool, rng: np.random.Generator) -> list:
@@ -248,14 +259,27 @@ def train_model(
     seed: int = 0,
     resume: bool = False,
     progress: bool = True,
+    overwrite: bool = False,
 ) -> dict:
     """Train ``model_name`` on ``data``; write the checkpoint ``out`` and its companions.
 
-    Returns the run summary (also written as ``out.json``).
+    Returns the run summary (also written as ``out.json``). ``"oipp-fusion"`` (alias
+    ``"recommended"``) is trained by :func:`train_fusion`.
+
+    An existing run at ``out`` is continued with ``resume`` (which refuses another seed,
+    split or model than the stored ones; a run that already ended stays as it is) and started
+    again only with ``overwrite``; otherwise :class:`FileExistsError`. The resume state is
+    written to a temporary file and renamed, so a kill never leaves a torn state.
     """
+    if model_name in (FUSION_NAME, RECOMMENDED):
+        return train_fusion(data, cfg, out, seed=seed, resume=resume, progress=progress, overwrite=overwrite)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     side = out.with_name(out.name + ".state.pt")
+    if not resume and not overwrite and (side.exists() or out.exists()):
+        raise FileExistsError(f"{out}: a training run exists here; pass --resume to continue it "
+                              "or --overwrite to start again")
+    identity = {"run_model": model_name, "run_seed": seed, "run_split": split_to_dict(data.split)}
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
     rng = np.random.default_rng(seed)
@@ -274,11 +298,18 @@ def train_model(
         if not side.is_file():
             raise FileNotFoundError(f"--resume: no resume state {side}")
         state = torch.load(side, map_location="cpu", weights_only=True)
+        for key, value in identity.items():
+            if key in state and state[key] != value:
+                shown = "another split" if key == "run_split" else f"{key.removeprefix('run_')} {state[key]!r}"
+                raise ValueError(f"--resume: {side} holds a run with {shown}, not this one's; "
+                                 "resume with the same settings or pass --overwrite")
         model.load_state_dict(state["model"])
         opt.load_state_dict(state["optimizer"])
         sched.load_state_dict(state["scheduler"])
         history, best, bad = list(state["history"]), float(state["best"]), int(state["bad"])
         best_state, start_epoch = state["best_state"], int(state["epoch"]) + 1
+        if state.get("stop_reason") == "early stopping" and bad >= cfg.patience:
+            start_epoch = cfg.max_epochs  # the run had ended: nothing left to train
     n_val = len(val.windows)
     val_rng = np.random.default_rng([seed, 1])
     val_ids = np.sort(val_rng.choice(n_val, n_val if cfg.val_windows <= 0 else min(cfg.val_windows, n_val),
@@ -288,6 +319,8 @@ def train_model(
     t0 = time.monotonic()
     bar = tqdm(range(start_epoch, cfg.max_epochs), desc=model_name, disable=not progress)
     stop_reason = "max_epochs"
+    if resume and start_epoch >= cfg.max_epochs:
+        stop_reason = state.get("stop_reason") or "max_epochs"
     for epoch in bar:
         erng = np.random.default_rng([seed, 2, epoch])
         n = n_train if cfg.windows_per_epoch <= 0 else min(cfg.windows_per_epoch, n_train)
@@ -315,10 +348,13 @@ def train_model(
         else:
             bad += 1
         bar.set_postfix(loss=f"{history[-1]['loss']:.4f}", val_ie=f"{val_ie:.3f}", best=f"{best:.3f}")
+        stopping = bad >= cfg.patience
+        tmp = side.with_name(side.name + ".tmp")
         torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
-                    "history": history, "best": best,
-                    "bad": bad, "best_state": best_state, "epoch": epoch}, side)
-        if bad >= cfg.patience:
+                    "history": history, "best": best, "bad": bad, "best_state": best_state, "epoch": epoch,
+                    "stop_reason": "early stopping" if stopping else None, **identity}, tmp)
+        tmp.replace(side)
+        if stopping:
             stop_reason = "early stopping"
             break
         if cfg.max_minutes > 0 and time.monotonic() - t0 > 60 * cfg.max_minutes:
@@ -344,5 +380,65 @@ def train_model(
                     data=data.source, history=history, epoch=len(history), best_val_ie=best, seed=seed)
     if history:
         plot_history(history, out.with_suffix(".png"), f"{model_name} ({stop_reason})")
+    out.with_suffix(".json").write_text(json.dumps(summary, indent=2, default=str))
+    return summary
+
+
+def train_fusion(data: PreparedData, cfg: TrainConfig, out: str | Path, seed: int = 0, resume: bool = False,
+                 progress: bool = True, overwrite: bool = False) -> dict:
+    """Train ``oipp-fusion`` (:mod:`oipp_learn.fusion`): inner leave-objects-out networks, the
+    blend fitted on their out-of-object answers, then the network on every seen object.
+
+    Writes ``out`` (the fusion checkpoint), ``out.json`` and the networks' own files under
+    ``<out stem>.members/`` (``inner<g>.pt`` and ``net.pt``, each resumable as any training).
+    """
+    from oipp_est.baselines.physics import PhysicsConfig, PhysicsPredictor
+    from oipp_est.data.split import subset
+    from oipp_est.ekf import EKFConfig
+
+    if data.dataset is None or data.observe is None:
+        raise ValueError("oipp-fusion needs the dataset and the filter: prepare the data with prepare_data")
+    out = Path(out)
+    members = out.with_name(out.stem + ".members")
+    if out.exists() and not (resume or overwrite):
+        raise FileExistsError(f"{out}: a training run exists here; pass --resume to continue it "
+                              "or --overwrite to start again")
+    t0 = time.monotonic()
+    physics = PhysicsPredictor(PhysicsConfig(ekf=EKFConfig()))
+    groups = inner_groups(data.split.seen, cfg.fusion_groups, seed)
+    nets, physs, truths, ttis, inner = [], [], [], [], []
+    for g, held in enumerate(groups):
+        split = inner_split(data.split, held)
+        part = prepare_data(data.dataset, split, cfg, seed, data.observe, data.observe_key, data.cache_dir)
+        started = (members / f"inner{g}.pt.state.pt").exists()
+        run = train_model(part, cfg.fusion_net, cfg, members / f"inner{g}.pt", seed=seed, resume=resume and started,
+                          progress=progress, overwrite=overwrite)
+        inner.append({"held_out": list(held), "epochs": run["epochs"], "best_val_ie": run["best_val_ie"]})
+        trajs = [tr for p in ("train", "val") for tr in subset(data.dataset, data.split, p, "seen")
+                 if tr.object_name in held and tr.copy_id == 0]
+        obs = cached_observe(trajs, data.observe, f"{data.dataset.name}|{data.observe_key}|", data.cache_dir)
+        queries, truth, tti = fit_queries(trajs, obs, cfg.plane_height, cfg.history)
+        model, window, _ = load_checkpoint(members / f"inner{g}.pt")
+        nets.append(LearnedPredictor(model, window).predict_many(queries, cfg.plane_height))
+        physs.append(physics.predict_many(queries, cfg.plane_height))
+        truths.append(truth)
+        ttis.append(tti)
+    net_all, phys_all = (ImpactBatch(np.concatenate([b.points for b in batch]),
+                                     np.concatenate([b.time_to_impact for b in batch])) for batch in (nets, physs))
+    table = fit_table(net_all, phys_all, np.concatenate(truths), np.concatenate(ttis))
+    started = (members / "net.pt.state.pt").exists()
+    run = train_model(data, cfg.fusion_net, cfg, members / "net.pt", seed=seed, resume=resume and started,
+                      progress=progress, overwrite=overwrite)
+    model, window, payload = load_checkpoint(members / "net.pt")
+    meta = {k: payload[k] for k in ("train_config", "split", "data", "history", "epoch", "best_val_ie", "seed")}
+    save_checkpoint(out, model, window, name=FUSION_NAME, fusion=table.as_dict(),
+                    fusion_fit={"groups": inner, "queries": int(sum(len(t) for t in ttis)), "net": cfg.fusion_net},
+                    **meta)
+    summary = {
+        "model": FUSION_NAME, "net": cfg.fusion_net, "seed": seed, "train_config": asdict(cfg), "source": data.source,
+        "inner": inner, "fit_queries": int(sum(len(t) for t in ttis)), "table": table.as_dict(),
+        "epochs": run["epochs"], "stop_reason": run["stop_reason"], "best_val_ie": run["best_val_ie"],
+        "minutes": (time.monotonic() - t0) / 60,
+    }
     out.with_suffix(".json").write_text(json.dumps(summary, indent=2, default=str))
     return summary

@@ -105,6 +105,37 @@ def test_shipped_cpu_config_ends_by_epochs():
     assert cfg.max_minutes == 0 and cfg.max_epochs >= 1
 
 
+def test_an_existing_run_is_never_overwritten_or_resumed_with_other_settings(flights, tmp_path):
+    split = make_split(flights, ("ball", "box"), ("leaf",), seed=0)
+    cfg = replace(TINY, max_epochs=1)
+    data = prepare_data(flights, split, cfg, seed=0, observe=truth_observe)
+    out = tmp_path / "m.pt"
+    train_model(data, "dpe", cfg, out, seed=0, progress=False)
+    before = out.read_bytes()
+    with pytest.raises(FileExistsError, match="--resume"):
+        train_model(data, "dpe", cfg, out, seed=0, progress=False)
+    with pytest.raises(ValueError, match="seed 0"):
+        train_model(data, "dpe", replace(cfg, max_epochs=2), out, seed=1, resume=True, progress=False)
+    other = prepare_data(flights, make_split(flights, ("ball", "box"), ("leaf",), seed=9), cfg, seed=0,
+                         observe=truth_observe)
+    with pytest.raises(ValueError, match="another split"):
+        train_model(other, "dpe", replace(cfg, max_epochs=2), out, seed=0, resume=True, progress=False)
+    assert out.read_bytes() == before
+    again = train_model(data, "dpe", cfg, out, seed=0, progress=False, overwrite=True)
+    assert again["epochs"] == 1 and out.read_bytes() == before
+    assert not list(tmp_path.glob("*.tmp"))
+
+
+def test_resuming_a_finished_run_trains_no_further(flights, tmp_path):
+    split = make_split(flights, ("ball", "box"), ("leaf",), seed=0)
+    cfg = replace(TINY, max_epochs=20, patience=1)
+    data = prepare_data(flights, split, cfg, seed=0, observe=truth_observe)
+    first = train_model(data, "dpe", cfg, tmp_path / "m.pt", seed=0, progress=False)
+    assert first["stop_reason"] == "early stopping" and first["epochs"] < 20
+    again = train_model(data, "dpe", cfg, tmp_path / "m.pt", seed=0, resume=True, progress=False)
+    assert again["epochs"] == first["epochs"] and again["stop_reason"] == "early stopping"
+
+
 def test_resume_without_state_raises(flights, tmp_path):
     split = make_split(flights, ("ball", "box"), ("leaf",), seed=0)
     data = prepare_data(flights, split, TINY, seed=0, observe=truth_observe)

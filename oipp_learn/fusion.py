@@ -1,0 +1,302 @@
+"""OIPP-fusion: a learned early predictor and the EKF-physics rollout, blended by time to impact.
+
+Neither kind of predictor is best at every horizon on objects it has not seen: a DPE-type
+network is the best early (it has learned how thrown objects of many kinds drift), the
+physics rollout of the filtered state is the best late (the remaining flight is short and
+the state is known well). The fusion answers every query with both and blends them,
+
+.. math::
+
+    \\hat r = w(\\tau) \\, r_{net} + (1 - w(\\tau)) \\, r_{phys}, \\qquad
+    w = \\mathrm{clip}_{[0,1]} \\frac{E[e_p \\cdot e_p] - E[e_n \\cdot e_p]}
+                                     {E[e_n \\cdot e_n] + E[e_p \\cdot e_p] - 2 E[e_n \\cdot e_p]}
+
+the variance-minimising weight of two correlated estimates (Bates and Granger), fitted per
+bin of the physics rollout's predicted time to impact ``tau`` and interpolated linearly
+between bin centres; the time to impact is blended the same way with its own weights. The
+covariance of the blended point is the :class:`~oipp_est.calibration.ErrorModel` of the
+blended residuals, evaluated at ``tau``.
+
+Weights and covariances are fitted on *out-of-object* predictions, so that they describe
+objects the network has not seen: the seen objects are dealt into ``fusion_groups`` groups,
+and for each group a network trained without it predicts every train and validation throw of
+that group (inner leave-objects-out). The shipped network is then trained on all seen objects
+as usual. Both members read the states of the default filter ``EKFConfig()``.
+
+A checkpoint of this model is a normal checkpoint of its network whose ``model`` is
+``"oipp-fusion"`` and which carries the fitted table under ``"fusion"``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import numpy as np
+
+from oipp_est.baselines.physics import PhysicsConfig, PhysicsPredictor
+from oipp_est.calibration import TTI_EDGES, ErrorModel, fit_error_model
+from oipp_est.ekf import EKFConfig
+from oipp_est.impact import trajectory_impact
+from oipp_est.types import CheckpointError, ImpactBatch, ImpactEstimate, Observation, Query, Split, Trajectory
+
+FUSION_NAME = "oipp-fusion"
+"""Registered name of the fused predictor."""
+
+RECOMMENDED = "recommended"
+"""Alias of the predictor this project recommends for objects it has not seen (the fusion)."""
+
+FIT_KS = (1, 2, 3, 4, 5, 7, 10, 13, 16, 20, 25, 30, 35, 40, 45, 50, 55, 60, 70, 80, 90, 100)
+"""Steps to impact of the fitting queries (every throw is asked at each of them)."""
+
+MIN_BIN = 30
+"""Fewest fitting queries per time-to-impact bin; smaller bins borrow their neighbours' queries."""
+
+
+def _borrowed(bins: np.ndarray, n_bins: int, b: int, min_count: int) -> np.ndarray:
+    """Rows of bin ``b``, widened to the neighbouring bins until at least ``min_count`` rows."""
+    lo = hi = b
+    sel = bins == b
+    while sel.sum() < min_count and (lo > 0 or hi < n_bins - 1):
+        lo, hi = max(lo - 1, 0), min(hi + 1, n_bins - 1)
+        sel = (bins >= lo) & (bins <= hi)
+    return sel
+
+
+def blend_weight(e_net: np.ndarray, e_phys: np.ndarray) -> float:
+    """Variance-minimising weight of the first of two correlated estimates (see module docstring).
+
+    Parameters
+    ----------
+    e_net, e_phys : (Q, d) or (Q,) float
+        Errors of the two estimates on the same queries.
+    """
+    e_net, e_phys = np.reshape(e_net, (len(e_net), -1)), np.reshape(e_phys, (len(e_phys), -1))
+    a, b = float(np.mean(np.sum(e_net**2, axis=1))), float(np.mean(np.sum(e_phys**2, axis=1)))
+    c = float(np.mean(np.sum(e_net * e_phys, axis=1)))
+    den = a + b - 2.0 * c
+    if den <= 1e-12:  # identical errors: either will do
+        return 0.5
+    return float(np.clip((b - c) / den, 0.0, 1.0))
+
+
+@dataclass(frozen=True)
+class FusionTable:
+    """Blend weights and error covariance per bin of the physics rollout's time to impact.
+
+    Attributes
+    ----------
+    edges : (n+1,) float
+        Bin edges, s.
+    point_weight, tti_weight : (n,) float
+        Weight of the network on the point and on the time to impact, per bin.
+    error : ErrorModel
+        Covariance of the blended point's error, m^2, by the same time to impact.
+    counts : (n,) int
+        Fitting queries per bin.
+    """
+
+    edges: tuple[float, ...]
+    point_weight: np.ndarray
+    tti_weight: np.ndarray
+    error: ErrorModel
+    counts: tuple[int, ...]
+
+    def centres(self) -> np.ndarray:
+        """Bin centres, s (the last, open bin at its lower edge plus the width of the one before)."""
+        e = np.asarray(self.edges, dtype=float)
+        hi = np.where(np.isfinite(e[1:]), e[1:], e[:-1] + (e[-2] - e[-3] if e.size > 2 else 1.0))
+        return 0.5 * (e[:-1] + hi)
+
+    def weights(self, tti: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Network weights ``(point (Q,), tti (Q,))`` at physics times to impact ``tti`` (s),
+        interpolated between bin centres and flat beyond them (NaN tti: the first bin)."""
+        tau = np.nan_to_num(np.asarray(tti, dtype=float), nan=0.0)
+        c = self.centres()
+        return np.interp(tau, c, self.point_weight), np.interp(tau, c, self.tti_weight)
+
+    def as_dict(self) -> dict:
+        """Plain lists (checkpoint / JSON)."""
+        return {"edges": [float(e) for e in self.edges], "point_weight": self.point_weight.tolist(),
+                "tti_weight": self.tti_weight.tolist(), "error": self.error.as_dict(), "counts": list(self.counts)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> FusionTable:
+        """Inverse of :meth:`as_dict`; raises ValueError naming a bad field."""
+        try:
+            edges = tuple(float(e) for e in d["edges"])
+            pw, tw = np.asarray(d["point_weight"], dtype=float), np.asarray(d["tti_weight"], dtype=float)
+            error, counts = ErrorModel.from_dict(d["error"]), tuple(int(c) for c in d["counts"])
+        except (KeyError, TypeError) as exc:
+            raise ValueError(f"fusion table: missing or malformed field ({exc})") from exc
+        n = len(edges) - 1
+        for field, value in (("point_weight", pw), ("tti_weight", tw)):
+            if value.shape != (n,) or not np.all((value >= 0) & (value <= 1)):
+                raise ValueError(f"fusion table: {field} must be {n} weights in [0, 1], got {value.tolist()}")
+        return cls(edges, pw, tw, error, counts)
+
+
+def fit_table(net: ImpactBatch, phys: ImpactBatch, truth: np.ndarray, truth_tti: np.ndarray,
+              edges: Sequence[float] = TTI_EDGES, min_count: int = MIN_BIN) -> FusionTable:
+    """Fit the blend on queries answered by both members.
+
+    Parameters
+    ----------
+    net, phys : ImpactBatch
+        The network's and the physics rollout's answers to the same Q queries.
+    truth : (Q, 2|3) float
+        True impact points, m.
+    truth_tti : (Q,) float
+        True times to impact, s.
+    """
+    truth = np.asarray(truth, dtype=float)[:, :2]
+    ok = (np.all(np.isfinite(net.points[:, :2]), axis=1) & np.all(np.isfinite(phys.points[:, :2]), axis=1)
+          & np.isfinite(phys.time_to_impact) & np.isfinite(net.time_to_impact) & np.isfinite(truth_tti))
+    if not ok.any():
+        raise ValueError("fusion: no query answered by both members")
+    e_n, e_p = net.points[ok, :2] - truth[ok], phys.points[ok, :2] - truth[ok]
+    t_n, t_p = net.time_to_impact[ok] - truth_tti[ok], phys.time_to_impact[ok] - truth_tti[ok]
+    tau = phys.time_to_impact[ok]
+    edges = tuple(float(e) for e in edges)
+    n_bins = len(edges) - 1
+    bins = np.clip(np.searchsorted(edges, tau, side="right") - 1, 0, n_bins - 1)
+    pw, tw = np.empty(n_bins), np.empty(n_bins)
+    for b in range(n_bins):
+        sel = _borrowed(bins, n_bins, b, min_count)
+        pw[b], tw[b] = blend_weight(e_n[sel], e_p[sel]), blend_weight(t_n[sel], t_p[sel])
+    table = FusionTable(edges, pw, tw, ErrorModel(edges, np.zeros((n_bins, 2, 2)), (0,) * n_bins),
+                        tuple(int((bins == b).sum()) for b in range(n_bins)))
+    w_pt, _ = table.weights(tau)
+    fused = w_pt[:, None] * net.points[ok, :2] + (1 - w_pt[:, None]) * phys.points[ok, :2]
+    error = fit_error_model(fused, tau, truth[ok], edges=edges)
+    return replace(table, error=error)
+
+
+def combine(net: ImpactBatch, phys: ImpactBatch, table: FusionTable, plane_height: float) -> ImpactBatch:
+    """The blended answers; where one member gave no finite answer the other one is used alone."""
+    w_pt, w_tt = table.weights(phys.time_to_impact)
+    net_ok = np.all(np.isfinite(net.points[:, :2]), axis=1) & np.isfinite(net.time_to_impact)
+    phys_ok = np.all(np.isfinite(phys.points[:, :2]), axis=1) & np.isfinite(phys.time_to_impact)
+    w_pt = np.where(phys_ok, np.where(net_ok, w_pt, 0.0), 1.0)
+    w_tt = np.where(phys_ok, np.where(net_ok, w_tt, 0.0), 1.0)
+    n_pts, p_pts = np.where(net_ok[:, None], net.points, 0.0), np.where(phys_ok[:, None], phys.points, 0.0)
+    n_tt, p_tt = np.where(net_ok, net.time_to_impact, 0.0), np.where(phys_ok, phys.time_to_impact, 0.0)
+    points = w_pt[:, None] * n_pts + (1 - w_pt[:, None]) * p_pts
+    tti = w_tt * n_tt + (1 - w_tt) * p_tt
+    dead = ~(net_ok | phys_ok)
+    points[dead], tti[dead] = np.nan, np.nan
+    points[:, 2] = plane_height
+    tau = np.where(phys_ok, phys.time_to_impact, tti)
+    return ImpactBatch(points, tti, table.error.covariance(tau))
+
+
+class FusionPredictor:
+    """The fused predictor behind the ``Predictor`` protocol (see the module docstring).
+
+    Parameters
+    ----------
+    net : LearnedPredictor
+        The early member (a DPE-type network by default).
+    table : FusionTable
+        Fitted blend weights and error covariance.
+    physics : PhysicsPredictor, optional
+        The late member (default: EKF-physics on the default filter, as fitted).
+    """
+
+    name = FUSION_NAME
+
+    def __init__(self, net, table: FusionTable, physics: PhysicsPredictor | None = None) -> None:
+        self.net = net
+        self.table = table
+        self.filter_config = EKFConfig()
+        self.physics = physics or PhysicsPredictor(PhysicsConfig(ekf=self.filter_config))
+
+    def members(self, queries: Sequence[Query], plane_height: float) -> tuple[ImpactBatch, ImpactBatch]:
+        """The two members' answers to the same queries."""
+        return self.net.predict_many(queries, plane_height), self.physics.predict_many(queries, plane_height)
+
+    def predict_many(self, queries: Sequence[Query], plane_height: float) -> ImpactBatch:
+        """Blended estimates of all queries, with their calibrated covariance."""
+        if len(queries) == 0:
+            return ImpactBatch(np.zeros((0, 3)), np.zeros(0), np.zeros((0, 2, 2)))
+        net, phys = self.members(queries, plane_height)
+        return combine(net, phys, self.table, plane_height)
+
+    def predict(self, obs: Observation, end: int, plane_height: float) -> ImpactEstimate:
+        """One blended estimate."""
+        return self.predict_many([(obs, end)], plane_height)[0]
+
+    def online(self) -> FusionOnline:
+        """The online form: both members' online forms fed by the same filter."""
+        from oipp_est.online import PhysicsOnline
+
+        return FusionOnline(self.net.online(), PhysicsOnline(self.physics), self.table)
+
+
+class FusionOnline:
+    """Online form of :class:`FusionPredictor`: one posterior in per sample, to both members."""
+
+    name = FUSION_NAME
+
+    def __init__(self, net, physics, table: FusionTable) -> None:
+        self.net, self.physics, self.table = net, physics, table
+        self.filter_config = EKFConfig()
+
+    def reset(self) -> None:
+        """Forget the throw."""
+        self.net.reset()
+        self.physics.reset()
+
+    def update(self, t: float, z: np.ndarray, post) -> None:
+        """Feed one sample and its posterior to both members."""
+        self.net.update(t, z, post)
+        self.physics.update(t, z, post)
+
+    def predict(self, plane_height: float) -> ImpactEstimate:
+        """The blend of the members' current estimates."""
+        a, b = self.net.predict(plane_height), self.physics.predict(plane_height)
+        one = [ImpactBatch(np.asarray(e.point, dtype=float)[None], np.array([e.time_to_impact])) for e in (a, b)]
+        return combine(one[0], one[1], self.table, plane_height)[0]
+
+
+def fit_queries(trajs: Sequence[Trajectory], observations: Sequence[Observation], plane_height: float,
+                history: int, ks: Sequence[int] = FIT_KS) -> tuple[list[Query], np.ndarray, np.ndarray]:
+    """Queries at ``ks`` steps to impact of every throw, with true impact points (Q, 3) and times (Q,)."""
+    queries, truth, tti = [], [], []
+    for tr, obs in zip(trajs, observations, strict=True):
+        imp = trajectory_impact(tr, plane_height, truth=tr.has_truth)
+        if imp is None:
+            continue
+        for k in ks:
+            end = imp.index - k
+            if history - 1 <= end < tr.n:
+                queries.append((obs, end))
+                truth.append(imp.point)
+                tti.append(imp.time - tr.t[end])
+    return queries, np.array(truth, dtype=float).reshape(-1, 3), np.array(tti, dtype=float)
+
+
+def inner_groups(objects: Sequence[str], groups: int, seed: int) -> list[tuple[str, ...]]:
+    """The seen objects dealt into ``groups`` groups (sorted names, seeded permutation)."""
+    names = sorted(objects)
+    if groups < 2 or groups > len(names):
+        raise ValueError(f"fusion needs 2 <= fusion_groups <= {len(names)} seen objects, got {groups}")
+    order = np.random.default_rng([seed, 7]).permutation(len(names))
+    return [tuple(sorted(names[i] for i in order[g::groups])) for g in range(groups)]
+
+
+def inner_split(split: Split, held_out: Sequence[str]) -> Split:
+    """``split`` with the objects ``held_out`` removed from the seen objects (their throws unused)."""
+    keep = tuple(o for o in split.seen if o not in held_out)
+    part = {name: {o: getattr(split, name)[o] for o in keep} for name in ("train", "val", "test")}
+    return Split(keep, tuple(held_out), part["train"], part["val"], part["test"])
+
+
+def load_fusion(path: str | Path, payload: dict, net) -> FusionPredictor:
+    """The :class:`FusionPredictor` of a checkpoint already read (``net`` its LearnedPredictor)."""
+    try:
+        table = FusionTable.from_dict(payload["fusion"])
+    except (KeyError, ValueError) as exc:
+        raise CheckpointError(f"{path}: malformed fusion table ({exc})") from exc
+    return FusionPredictor(net, table)

@@ -1,0 +1,138 @@
+"""The fused predictor: blend weights by hand, the fit, the NaN fallbacks, training, loading, online form."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from learn_synth import truth_observe
+
+from oipp_est.calibration import ErrorModel
+from oipp_est.data.split import make_split
+from oipp_est.ekf import EKFConfig, observe_many
+from oipp_est.ekf_online import OnlineEKF
+from oipp_est.types import CheckpointError, ImpactBatch
+from oipp_learn.checkpoint import read_checkpoint
+from oipp_learn.fusion import (
+    FUSION_NAME,
+    FusionPredictor,
+    FusionTable,
+    blend_weight,
+    combine,
+    fit_table,
+    inner_groups,
+    inner_split,
+)
+from oipp_learn.predictor import load_predictor
+from oipp_learn.train import TrainConfig, prepare_data, train_model
+
+TINY = TrainConfig(max_future=120, batch_size=16, max_epochs=2, windows_per_epoch=32, val_windows=16,
+                   norm_windows=256, max_minutes=0, augment_copies=1, fusion_groups=2)
+
+
+def test_blend_weight_by_hand():
+    one = np.array([[1.0], [-1.0]])
+    assert blend_weight(one, np.array([[1.0], [1.0]])) == pytest.approx(0.5)  # a = b = 1, c = 0
+    z = np.array([[1.0, 0.0], [0.0, 2.0]])
+    assert blend_weight(2 * z, z) == 0.0  # the same error, twice as large: all on the other one
+    assert blend_weight(z, 2 * z) == 1.0
+    rng = np.random.default_rng(0)
+    e1, e2 = rng.normal(0, 1, 200_000), rng.normal(0, 2, 200_000)  # independent, variances 1 and 4
+    assert blend_weight(e1, e2) == pytest.approx(0.8, abs=0.01)
+    assert blend_weight(e1, e1) == 0.5
+
+
+def _table(pw, tw) -> FusionTable:
+    edges = (0.0, 0.2, 0.4, float("inf"))
+    cov = np.stack([np.eye(2) * s for s in (0.01, 0.04, 0.09)])
+    return FusionTable(edges, np.array(pw, float), np.array(tw, float), ErrorModel(edges, cov, (5, 5, 5)), (5, 5, 5))
+
+
+def test_combine_blends_and_falls_back_to_the_member_that_answered():
+    table = _table([0.0, 0.5, 1.0], [0.0, 0.5, 1.0])
+    net = ImpactBatch(np.array([[1.0, 0, 0], [1.0, 0, 0], [np.nan, 0, 0], [1.0, 1, 0]]), np.array([0.1, 0.9, 0.3, 1]))
+    phys = ImpactBatch(np.array([[0.0, 0, 0], [0.0, 0, 0], [0.0, 2, 0], [np.nan, 0, 0]]), np.array([0.1, 0.7, 0.3, 1]))
+    out = combine(net, phys, table, 0.63)
+    np.testing.assert_allclose(out.points[0], [0.0, 0.0, 0.63])  # tau 0.1: below the first centre, all physics
+    np.testing.assert_allclose(out.points[1], [1.0, 0.0, 0.63])  # tau 0.7: beyond the last centre, all network
+    np.testing.assert_allclose(out.points[2], [0.0, 2.0, 0.63])  # network NaN: physics alone
+    np.testing.assert_allclose(out.points[3], [1.0, 1.0, 0.63])  # physics NaN: network alone
+    assert out.time_to_impact[1] == pytest.approx(0.9)
+    np.testing.assert_allclose(out.cov[0], 0.01 * np.eye(2))
+    np.testing.assert_allclose(out.cov[1], 0.09 * np.eye(2))
+    mid = combine(ImpactBatch(np.array([[1.0, 0, 0]]), np.array([0.3])),
+                  ImpactBatch(np.array([[0.0, 0, 0]]), np.array([0.3])), table, 0.63)
+    np.testing.assert_allclose(mid.points[0, 0], 0.5)  # tau 0.3 = centre of the middle bin
+
+
+def test_fit_table_trusts_each_member_where_it_is_better():
+    rng = np.random.default_rng(1)
+    q = 4000
+    tau = rng.uniform(0.0, 1.2, q)
+    truth = np.zeros((q, 3))
+    late = tau < 0.3
+    net_err = np.where(late, 0.10, 0.05)[:, None] * rng.normal(size=(q, 2))
+    phys_err = np.where(late, 0.01, 0.30)[:, None] * rng.normal(size=(q, 2))
+    net = ImpactBatch(np.c_[net_err, np.zeros(q)], tau + 0.01)
+    phys = ImpactBatch(np.c_[phys_err, np.zeros(q)], tau)
+    table = fit_table(net, phys, truth, tau)
+    assert table.point_weight[0] < 0.05 and table.point_weight[-1] > 0.9
+    assert np.all((table.point_weight >= 0) & (table.point_weight <= 1))
+    assert sum(table.counts) == q
+    fused = combine(net, phys, table, 0.0)
+    err = np.linalg.norm(fused.points[:, :2], axis=1)
+    assert err.mean() < min(np.linalg.norm(net_err, axis=1).mean(), np.linalg.norm(phys_err, axis=1).mean())
+    assert FusionTable.from_dict(table.as_dict()).point_weight.tolist() == table.point_weight.tolist()
+    bad = table.as_dict() | {"point_weight": [2.0] * len(table.counts)}
+    with pytest.raises(ValueError, match="point_weight"):
+        FusionTable.from_dict(bad)
+
+
+def test_inner_groups_and_split_hold_objects_out():
+    groups = inner_groups(("c", "a", "b", "d"), 2, seed=0)
+    assert sorted(sum(groups, ())) == ["a", "b", "c", "d"] and all(len(g) == 2 for g in groups)
+    assert inner_groups(("d", "c", "b", "a"), 2, seed=0) == groups
+    with pytest.raises(ValueError, match="fusion_groups"):
+        inner_groups(("a",), 2, seed=0)
+
+
+def test_train_load_and_online(flights, tmp_path):
+    split = make_split(flights, ("ball", "box", "leaf"), (), seed=0)
+    inner = inner_split(split, ("leaf",))
+    assert inner.seen == ("ball", "box") and "leaf" not in inner.train
+    data = prepare_data(flights, split, TINY, seed=0, observe=lambda trs: observe_many(trs, EKFConfig()))
+    out = tmp_path / "fusion.pt"
+    summary = train_model(data, "recommended", TINY, out, seed=0, progress=False)
+    assert summary["model"] == FUSION_NAME and len(summary["inner"]) == 2 and summary["fit_queries"] > 0
+    assert {o for g in summary["inner"] for o in g["held_out"]} == {"ball", "box", "leaf"}
+    pred = load_predictor(str(out), expect_model="recommended")
+    assert isinstance(pred, FusionPredictor)
+    with pytest.raises(CheckpointError, match="expected 'dpe'"):
+        load_predictor(str(out), expect_model="dpe")
+    obs = observe_many([flights[0]], EKFConfig())[0]
+    queries = [(obs, end) for end in range(20, 60, 5)]
+    batch = pred.predict_many(queries, 0.63)
+    assert np.all(np.isfinite(batch.points)) and batch.cov.shape == (len(queries), 2, 2)
+    assert np.all(np.linalg.eigvalsh(batch.cov) > 0)
+    online = pred.online()
+    ekf = OnlineEKF(online.filter_config)
+    for i in range(60):
+        post = ekf.step(obs.t[i], obs.p[i])
+        online.update(obs.t[i], obs.p[i], post)
+        if i in range(20, 60, 5):
+            est = online.predict(0.63)
+            ref = batch[(i - 20) // 5]
+            np.testing.assert_allclose(est.point, ref.point, atol=1e-4)
+            np.testing.assert_allclose(est.cov, ref.cov)
+
+
+def test_inner_networks_never_saw_their_held_out_objects(flights, tmp_path):
+    split = make_split(flights, ("ball", "box", "leaf"), (), seed=0)
+    data = prepare_data(flights, split, TINY, seed=0, observe=truth_observe)
+    data = replace(data, observe=lambda trs: observe_many(trs, EKFConfig()))
+    summary = train_model(data, FUSION_NAME, TINY, tmp_path / "f.pt", seed=0, progress=False)
+    for g, group in enumerate(summary["inner"]):
+        stored = read_checkpoint(tmp_path / "f.members" / f"inner{g}.pt")["split"]
+        assert set(group["held_out"]).isdisjoint(stored["seen"]) and set(group["held_out"]) == set(stored["unseen"])
+    assert read_checkpoint(tmp_path / "f.pt")["split"]["seen"] == ["ball", "box", "leaf"]
