@@ -2,9 +2,11 @@
 
 Loads a dataset, splits it (seen objects: train/val/test by throw; unseen objects: every
 throw is a test throw), trains what needs training on the augmented training throws of the
-seen objects (SVR), evaluates every predictor on the test throws and writes the result JSON
-(with the run's configuration under ``"config"``), a Fig.-4-like plot and a Markdown table
-on stdout. Example::
+seen objects (SVR), evaluates every predictor on the test throws and prints a Markdown table
+of mean IE and one of the coverage of the 95 % uncertainty ellipse (an error model per
+predictor fitted on the seen objects' validation throws, and the predictor's own covariance
+where it has one); ``--json`` writes the result (with the run's configuration under
+``"config"``), ``--plot`` a Fig.-4-like plot. Example::
 
     oipp evaluate --data ../shared/data/oipp-real --format oipp-csv \\
         --predictors newton,svr,ekf-physics --json ie.json --plot ie.png
@@ -21,11 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
-from oipp_ctrl.registry import make_predictor
-from oipp_est.data.loaders import DEFAULT_PLANE_HEIGHT, FORMATS, load
-from oipp_est.data.split import augment, describe_split, make_split, subset
-from oipp_est.ekf import EKFConfig
-from oipp_est.evaluation import DEFAULT_KS, EvalConfig, evaluate, plot, table
+from oipp_est.data.loaders import DEFAULT_PLANE_HEIGHT, FORMATS
+
+# the predictors, the filter and the evaluation (scipy, casadi, sklearn, matplotlib) are imported
+# by run() only, so that ``oipp --help`` does not load them
 
 
 def _names(text: str | None) -> tuple[str, ...] | None:
@@ -76,18 +77,25 @@ def register(subparsers) -> None:
                    help="catching plane z = h, m (default 0.63; 1.5 for nae-npz)")
     p.add_argument("--seen", default=None, help="seen objects A,B (default: the documented split; '' for none)")
     p.add_argument("--unseen", default=None, help="unseen objects C,D or 'all' (all objects not seen)")
-    p.add_argument("--ks", type=parse_ks, default=DEFAULT_KS, help="steps to impact, e.g. 60,30,10 or 1:80")
+    p.add_argument("--ks", type=parse_ks, default=None,
+                   help="steps to impact, e.g. 60,30,10 or 1:80 (default 1,2,3,5,10,...,80)")
     p.add_argument("--history", type=int, default=15, help="fewest observed samples per query")
     p.add_argument("--ekf-preset", default=None,
                    help="EKF preset of observations and classical predictors (default: sim for sim data, else real)")
     p.add_argument("--seed", type=int, default=0, help="seed of split, augmentation and predictors")
-    p.add_argument("--json", required=True, help="output JSON")
-    p.add_argument("--plot", required=True, help="output PNG")
+    p.add_argument("--json", default=None, help="output JSON (optional)")
+    p.add_argument("--plot", default=None, help="output PNG (optional)")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
     """Execute ``oipp evaluate``."""
+    from oipp_ctrl.registry import make_predictor
+    from oipp_est.data.loaders import load
+    from oipp_est.data.split import augment, describe_split, make_split, subset
+    from oipp_est.ekf import EKFConfig
+    from oipp_est.evaluation import DEFAULT_KS, EvalConfig, coverage_table, evaluate, plot, table, validation_queries
+
     start = time.perf_counter()
     h = DEFAULT_PLANE_HEIGHT[args.format] if args.plane_height is None else args.plane_height
     with warnings.catch_warnings():
@@ -111,20 +119,35 @@ def run(args: argparse.Namespace) -> int:
                   for n in names}
     groups = {"seen": list(subset(ds, split, "test", "seen")), "unseen": list(subset(ds, split, "test", "unseen"))}
     groups = {g: trs for g, trs in groups.items() if trs}
-    config = EvalConfig(plane_height=h, ks=tuple(args.ks), history=args.history)
-    result = evaluate(predictors, groups, config, ekf)
+    config = EvalConfig(plane_height=h, ks=tuple(args.ks or DEFAULT_KS), history=args.history)
+    calib = validation_queries(ds, split, config, ekf)
+    if not calib.queries:
+        print("no validation throws of seen objects: coverage only for predictors with their own covariance")
+    result = evaluate(predictors, groups, config, ekf, calibration=calib)
     result["config"] = {
         "data": args.data, "format": args.format, "plane_height": h, "predictors": list(names),
         "checkpoints": checkpoints, "seen": list(split.seen), "unseen": list(split.unseen),
         "ks": list(config.ks), "history": config.history, "seed": args.seed,
         "ekf_preset": preset, "ekf": dataclasses.asdict(ekf),
         "test_throws": {g: len(trs) for g, trs in groups.items()},
+        "calibration": {"throws": "seen objects' validation throws", "queries": len(calib.queries),
+                        "level": config.level},
         "excluded": [list(e) for e in loaded.excluded], "seconds": round(time.perf_counter() - start, 1),
     }
-    Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-    with open(args.json, "w") as fh:
-        json.dump(result, fh, indent=1, default=lambda o: float(o) if isinstance(o, np.floating) else str(o))
-    plot(result, args.plot)
+    written = []
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        with open(args.json, "w") as fh:
+            json.dump(result, fh, indent=1, default=lambda o: float(o) if isinstance(o, np.floating) else str(o))
+        written.append(args.json)
+    if args.plot:
+        Path(args.plot).parent.mkdir(parents=True, exist_ok=True)
+        plot(result, args.plot)
+        written.append(args.plot)
     print(table(result))
-    print(f"wrote {args.json} and {args.plot} ({result['config']['seconds']} s)")
+    cov = coverage_table(result)
+    if cov:
+        print()
+        print(cov)
+    print(f"wrote {' and '.join(written) or 'nothing (no --json / --plot)'} ({result['config']['seconds']} s)")
     return 0

@@ -1,4 +1,5 @@
-"""Impact error (IE) against steps to impact k, per object and pooled, with Wilcoxon tests.
+"""Impact error (IE) against steps to impact k, per object and pooled, with Wilcoxon tests,
+and the coverage of calibrated uncertainty ellipses.
 
 For every test throw and every k the query is the history up to sample ``end = j - k``,
 ``j`` the index of the first sample at or below the plane (:mod:`oipp_est.impact`; truth
@@ -7,6 +8,13 @@ positions where the throw has them, measurements otherwise), kept only when at l
 the true impact point, m. EKF observations are computed once per throw and every predictor
 answers all queries in one ``predict_many`` call. Predictors are compared per k by the
 paired Wilcoxon signed-rank test (``scipy.stats.wilcoxon``) on the same queries.
+
+Coverage: given calibration queries (:func:`validation_queries`: the seen objects' validation
+throws, queried exactly like the test throws), each predictor gets an
+:class:`oipp_est.calibration.ErrorModel` fitted on its own validation predictions, and the
+share of test queries inside the 95 % ellipse of that covariance is reported per group and
+per band of k (:data:`K_BANDS`); where the predictor gives a covariance of its own, that
+one's coverage too.
 """
 
 from __future__ import annotations
@@ -18,15 +26,19 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.stats import wilcoxon
 
+from oipp_est.calibration import ErrorModel, coverage, fit_error_model, sigma_radius
 from oipp_est.ekf import EKFConfig, observe_many
 from oipp_est.impact import trajectory_impact
-from oipp_est.types import Predictor, Query, Trajectory
+from oipp_est.types import Dataset, ImpactBatch, Predictor, Query, Split, Trajectory
 
 DEFAULT_KS = (1, 2, 3, *range(5, 81, 5))
 """Steps to impact of the IE curve."""
 
 TABLE_KS = (60, 30, 10)
 """Steps to impact of the summary table."""
+
+K_BANDS = (("1-10", 1, 10), ("11-30", 11, 30), ("31-60", 31, 60), ("61-80", 61, 80))
+"""Bands of steps to impact (name, lowest k, highest k, inclusive) of the coverage report."""
 
 
 @dataclass(frozen=True)
@@ -41,6 +53,8 @@ class EvalConfig:
     """Fewest observed samples of a query."""
     alpha: float = 0.05
     """Significance level of the Wilcoxon tests."""
+    level: float = 0.95
+    """Probability level of the coverage ellipses."""
 
 
 @dataclass(frozen=True)
@@ -58,6 +72,8 @@ class QuerySet:
         Object names.
     group : (Q,) str
         ``"seen"`` or ``"unseen"``.
+    throw : (Q,) str or None
+        Label (``object#throw.copy``) of the throw each query comes from.
     """
 
     queries: list[Query]
@@ -65,12 +81,13 @@ class QuerySet:
     k: np.ndarray
     obj: np.ndarray
     group: np.ndarray
+    throw: np.ndarray | None = None
 
 
 def build_queries(groups: Mapping[str, Sequence[Trajectory]], config: EvalConfig,
                   ekf: EKFConfig | None = None) -> QuerySet:
     """Filter every throw once and make its queries for each k in ``config.ks``."""
-    queries, truth, ks, objs, grp = [], [], [], [], []
+    queries, truth, ks, objs, grp, throws = [], [], [], [], [], []
     for group, trajs in groups.items():
         trajs = list(trajs)
         for tr, obs in zip(trajs, observe_many(trajs, ekf), strict=True):
@@ -85,14 +102,90 @@ def build_queries(groups: Mapping[str, Sequence[Trajectory]], config: EvalConfig
                     ks.append(k)
                     objs.append(tr.object_name)
                     grp.append(group)
+                    throws.append(tr.label)
     return QuerySet(queries, np.array(truth).reshape(-1, 3), np.array(ks, dtype=int), np.array(objs, dtype=str),
-                    np.array(grp, dtype=str))
+                    np.array(grp, dtype=str), np.array(throws, dtype=str))
+
+
+def validation_queries(ds: Dataset, split: Split, config: EvalConfig, ekf: EKFConfig | None = None) -> QuerySet:
+    """Queries of the seen objects' validation throws (group ``"val"``), made like the test
+    queries (same ks, same history rule); empty when the split has no validation throw."""
+    from oipp_est.data.split import subset
+
+    val = list(subset(ds, split, "val", "seen"))
+    return build_queries({"val": val} if val else {}, config, ekf)
+
+
+def predict_queries(predictor: Predictor, qs: QuerySet, plane_height: float) -> ImpactBatch:
+    """One ``predict_many`` call over all queries (an empty batch for no query)."""
+    if not qs.queries:
+        return ImpactBatch(np.zeros((0, 3)), np.zeros(0))
+    return predictor.predict_many(qs.queries, plane_height)
+
+
+def batch_errors(batch: ImpactBatch, qs: QuerySet) -> np.ndarray:
+    """Horizontal impact error (Q,) m of a batch answering ``qs`` (NaN where it gave none)."""
+    return np.linalg.norm(np.asarray(batch.points)[:, :2] - qs.truth[:, :2], axis=1)
 
 
 def impact_errors(predictor: Predictor, qs: QuerySet, plane_height: float) -> np.ndarray:
     """Horizontal impact error (Q,) m of one predictor on all queries (NaN where it gave none)."""
-    batch = predictor.predict_many(qs.queries, plane_height)
-    return np.linalg.norm(batch.points[:, :2] - qs.truth[:, :2], axis=1)
+    return batch_errors(predict_queries(predictor, qs, plane_height), qs)
+
+
+def k_band(k: np.ndarray) -> np.ndarray:
+    """The :data:`K_BANDS` name of each k (``""`` outside every band)."""
+    k = np.asarray(k)
+    out = np.full(k.shape, "", dtype=object)
+    for name, lo, hi in K_BANDS:
+        out[(k >= lo) & (k <= hi)] = name
+    return out.astype(str)
+
+
+def _finite_or_none(v: float) -> float | None:
+    return float(v) if np.isfinite(v) else None
+
+
+def band_coverage(points: np.ndarray, cov: np.ndarray, truth: np.ndarray, k: np.ndarray, mask: np.ndarray,
+                  level: float = 0.95) -> tuple[dict[str, float | None], dict[str, float | None]]:
+    """Coverage of the ``level`` ellipse and mean 1-sigma radius (m) per band of k among ``mask``.
+
+    Only bands with queries appear; a band whose covariances are all unusable gets None.
+    """
+    bands = k_band(k)
+    cov_out: dict[str, float | None] = {}
+    sig_out: dict[str, float | None] = {}
+    for name, _, _ in K_BANDS:
+        sel = mask & (bands == name)
+        if not sel.any():
+            continue
+        cov_out[name] = _finite_or_none(coverage(points[sel], cov[sel], truth[sel], level))
+        sig = sigma_radius(cov[sel])
+        sig_out[name] = _finite_or_none(np.nanmean(sig)) if np.isfinite(sig).any() else None
+    return cov_out, sig_out
+
+
+def coverage_summary(batch: ImpactBatch, qs: QuerySet, model: ErrorModel | None, level: float = 0.95) -> dict:
+    """Coverage entries of one predictor on ``qs`` per group and band of k.
+
+    Returns ``{"coverage", "sigma"}`` (the model's covariance at the batch's own times to
+    impact; only with a model) and ``{"coverage_native", "sigma_native"}`` (only where the
+    batch has a covariance), each ``{group: {band: value}}``.
+    """
+    out: dict = {}
+    groups = list(dict.fromkeys(qs.group.tolist()))
+    points = np.asarray(batch.points, dtype=float)
+    covs = {}
+    if model is not None:
+        covs[""] = model.covariance(np.asarray(batch.time_to_impact, dtype=float)).reshape(-1, 2, 2)
+    if batch.cov is not None:
+        covs["_native"] = np.asarray(batch.cov, dtype=float).reshape(-1, 2, 2)
+    for suffix, cov in covs.items():
+        cov_g, sig_g = {}, {}
+        for g in groups:
+            cov_g[g], sig_g[g] = band_coverage(points, cov, qs.truth, qs.k, qs.group == g, level)
+        out["coverage" + suffix], out["sigma" + suffix] = cov_g, sig_g
+    return out
 
 
 def _mean_by_k(err: np.ndarray, k: np.ndarray, mask: np.ndarray, ks: Sequence[int]) -> dict[str, float]:
@@ -149,13 +242,37 @@ def summarise(errors: Mapping[str, np.ndarray], qs: QuerySet, config: EvalConfig
 
 
 def evaluate(predictors: Mapping[str, Predictor], groups: Mapping[str, Sequence[Trajectory]],
-             config: EvalConfig, ekf: EKFConfig | None = None) -> dict:
-    """Build the queries, run every predictor once over all of them, summarise."""
+             config: EvalConfig, ekf: EKFConfig | None = None, calibration: QuerySet | None = None) -> dict:
+    """Build the queries, run every predictor once over all of them, summarise.
+
+    With ``calibration`` (e.g. :func:`validation_queries`) every predictor also answers those
+    queries, an :class:`~oipp_est.calibration.ErrorModel` is fitted on its answers and
+    ``result["predictors"][name]`` gets ``"coverage"`` and ``"sigma"`` per group and band of k
+    (:func:`coverage_summary`), ``"error_model"`` (its ``as_dict``) and, where the predictor
+    gives a covariance, ``"coverage_native"`` and ``"sigma_native"``. Without calibration
+    queries only the native entries appear.
+    """
     qs = build_queries(groups, config, ekf)
     if not qs.queries:
         raise ValueError("no evaluation queries: no test throw crosses the plane with enough history")
-    errors = {name: impact_errors(p, qs, config.plane_height) for name, p in predictors.items()}
-    return summarise(errors, qs, config)
+    batches = {name: predict_queries(p, qs, config.plane_height) for name, p in predictors.items()}
+    errors = {name: batch_errors(b, qs) for name, b in batches.items()}
+    res = summarise(errors, qs, config)
+    for name, batch in batches.items():
+        model = None
+        if calibration is not None and calibration.queries:
+            vb = predict_queries(predictors[name], calibration, config.plane_height)
+            try:
+                model = fit_error_model(vb.points, vb.time_to_impact, calibration.truth)
+            except ValueError:  # no finite validation answer: nothing to calibrate with
+                model = None
+        entry = res["predictors"][name]
+        entry.update(coverage_summary(batch, qs, model, config.level))
+        if model is not None:
+            entry["error_model"] = model.as_dict()
+    res["coverage_level"] = config.level
+    res["calibration_queries"] = 0 if calibration is None else len(calibration.queries)
+    return res
 
 
 def table(result: dict, ks: Sequence[int] = TABLE_KS) -> str:
@@ -170,6 +287,27 @@ def table(result: dict, ks: Sequence[int] = TABLE_KS) -> str:
                 v = entry[g].get(str(k))
                 star = "*" if result["best_significant"].get(g, {}).get(str(k)) == name else ""
                 cells.append("n/a" if v is None else f"{v:.3f}{star}")
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def coverage_table(result: dict) -> str:
+    """A Markdown table of the ellipse coverage per group and band of k: ``calibrated / native``
+    per cell (``-`` where missing); empty string when no predictor has any coverage."""
+    groups = [g for g in ("seen", "unseen") if g in result["counts"]]
+    bands = [name for name, _, _ in K_BANDS
+             if any(name in e.get(key, {}).get(g, {}) for e in result["predictors"].values()
+                    for key in ("coverage", "coverage_native") for g in groups)]
+    if not bands:
+        return ""
+    level = result.get("coverage_level", 0.95)
+    head = "| predictor | " + " | ".join(f"{g} k {b}" for g in groups for b in bands) + " |"
+    lines = [f"Coverage of the {100 * level:g} % ellipse (calibrated on seen validation throws / "
+             "the predictor's own covariance):", "", head, "|" + " --- |" * (1 + len(groups) * len(bands))]
+    fmt = lambda v: "-" if v is None else f"{v:.2f}"  # noqa: E731
+    for name, entry in result["predictors"].items():
+        cells = [f"{fmt(entry.get('coverage', {}).get(g, {}).get(b))} / "
+                 f"{fmt(entry.get('coverage_native', {}).get(g, {}).get(b))}" for g in groups for b in bands]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

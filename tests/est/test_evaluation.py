@@ -84,3 +84,84 @@ def test_evaluate_command_writes_json_and_plot(rng, tmp_path):
     assert set(res["predictors"]["newton"]) >= {"seen", "unseen", "objects"}
     assert set(res["predictors"]["newton"]["unseen"]) == {"60", "30", "20", "10", "5"}
     assert res["config"]["unseen"] == ["light"] and res["config"]["test_throws"]["unseen"] == 10
+
+
+def test_validation_queries_follow_the_test_query_rules(rng):
+    from oipp_est.data.split import make_split, subset
+    from oipp_est.evaluation import validation_queries
+
+    ds = _dataset(rng, n=10)
+    split = make_split(ds, ("heavy",), ("light",), seed=0)
+    cfg = EvalConfig(plane_height=PLANE, ks=(60, 30, 10))
+    vq = validation_queries(ds, split, cfg)
+    val = list(subset(ds, split, "val", "seen"))
+    assert len(val) == 1 and set(vq.group) == {"val"} and set(vq.obj) == {"heavy"}
+    direct = build_queries({"val": val}, cfg)
+    assert [e for _, e in vq.queries] == [e for _, e in direct.queries]
+    np.testing.assert_array_equal(vq.k, direct.k)
+    none = validation_queries(ds, make_split(ds, (), ("heavy", "light")), cfg)
+    assert none.queries == []
+
+
+def test_evaluate_reports_coverage_per_group_and_band(rng):
+    from oipp_est.evaluation import K_BANDS, coverage_table
+
+    ds = _dataset(rng, n=6)
+    cfg = EvalConfig(plane_height=PLANE, ks=(60, 30, 10, 5))
+    groups = {"seen": list(ds.select(["heavy"]))[:3], "unseen": list(ds.select(["light"]))}
+    calib = build_queries({"val": list(ds.select(["heavy"]))[3:]}, cfg)
+    preds = {n: make_predictor(n) for n in ("newton", "ekf-physics")}
+    res = evaluate(preds, groups, cfg, calibration=calib)
+    bands = {"1-10", "11-30", "31-60"}
+    for name in preds:
+        entry = res["predictors"][name]
+        assert set(entry["coverage"]) == {"seen", "unseen"}
+        for g in ("seen", "unseen"):
+            assert set(entry["coverage"][g]) == bands
+            assert all(0.0 <= v <= 1.0 for v in entry["coverage"][g].values())
+            assert all(v > 0 for v in entry["sigma"][g].values())
+        assert "error_model" in entry
+    assert "coverage_native" in res["predictors"]["ekf-physics"]
+    assert "coverage_native" not in res["predictors"]["newton"]
+    assert [b for b, _, _ in K_BANDS] == ["1-10", "11-30", "31-60", "61-80"]
+    text = coverage_table(res)
+    assert "unseen k 31-60" in text and "| newton |" in text and " / -" in text
+    # without calibration queries only the native coverage is there
+    bare = evaluate(preds, groups, cfg)
+    assert "coverage" not in bare["predictors"]["newton"] and "coverage_native" in bare["predictors"]["ekf-physics"]
+
+
+def test_evaluate_coverage_is_the_share_inside_the_ellipse(rng):
+    from oipp_est.calibration import coverage, fit_error_model
+
+    ds = _dataset(rng, n=6)
+    cfg = EvalConfig(plane_height=PLANE, ks=(60, 30, 10))
+    groups = {"unseen": list(ds)[:8]}
+    calib = build_queries({"val": list(ds)[8:]}, cfg)
+    pred = make_predictor("newton")
+    res = evaluate({"newton": pred}, groups, cfg, calibration=calib)
+    vb = pred.predict_many(calib.queries, PLANE)
+    model = fit_error_model(vb.points, vb.time_to_impact, calib.truth)
+    qs = build_queries(groups, cfg)
+    tb = pred.predict_many(qs.queries, PLANE)
+    sel = (qs.k >= 11) & (qs.k <= 30)
+    expect = coverage(tb.points[sel], model.covariance(tb.time_to_impact[sel]), qs.truth[sel])
+    assert res["predictors"]["newton"]["coverage"]["unseen"]["11-30"] == pytest.approx(expect)
+
+
+def test_evaluate_command_outputs_are_optional(rng, tmp_path, capsys):
+    ds = _dataset(rng, n=10)
+    save_dataset(ds, tmp_path / "data")
+    code = main(["evaluate", "--data", str(tmp_path / "data"), "--format", "oipp", "--predictors",
+                 "newton,ekf-physics", "--seen", "heavy", "--unseen", "light", "--ks", "60,10"])
+    assert code == 0
+    out = capsys.readouterr().out
+    assert "| newton |" in out and "Coverage of the 95 % ellipse" in out and "wrote nothing" in out
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["data"]
+    js = tmp_path / "only.json"
+    assert main(["evaluate", "--data", str(tmp_path / "data"), "--format", "oipp", "--predictors", "newton",
+                 "--seen", "heavy", "--unseen", "light", "--ks", "60,10", "--json", str(js)]) == 0
+    res = json.loads(js.read_text())
+    assert set(res["predictors"]["newton"]["coverage"]) == {"seen", "unseen"}
+    assert res["config"]["calibration"]["queries"] > 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["data", "only.json"]

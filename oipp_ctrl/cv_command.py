@@ -1,0 +1,396 @@
+"""``oipp cv``: leave-objects-out cross-validation of impact predictors (and, optionally, catching).
+
+Every object is unseen in exactly one of ``--folds`` folds (:mod:`oipp_learn.cv`). Per fold the
+learned predictors are trained on the fold's seen objects (checkpoints ``OUT_DIR/fold<f>/<name>.pt``,
+reused when their stored split matches the fold's), the classical ones built as ``oipp evaluate``
+builds them, and every predictor answers every throw of the fold's unseen objects at every k.
+Pooled over folds: mean IE per k with a 95 % bootstrap interval over throws, per object too, the
+coverage of the 95 % ellipse of a cross-fitted error model (fitted on the other folds' unseen
+predictions) and of the predictor's own covariance, and the best predictor per k. With
+``--catch PROTOCOL`` the closed loop catches each fold's unseen objects with the fold's
+predictors (wrapped in their cross-fitted error model unless ``--no-calibrated``). Example::
+
+    oipp cv --data ../shared/data/oipp-real --format oipp-csv --folds 4 \\
+        --predictors ekf-physics,svr,dpe,oipp-nae --out-dir runs/cv --json runs/cv/cv.json
+
+Writes the JSON (run config under ``"config"`` and beside it as ``<json>.config.json``), the
+per-query arrays ``<json>.queries.npz`` (``fold, k, obj, label, truth`` and per predictor
+``<name>__points, __tti, __err, __cov_cv`` and, where it has one, ``__cov_native``), the
+IE-vs-k plot ``<json>.png`` and the Markdown table ``<json>.md`` (also printed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from oipp_ctrl.evaluate_command import parse_ks
+from oipp_est.data.loaders import DEFAULT_PLANE_HEIGHT, FORMATS
+
+# torch, casadi, sklearn, scipy and matplotlib are imported by run() only (``oipp --help`` stays fast)
+
+TABLE_KS = (60, 30, 10)
+"""Steps to impact of the printed table."""
+
+
+def _names(text: str | None) -> tuple[str, ...]:
+    return tuple(s.strip() for s in (text or "").split(",") if s.strip())
+
+
+def register(subparsers) -> None:
+    """Add the ``cv`` command."""
+    p = subparsers.add_parser("cv", help="leave-objects-out cross-validation of impact predictors",
+                              description="Leave-objects-out cross-validation of impact predictors: IE with "
+                                          "bootstrap intervals, cross-fitted coverage and, with --catch, catching "
+                                          "success on unseen objects.")
+    p.add_argument("--data", default=None, help="dataset folder (unused for --format sim)")
+    p.add_argument("--format", required=True, choices=FORMATS)
+    p.add_argument("--folds", type=int, required=True, help="number of folds of whole objects (>= 2)")
+    p.add_argument("--predictors", default="ekf-physics", help="comma-separated: classical and learned names")
+    p.add_argument("--out-dir", required=True, help="fold checkpoints (fold<f>/<name>.pt) and the EKF cache")
+    p.add_argument("--json", required=True, help="output JSON (plot, table, arrays and config beside it)")
+    p.add_argument("--config", default="cpu", help="training config: cpu, paper or a TOML path")
+    p.add_argument("--ks", type=parse_ks, default=None, help="steps to impact (default 1,2,3,5,10,...,80)")
+    p.add_argument("--history", type=int, default=15, help="fewest observed samples per query")
+    p.add_argument("--plane-height", type=float, default=None, help="catching plane, m (default per format)")
+    p.add_argument("--ekf-preset", default=None, help="EKF preset of queries (default: sim for sim data, else real)")
+    p.add_argument("--seed", type=int, default=0, help="seed of folds, splits, training, bootstrap and trials")
+    p.add_argument("--resamples", type=int, default=2000, help="bootstrap resamples of each interval")
+    p.add_argument("--catch", default=None, metavar="PROTOCOL",
+                   help="also catch each fold's unseen objects (paper | quadruped | a TOML path)")
+    p.add_argument("--controllers", default="mpc", help="controllers of --catch, comma-separated")
+    p.add_argument("--trials", type=int, default=None, help="catching trials per object (default: the protocol's)")
+    p.add_argument("--calibrated", action=argparse.BooleanOptionalAction, default=True,
+                   help="catch with every predictor wrapped in its fold's cross-fitted error model (default on)")
+    p.add_argument("--jobs", type=int, default=1, help="worker processes of the catching")
+    p.set_defaults(func=run)
+
+
+def _json_default(o):
+    if isinstance(o, np.floating | np.integer):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    return str(o)
+
+
+def _clean(x):
+    """NaN -> None, recursively (strict JSON)."""
+    if isinstance(x, dict):
+        return {k: _clean(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_clean(v) for v in x]
+    if isinstance(x, float) and not np.isfinite(x):
+        return None
+    return x
+
+
+def _mean(v: np.ndarray) -> float:
+    v = v[np.isfinite(v)]
+    return float(v.mean()) if v.size else float("nan")
+
+
+def _fmt_ci(c: dict | None) -> str:
+    if not c or c.get("mean") is None or not np.isfinite(c["mean"]):
+        return "n/a"
+    if c.get("lo") is None or not np.isfinite(c["lo"]):
+        return f"{c['mean']:.3f}"
+    return f"{c['mean']:.3f} [{c['lo']:.3f}, {c['hi']:.3f}]"
+
+
+def markdown(result: dict) -> str:
+    """IE at k = 60 / 30 / 10 with intervals and the coverage per band (cross-fitted / native)."""
+    from oipp_est.evaluation import K_BANDS
+
+    ks = [k for k in TABLE_KS if any(str(k) in e["ie"] for e in result["predictors"].values())]
+    bands = [b for b, _, _ in K_BANDS if any(b in e.get("coverage", {}) or b in e.get("coverage_native", {})
+                                             for e in result["predictors"].values())]
+    level = result["ci"]["level"]
+    lines = [f"Leave-objects-out CV, {result['config']['folds']} folds: mean IE (m) on unseen objects with "
+             f"{100 * level:g} % bootstrap intervals; coverage of the {100 * result['coverage_level']:g} % ellipse "
+             "(cross-fitted error model / own covariance)", "",
+             "| predictor | " + " | ".join([f"k={k}" for k in ks] + [f"cov k {b}" for b in bands]) + " |",
+             "|" + " --- |" * (1 + len(ks) + len(bands))]
+    fmt = lambda v: "-" if v is None or not np.isfinite(v) else f"{v:.2f}"  # noqa: E731
+    for name, e in result["predictors"].items():
+        cells = [_fmt_ci(e["ie"].get(str(k))) for k in ks]
+        cells += [f"{fmt(e.get('coverage', {}).get(b))} / {fmt(e.get('coverage_native', {}).get(b))}" for b in bands]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    for k in ks:
+        b = result["best"].get(str(k))
+        if b:
+            extra = ""
+            if "runner_up" in b:
+                extra = (f", runner-up {b['runner_up']} {b['runner_up_mean']:.3f} "
+                         f"({'intervals overlap' if b['overlap'] else 'intervals apart'})")
+            lines.append(f"- best at k={k}: {b['predictor']} {b['mean']:.3f}{extra}")
+    text = "\n".join(lines) + "\n"
+    if result.get("catch"):
+        from oipp_ctrl import report
+
+        c = result["catch"]
+        title = (f"Catching success on unseen objects, {c['protocol']} protocol, pooled over folds"
+                 f"{' (predictors with cross-fitted covariance)' if c['calibrated'] else ''}")
+        text += "\n" + report.markdown_table({"radii": c["radii"], "results": c["results"], "bound": c["bound"]},
+                                             title)
+    return text
+
+
+def plot(result: dict, path: str | Path) -> None:
+    """Mean IE against k with the bootstrap interval as a band, one line per predictor."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for i, (name, e) in enumerate(result["predictors"].items()):
+        ks = sorted(int(k) for k in e["ie"] if e["ie"][k]["mean"] is not None)
+        mean = np.array([e["ie"][str(k)]["mean"] for k in ks], dtype=float)
+        lo = np.array([np.nan if e["ie"][str(k)]["lo"] is None else e["ie"][str(k)]["lo"] for k in ks], dtype=float)
+        hi = np.array([np.nan if e["ie"][str(k)]["hi"] is None else e["ie"][str(k)]["hi"] for k in ks], dtype=float)
+        ax.plot(ks, mean, "-o", ms=3, color=f"C{i}", label=name)
+        ax.fill_between(ks, lo, hi, color=f"C{i}", alpha=0.2, lw=0)
+    ax.set_xlabel("steps to impact k")
+    ax.set_ylabel("impact error (m)")
+    ax.set_yscale("log")
+    ax.invert_xaxis()
+    ax.set_title(f"unseen objects, {result['config']['folds']}-fold leave-objects-out CV "
+                 f"({100 * result['ci']['level']:g} % bootstrap band)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Execute ``oipp cv``."""
+    from tqdm import tqdm
+
+    from oipp_ctrl import registry
+    from oipp_est.calibration import CalibratedPredictor
+    from oipp_est.data.loaders import load
+    from oipp_est.data.split import augment, subset
+    from oipp_est.ekf import EKFConfig
+    from oipp_est.evaluation import DEFAULT_KS, EvalConfig, band_coverage, batch_errors, build_queries, predict_queries
+    from oipp_learn import cv
+    from oipp_learn.train import TrainConfig, default_observe, prepare_data, split_to_dict
+
+    start = time.perf_counter()
+    names = _names(args.predictors)
+    if not names:
+        raise SystemExit("--predictors names no predictor")
+    learned_names = set(registry.LEARNED_PREDICTORS)
+    aliases = getattr(registry, "ALIASES", {})
+    unknown = [n for n in names if n not in registry.CLASSICAL_PREDICTORS and n not in learned_names
+               and n != "oracle"]
+    if unknown:
+        raise SystemExit(f"unknown predictor(s) {unknown}; classical {registry.CLASSICAL_PREDICTORS}, "
+                         f"learned {registry.LEARNED_PREDICTORS} (trained per fold), 'oracle' (catching only)")
+    ie_names = [n for n in names if n != "oracle"]
+    if not ie_names:
+        raise SystemExit("'oracle' is a catching reference only; name at least one predictor")
+    controllers = _names(args.controllers)
+    protocol = robot = catch_cfg = None
+    if args.catch:
+        from oipp_ctrl.protocol import CONTROLLERS, catch_config, load_protocol, robot_config
+
+        bad = [c for c in controllers if c not in CONTROLLERS]
+        if bad or not controllers:
+            raise SystemExit(f"unknown controller(s) {bad or controllers}; choose from {CONTROLLERS}")
+        protocol = load_protocol(args.catch)
+    h = DEFAULT_PLANE_HEIGHT[args.format] if args.plane_height is None else args.plane_height
+    cfg = dataclasses.replace(TrainConfig.named(args.config), plane_height=h)
+    if args.catch:
+        robot = robot_config(protocol)
+        catch_cfg, _ = catch_config(protocol, h, args.seed, trials_per_object=args.trials)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the exclusions are printed below and kept in the JSON
+        loaded = load(args.data, args.format, plane_height=h)
+    for label, reason in loaded.excluded:
+        print(f"excluded {label}: {reason}")
+    ds = loaded.dataset
+    folds = cv.make_folds(ds.objects, args.folds, args.seed)
+    for f, objs in enumerate(folds):
+        print(f"fold {f}: unseen {', '.join(objs)}")
+    preset = args.ekf_preset or ("sim" if args.format == "sim" else "real")
+    ekf = EKFConfig.preset(preset)
+    eval_cfg = EvalConfig(plane_height=h, ks=tuple(args.ks or DEFAULT_KS), history=args.history)
+    out_dir = Path(args.out_dir)
+    cache = out_dir / "cache"
+    observe, observe_key = default_observe(args.format)
+
+    # phase 1: per fold, train / reuse and predict every unseen throw at every k
+    meta = {"fold": [], "k": [], "obj": [], "label": [], "truth": []}
+    preds = {n: {"points": [], "tti": [], "cov": [], "err": []} for n in ie_names}
+    fold_predictors: list[dict] = []
+    fold_info, training = [], {}
+    bar = tqdm(total=len(folds) * len(ie_names), desc="cv folds x models", unit="model")
+    for f, unseen in enumerate(folds):
+        t_fold = time.perf_counter()
+        split = cv.fold_split(ds, unseen, args.seed)
+        prepared: dict = {}
+
+        def data_fn(split=split, prepared=prepared):
+            if "data" not in prepared:
+                prepared["data"] = prepare_data(ds, split, cfg, args.seed, observe, observe_key, cache)
+                prepared["data"].source.update({"path": str(args.data), "format": args.format,
+                                                "loader_excluded": loaded.excluded, "split_seed": args.seed})
+            return prepared["data"]
+
+        qs = build_queries({"unseen": list(subset(ds, split, "test", "unseen"))}, eval_cfg, ekf)
+        built = {}
+        for name in ie_names:
+            bar.set_postfix(fold=f, model=name)
+            if name in learned_names:
+                path = cv.fold_checkpoint(out_dir, f, name)
+                try:
+                    info = cv.train_fold_model(data_fn, split, name, cfg, path, seed=args.seed,
+                                               expect_model=aliases.get(name, name))
+                except cv.FoldMismatchError as exc:  # a stale --out-dir: a user error, one line
+                    raise SystemExit(str(exc)) from exc
+                training.setdefault(name, {})[str(f)] = {
+                    "checkpoint": info["path"], "reused": info["reused"],
+                    **({k: info["summary"][k] for k in ("epochs", "stop_reason", "best_val_ie", "minutes")
+                        if k in info["summary"]} if info["summary"] else {})}
+                built[name] = registry.make_predictor(name, checkpoints={name: str(path)})
+            elif name == "svr":
+                built[name] = registry.make_predictor(
+                    "svr", train=augment(subset(ds, split, "train", "seen"), rng=args.seed),
+                    val=subset(ds, split, "val", "seen"), seed=args.seed, ekf=ekf)
+            else:
+                built[name] = registry.make_predictor(name, seed=args.seed, ekf=ekf)
+            batch = predict_queries(built[name], qs, h)
+            q = len(qs.queries)
+            preds[name]["points"].append(np.asarray(batch.points, dtype=float).reshape(q, 3))
+            preds[name]["tti"].append(np.asarray(batch.time_to_impact, dtype=float).reshape(q))
+            preds[name]["cov"].append(np.full((q, 2, 2), np.nan) if batch.cov is None
+                                      else np.asarray(batch.cov, dtype=float).reshape(q, 2, 2))
+            preds[name]["err"].append(batch_errors(batch, qs))
+            preds[name].setdefault("native", []).append(batch.cov is not None)
+            bar.update(1)
+        meta["fold"].append(np.full(len(qs.queries), f))
+        meta["k"].append(qs.k)
+        meta["obj"].append(qs.obj)
+        meta["label"].append(qs.throw)
+        meta["truth"].append(qs.truth)
+        fold_predictors.append(built)
+        fold_info.append({"fold": f, "unseen": list(split.unseen), "seen": list(split.seen),
+                          "unseen_throws": len(subset(ds, split, "test", "unseen")), "queries": len(qs.queries),
+                          "split": split_to_dict(split), "seconds": round(time.perf_counter() - t_fold, 1)})
+    bar.close()
+    fold = np.concatenate(meta["fold"])
+    k = np.concatenate(meta["k"])
+    obj = np.concatenate(meta["obj"])
+    truth = np.concatenate(meta["truth"]).reshape(-1, 3)
+    if fold.size == 0:
+        raise SystemExit("no query (no unseen throw crosses the plane with enough history)")
+
+    # phase 2: pooled IE with intervals, cross-fitted coverage
+    level, resamples = 0.95, int(args.resamples)
+    result: dict = {"plane_height": h, "ks": list(eval_cfg.ks), "coverage_level": eval_cfg.level,
+                    "ci": {"method": "percentile bootstrap of the mean over throws (one query per throw and k)",
+                           "level": level, "resamples": resamples, "seed": args.seed},
+                    "folds": [{k_: v for k_, v in fi.items() if k_ != "split"} for fi in fold_info],
+                    "predictors": {}}
+    error_models: dict[str, dict[int, object]] = {}
+    everywhere = np.ones(fold.size, dtype=bool)
+    arrays = {"fold": fold, "k": k, "obj": obj, "label": np.concatenate(meta["label"]), "truth": truth}
+    for name in ie_names:
+        pts = np.concatenate(preds[name]["points"])
+        tti = np.concatenate(preds[name]["tti"])
+        cov_native = np.concatenate(preds[name]["cov"])
+        err = np.concatenate(preds[name]["err"])
+        models = cv.cross_fit_error_models(pts, tti, truth, fold)
+        error_models[name] = models
+        cov_cf = cv.cross_fitted_covariance(models, tti, fold)
+        entry = {"ie": cv.ie_by_k(err, k, eval_cfg.ks, None, level, resamples, args.seed),
+                 "objects": {o: cv.ie_by_k(err, k, eval_cfg.ks, obj == o, level, resamples, args.seed, o)
+                             for o in sorted(set(obj.tolist()))},
+                 "folds": {str(f): {str(kk): _mean(err[(fold == f) & (k == kk)])
+                                    for kk in eval_cfg.ks if ((fold == f) & (k == kk)).any()}
+                           for f in range(len(folds))},
+                 "failed": int(np.isnan(err).sum())}
+        entry["coverage"], entry["sigma"] = band_coverage(pts, cov_cf, truth, k, everywhere, eval_cfg.level)
+        if all(preds[name]["native"]):
+            entry["coverage_native"], entry["sigma_native"] = band_coverage(pts, cov_native, truth, k, everywhere,
+                                                                            eval_cfg.level)
+        entry["error_models"] = {str(f): m.as_dict() for f, m in models.items()}
+        if name in training:
+            entry["training"] = training[name]
+        result["predictors"][name] = entry
+        arrays.update({f"{name}__points": pts, f"{name}__tti": tti, f"{name}__err": err, f"{name}__cov_cv": cov_cf})
+        if all(preds[name]["native"]):
+            arrays[f"{name}__cov_native"] = cov_native
+    result["best"] = cv.best_per_k({n: e["ie"] for n, e in result["predictors"].items()})
+
+    # phase 3: closed-loop catching of each fold's unseen objects
+    if args.catch:
+        from oipp_ctrl.catching import bound_rates, success_rates
+        from oipp_ctrl.commands import NoCatchCasesError, catch_benchmark
+
+        all_cases, all_starts, misses = [], [], {}
+        per_fold, catch_names = {}, list(names)
+        for f, unseen in enumerate(tqdm(folds, desc="cv catching", unit="fold")):
+            split = cv.fold_split(ds, unseen, args.seed)
+            ready = {}
+            for name in ie_names:
+                base = fold_predictors[f][name]
+                model = error_models[name].get(f)
+                ready[name] = CalibratedPredictor(base, model, name=name) if args.calibrated and model else base
+            try:
+                run_f = catch_benchmark(ds, split, {"unseen": unseen}, catch_names, controllers, protocol, robot,
+                                        catch_cfg, ekf, seed=args.seed, jobs=args.jobs, predictors=ready,
+                                        progress=False)
+            except NoCatchCasesError:
+                print(f"fold {f}: no throw usable for catching")
+                continue
+            per_fold[str(f)] = {"results": run_f.result["results"], "bound": run_f.result["bound"],
+                                "prediction_errors": run_f.result["prediction_errors"]}
+            all_cases += run_f.cases
+            all_starts += run_f.starts
+            for key, out in run_f.outputs.items():
+                misses.setdefault(key, []).extend(out["miss"])
+        if all_cases:
+            result["catch"] = {
+                "protocol": args.catch, "controllers": list(controllers), "calibrated": bool(args.calibrated),
+                "radii": list(catch_cfg.radii),
+                "results": {key: success_rates(all_cases, m, catch_cfg.radii) for key, m in misses.items()},
+                "bound": bound_rates(all_cases, all_starts, robot, catch_cfg.radii),
+                "throws": len(all_cases), "trials": int(sum(s.shape[0] for s in all_starts)),
+                "folds": per_fold,
+                "catch_config": dataclasses.asdict(catch_cfg), "robot": dataclasses.asdict(robot),
+            }
+
+    run_config = {
+        "data": args.data, "format": args.format, "plane_height": h, "folds": len(folds),
+        "objects_per_fold": [list(o) for o in folds], "predictors": list(names), "ks": list(eval_cfg.ks),
+        "history": eval_cfg.history, "seed": args.seed, "fold_seed": args.seed, "split_seed": args.seed,
+        "train_seed": args.seed, "bootstrap_seed": args.seed, "resamples": resamples,
+        "train_config_name": args.config, "train_config": dataclasses.asdict(cfg), "out_dir": str(out_dir),
+        "ekf_preset": preset, "ekf": dataclasses.asdict(ekf), "observe": observe_key,
+        "catch": args.catch, "controllers": list(controllers) if args.catch else [], "trials": args.trials,
+        "calibrated": bool(args.calibrated), "splits": [fi["split"] for fi in fold_info],
+        "excluded": [list(e) for e in loaded.excluded], "seconds": round(time.perf_counter() - start, 1),
+    }
+    result["config"] = run_config
+    result = _clean(result)
+    js = Path(args.json)
+    js.parent.mkdir(parents=True, exist_ok=True)
+    js.write_text(json.dumps(result, indent=1, default=_json_default, allow_nan=False) + "\n")
+    js.with_suffix(".config.json").write_text(json.dumps(result["config"], indent=1, default=_json_default) + "\n")
+    np.savez_compressed(js.with_suffix(".queries.npz"), **arrays)
+    plot(result, js.with_suffix(".png"))
+    text = markdown(result)
+    js.with_suffix(".md").write_text(text)
+    print(text)
+    print(f"wrote {js}, {js.with_suffix('.png')}, {js.with_suffix('.md')} ({run_config['seconds']} s)")
+    return 0

@@ -1,0 +1,279 @@
+"""Calibrated impact uncertainty: an empirical error model and the coverage of its ellipses.
+
+A point predictor says where the object will cross the plane but not how sure it is. An
+:class:`ErrorModel` fills that in from data: the residuals ``truth - point`` (horizontal,
+m) of held-out queries are binned by the predictor's *own* predicted time to impact (the
+only lead-time measure available online), and each bin keeps their second moment about
+zero (the mean residual is not removed, so a bias widens the ellipse instead of being
+forgotten). :class:`CalibratedPredictor` answers with the base predictor's points and times
+and the model's covariance at that time.
+
+Coverage of the level-``alpha`` ellipse is the share of queries whose squared Mahalanobis
+distance ``r^T Sigma^-1 r`` is at most the chi-square(2) quantile, which has the closed form
+``-2 ln(1 - alpha)`` (:data:`CHI2_95_2D` for 95 %). A calibrated predictor covers about
+``alpha``; an over-confident one (covariance too small) covers less.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from oipp_est.types import ImpactBatch, ImpactEstimate, Observation, Predictor, Query
+
+CHI2_95_2D: float = 5.991464547107979
+"""95 % quantile of the chi-square distribution with 2 degrees of freedom, ``-2 ln 0.05``."""
+
+TTI_EDGES: tuple[float, ...] = (0.0, 0.1, 0.2, 0.3, 0.45, 0.6, 0.8, float("inf"))
+"""Bin edges of the predictor's own predicted time to impact, s."""
+
+
+def chi2_quantile_2d(level: float) -> float:
+    """Quantile of chi-square(2) at ``level`` (0 < level < 1): ``-2 ln(1 - level)``."""
+    level = float(level)
+    if not 0.0 < level < 1.0:
+        raise ValueError(f"coverage level must lie in (0, 1), got {level}")
+    return -2.0 * math.log1p(-level)
+
+
+def _check_edges(edges: Sequence[float], where: str) -> tuple[float, ...]:
+    try:
+        out = tuple(float(e) for e in edges)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{where}: edges must be numbers (or 'inf'), got {edges!r}") from exc
+    if len(out) < 2:
+        raise ValueError(f"{where}: edges need at least 2 values, got {len(out)}")
+    if any(math.isnan(e) for e in out) or any(b <= a for a, b in zip(out, out[1:], strict=False)):
+        raise ValueError(f"{where}: edges must be strictly increasing, got {out}")
+    return out
+
+
+def _bin_index(edges: tuple[float, ...], tti: np.ndarray) -> np.ndarray:
+    """Bin of each time (NaN or below the first edge -> 0, beyond the last edge -> the last bin)."""
+    tti = np.asarray(tti, dtype=float)
+    n = len(edges) - 1
+    idx = np.searchsorted(np.asarray(edges), tti, side="right") - 1
+    idx = np.clip(idx, 0, n - 1)
+    return np.where(np.isnan(tti), 0, idx)
+
+
+@dataclass(frozen=True, eq=False)
+class ErrorModel:
+    """Horizontal impact-error covariance as a function of predicted time to impact.
+
+    Attributes
+    ----------
+    edges : (n + 1,) float
+        Bin edges of the predicted time to impact, s (strictly increasing; the last may be inf).
+    cov : (n, 2, 2) float
+        Residual covariance (truth - point) per bin, m^2: the second moment about zero (the mean
+        residual is not removed), with the fit's floor added.
+    counts : (n,) int
+        Fit queries that fell into each bin (before any borrowing from neighbouring bins).
+    """
+
+    edges: tuple[float, ...]
+    cov: np.ndarray
+    counts: tuple[int, ...]
+
+    def __post_init__(self) -> None:
+        edges = _check_edges(self.edges, "ErrorModel.edges")
+        n = len(edges) - 1
+        cov = np.asarray(self.cov, dtype=float)
+        if cov.shape != (n, 2, 2):
+            raise ValueError(f"ErrorModel.cov: expected shape ({n}, 2, 2) for {n} bins, got {cov.shape}")
+        if not np.isfinite(cov).all():
+            raise ValueError("ErrorModel.cov: non-finite entries")
+        counts = tuple(int(c) for c in self.counts)
+        if len(counts) != n or min(counts) < 0:
+            raise ValueError(f"ErrorModel.counts: expected {n} non-negative counts, got {self.counts!r}")
+        object.__setattr__(self, "edges", edges)
+        object.__setattr__(self, "cov", cov)
+        object.__setattr__(self, "counts", counts)
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, ErrorModel):
+            return NotImplemented
+        return self.edges == other.edges and self.counts == other.counts and np.array_equal(self.cov, other.cov)
+
+    __hash__ = None  # mutable array inside
+
+    @property
+    def n_bins(self) -> int:
+        """Number of time-to-impact bins."""
+        return len(self.edges) - 1
+
+    def covariance(self, tti: np.ndarray) -> np.ndarray:
+        """Covariance ``(Q, 2, 2)`` m^2 at predicted times to impact ``tti (Q,)`` s.
+
+        A NaN or negative time gets the first bin, one beyond the last edge the last bin.
+        """
+        return self.cov[_bin_index(self.edges, np.atleast_1d(tti))].copy()
+
+    def as_dict(self) -> dict:
+        """JSON-able form (an infinite edge is written as the string ``"inf"``)."""
+        return {"edges": [e if math.isfinite(e) else ("inf" if e > 0 else "-inf") for e in self.edges],
+                "cov": self.cov.tolist(), "counts": list(self.counts)}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ErrorModel:
+        """Inverse of :meth:`as_dict`; raises ValueError naming the missing or malformed field."""
+        if not isinstance(d, dict):
+            raise ValueError(f"ErrorModel.from_dict expects a dict, got {type(d).__name__}")
+        for key in ("edges", "cov", "counts"):
+            if key not in d:
+                raise ValueError(f"ErrorModel.from_dict: missing field {key!r}")
+        edges = _check_edges(d["edges"], "ErrorModel.edges")
+        try:
+            cov = np.asarray(d["cov"], dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"ErrorModel.cov: not a numeric (n, 2, 2) array ({exc})") from exc
+        counts = d["counts"]
+        if not isinstance(counts, list | tuple) or not all(isinstance(c, int | np.integer) for c in counts):
+            raise ValueError(f"ErrorModel.counts: expected a list of integers, got {counts!r}")
+        return cls(edges, cov, tuple(counts))
+
+
+def _rows(name: str, values, q: int | None = None) -> np.ndarray:
+    arr = np.asarray(values, dtype=float)
+    if arr.ndim != 2 or arr.shape[1] not in (2, 3):
+        raise ValueError(f"{name}: expected shape (Q, 2) or (Q, 3), got {arr.shape}")
+    if q is not None and arr.shape[0] != q:
+        raise ValueError(f"{name}: {arr.shape[0]} rows, expected {q}")
+    return arr[:, :2]
+
+
+def fit_error_model(points, tti, truth, edges: Sequence[float] = TTI_EDGES, min_count: int = 10,
+                    floor: float = 1e-6) -> ErrorModel:
+    """Fit an :class:`ErrorModel` to held-out predictions.
+
+    Parameters
+    ----------
+    points : (Q, 2) or (Q, 3) float
+        Predicted impact points, m (only x, y are used).
+    tti : (Q,) float
+        The predictor's own predicted times to impact, s.
+    truth : (Q, 2) or (Q, 3) float
+        True impact points, m.
+    edges : (n + 1,) float
+        Time-to-impact bin edges, s.
+    min_count : int
+        Fewest rows per bin: a bin with fewer borrows the rows of its nearest bins (both
+        neighbours at the same distance together, then the next ones) until it has
+        ``min_count`` (all rows if fewer exist).
+    floor : float
+        Added to every covariance as ``floor * I``, m^2, so that each is positive definite.
+
+    Rows with a non-finite point, time or truth are ignored; ValueError when none is left.
+    """
+    edges = _check_edges(edges, "fit_error_model edges")
+    if int(min_count) < 1:
+        raise ValueError(f"min_count must be >= 1, got {min_count}")
+    if not floor >= 0.0:
+        raise ValueError(f"floor must be >= 0, got {floor}")
+    pts = _rows("points", points)
+    tt = np.asarray(tti, dtype=float).reshape(-1)
+    if tt.size != pts.shape[0]:
+        raise ValueError(f"tti: {tt.size} values for {pts.shape[0]} points")
+    tru = _rows("truth", truth, pts.shape[0])
+    ok = np.isfinite(pts).all(axis=1) & np.isfinite(tru).all(axis=1) & np.isfinite(tt)
+    if not ok.any():
+        raise ValueError(f"fit_error_model: no finite row among {pts.shape[0]} (points, tti, truth)")
+    res = tru[ok] - pts[ok]
+    outer = res[:, :, None] * res[:, None, :]  # (R, 2, 2)
+    idx = _bin_index(edges, tt[ok])
+    n = len(edges) - 1
+    counts = np.bincount(idx, minlength=n)
+    sums = np.zeros((n, 2, 2))
+    np.add.at(sums, idx, outer)
+    cov = np.empty((n, 2, 2))
+    for b in range(n):
+        total, acc, dist = int(counts[b]), sums[b].copy(), 1
+        while total < min_count and dist < n:
+            for nb in (b - dist, b + dist):
+                if 0 <= nb < n:
+                    total += int(counts[nb])
+                    acc += sums[nb]
+            dist += 1
+        cov[b] = acc / total + floor * np.eye(2)
+    return ErrorModel(edges, cov, tuple(int(c) for c in counts))
+
+
+def mahalanobis2(points, cov, truth) -> np.ndarray:
+    """Squared Mahalanobis distance ``(Q,)`` of ``truth - point`` (horizontal) under ``cov``.
+
+    ``cov`` is ``(Q, 2, 2)`` or one ``(2, 2)`` for all rows (symmetrised before use). NaN where
+    the point, the truth or the covariance is non-finite, or the covariance is not positive
+    definite (singular included).
+    """
+    pts = _rows("points", points)
+    tru = _rows("truth", truth, pts.shape[0])
+    c = np.asarray(cov, dtype=float)
+    if c.shape == (2, 2):
+        c = np.broadcast_to(c, (pts.shape[0], 2, 2))
+    if c.shape != (pts.shape[0], 2, 2):
+        raise ValueError(f"cov: expected shape ({pts.shape[0]}, 2, 2) or (2, 2), got {c.shape}")
+    r = tru - pts
+    a, d = c[:, 0, 0], c[:, 1, 1]
+    b = 0.5 * (c[:, 0, 1] + c[:, 1, 0])
+    with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
+        det = a * d - b * b
+        d2 = (d * r[:, 0] ** 2 - 2.0 * b * r[:, 0] * r[:, 1] + a * r[:, 1] ** 2) / det
+    good = np.isfinite(r).all(axis=1) & np.isfinite(c).all(axis=(1, 2)) & (a > 0) & (det > 0) & np.isfinite(d2)
+    return np.where(good, d2, np.nan)
+
+
+def coverage(points, cov, truth, level: float = 0.95) -> float:
+    """Share of the rows with a finite distance whose ``mahalanobis2 <= -2 ln(1 - level)``;
+    NaN when no row has one."""
+    q = chi2_quantile_2d(level)
+    d2 = mahalanobis2(points, cov, truth)
+    ok = np.isfinite(d2)
+    if not ok.any():
+        return float("nan")
+    return float(np.mean(d2[ok] <= q))
+
+
+def sigma_radius(cov) -> np.ndarray:
+    """The 1-sigma radius ``sqrt(trace / 2)`` (m) of covariances ``(Q, 2, 2)``; NaN where non-finite."""
+    c = np.asarray(cov, dtype=float)
+    with np.errstate(invalid="ignore"):
+        return np.sqrt(0.5 * (c[..., 0, 0] + c[..., 1, 1]))
+
+
+class CalibratedPredictor:
+    """A Predictor whose covariance comes from an ErrorModel evaluated at its own predicted time to impact.
+
+    Points and times to impact (and a predicted path, where the base gives one) are the base
+    predictor's; its own covariance, if any, is replaced.
+
+    Parameters
+    ----------
+    base : Predictor
+        The point predictor.
+    model : ErrorModel
+        Fitted on predictions of ``base`` that it is not scored on.
+    name : str, optional
+        Predictor name (default: the base's name with ``+cal``).
+    """
+
+    def __init__(self, base: Predictor, model: ErrorModel, name: str | None = None) -> None:
+        if not isinstance(model, ErrorModel):
+            raise TypeError(f"model must be an ErrorModel, got {type(model).__name__}")
+        self.base = base
+        self.model = model
+        self.name = name or f"{getattr(base, 'name', type(base).__name__)}+cal"
+
+    def predict_many(self, queries: Sequence[Query], plane_height: float) -> ImpactBatch:
+        """The base's points and times, the model's covariance at each time."""
+        batch = self.base.predict_many(queries, plane_height)
+        tti = np.asarray(batch.time_to_impact, dtype=float)
+        return ImpactBatch(batch.points, tti, self.model.covariance(tti).reshape(-1, 2, 2))
+
+    def predict(self, obs: Observation, end: int, plane_height: float) -> ImpactEstimate:
+        """The base's estimate of one query with the model's covariance."""
+        est = self.base.predict(obs, end, plane_height)
+        return replace(est, cov=self.model.covariance(np.array([est.time_to_impact]))[0])

@@ -1,0 +1,236 @@
+"""Leave-objects-out cross-validation: folds of whole objects, per-fold training with reuse,
+bootstrap confidence intervals and cross-fitted calibration.
+
+Folds: the dataset's objects sorted by name are permuted by a generator seeded with ``seed``
+and dealt round-robin to ``K`` folds (:func:`make_folds`), so every object is unseen in
+exactly one fold. Fold ``f``'s split (:func:`fold_split`) makes its objects unseen and all the
+others seen, and splits each seen object's throws 80/10/10 by
+:func:`oipp_est.data.split.make_split` (a per-object seeded shuffle).
+
+Training (:func:`train_fold_model`): a fold's checkpoint that already exists is reused when
+its stored split, training config, seed and model are the fold's; anything else raises
+:class:`FoldMismatchError` (a checkpoint of another split is never reused silently).
+
+Intervals (:func:`bootstrap_ci`): the percentile bootstrap of the mean over throws (at one k
+each throw gives one query, so resampling queries resamples throws), seeded.
+
+Cross-fitting (:func:`cross_fit_error_models`): the error model scoring fold ``f`` is fitted
+on the unseen-object predictions of the *other* folds only, so a calibration never sees the
+objects it is scored on.
+
+The module imports no torch at import time; training imports :mod:`oipp_learn.train` when called.
+"""
+
+from __future__ import annotations
+
+import zlib
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from oipp_est.calibration import TTI_EDGES, ErrorModel, fit_error_model
+from oipp_est.types import Dataset, Split
+
+DEFAULT_RESAMPLES = 2000
+"""Bootstrap resamples of a confidence interval."""
+
+
+class FoldMismatchError(ValueError):
+    """A fold checkpoint on disk that belongs to another split, config, seed or model."""
+
+
+def make_folds(objects: Sequence[str], folds: int, seed: int = 0) -> list[tuple[str, ...]]:
+    """Deal whole objects to ``folds`` folds.
+
+    The distinct names sorted alphabetically are permuted by ``np.random.default_rng(seed)``
+    and dealt round-robin (fold sizes differ by at most one); each fold's names are returned
+    sorted. Raises ValueError unless ``2 <= folds <= number of objects``.
+    """
+    names = sorted(set(objects))
+    folds = int(folds)
+    if folds < 2 or folds > len(names):
+        raise ValueError(f"--folds must be between 2 and the number of objects ({len(names)}), got {folds}")
+    order = np.random.default_rng(seed).permutation(len(names))
+    return [tuple(sorted(names[i] for i in order[f::folds])) for f in range(folds)]
+
+
+def fold_split(ds: Dataset, unseen: Sequence[str], seed: int = 0) -> Split:
+    """The split of one fold: ``unseen`` held out whole, every other object seen (sorted)."""
+    unseen = tuple(sorted(unseen))
+    seen = tuple(sorted(o for o in ds.objects if o not in unseen))
+    from oipp_est.data.split import make_split
+
+    return make_split(ds, seen, unseen, seed=seed)
+
+
+def fold_checkpoint(out_dir: str | Path, fold: int, name: str) -> Path:
+    """Where fold ``fold``'s model ``name`` lives: ``OUT_DIR/fold<f>/<name>.pt``."""
+    return Path(out_dir) / f"fold{fold}" / f"{name}.pt"
+
+
+def check_checkpoint(path: str | Path, split: Split, cfg=None, seed: int | None = None,
+                     model: str | None = None) -> bool:
+    """Whether ``path`` is a reusable checkpoint of this fold (False when it does not exist).
+
+    Raises
+    ------
+    FoldMismatchError
+        When the file exists but its stored split differs from ``split`` (or, where given, its
+        training config from ``cfg``, its seed from ``seed``, its model from ``model``).
+    oipp_est.types.CheckpointError
+        When the file is not a readable checkpoint.
+    """
+    path = Path(path)
+    if not path.is_file():
+        return False
+    from oipp_learn.checkpoint import load_checkpoint
+    from oipp_learn.train import split_to_dict
+
+    _, _, payload = load_checkpoint(path)
+    hint = "delete it (or choose another --out-dir) to train this fold afresh"
+    if payload.get("split") != split_to_dict(split):
+        stored = payload.get("split") or {}
+        raise FoldMismatchError(f"{path}: checkpoint of another split (unseen {stored.get('unseen')}, "
+                                f"this fold's unseen {list(split.unseen)}, or other throw ids); {hint}")
+    if model is not None and payload.get("model") != model:
+        raise FoldMismatchError(f"{path}: checkpoint holds model {payload.get('model')!r}, expected {model!r}; {hint}")
+    if cfg is not None and payload.get("train_config") != asdict(cfg):
+        theirs = payload.get("train_config") or {}
+        diff = sorted(k for k in set(theirs) | set(asdict(cfg)) if theirs.get(k) != asdict(cfg).get(k))
+        raise FoldMismatchError(f"{path}: checkpoint trained with another config (differs in {diff}); {hint}")
+    if seed is not None and payload.get("seed") != seed:
+        raise FoldMismatchError(f"{path}: checkpoint trained with seed {payload.get('seed')}, expected {seed}; {hint}")
+    return True
+
+
+def train_fold_model(data_fn, split: Split, name: str, cfg, out: str | Path, seed: int = 0,
+                     progress: bool = True, expect_model: str | None = None) -> dict:
+    """Train ``name`` for one fold, or reuse its checkpoint (see :func:`check_checkpoint`).
+
+    Parameters
+    ----------
+    data_fn : callable
+        Returns the fold's :class:`oipp_learn.train.PreparedData` (called only when training
+        is needed, so that a fully trained fold prepares no data).
+    split : Split
+        The fold's split (checked against a stored checkpoint).
+    name : str
+        Model name handed to :func:`oipp_learn.train.train_model`.
+    cfg : TrainConfig
+    out : path
+        Checkpoint to write or reuse.
+    seed : int
+        Training seed.
+    expect_model : str, optional
+        Model name stored in the checkpoint (default ``name``; an alias stores its target).
+
+    Returns
+    -------
+    dict
+        ``{"path", "reused", "summary"}`` (summary None when reused).
+    """
+    out = Path(out)
+    if check_checkpoint(out, split, cfg, seed, expect_model or name):
+        return {"path": str(out), "reused": True, "summary": None}
+    from oipp_learn.train import train_model
+
+    summary = train_model(data_fn(), name, cfg, out, seed=seed, resume=False, progress=progress)
+    return {"path": str(out), "reused": False, "summary": summary}
+
+
+def bootstrap_ci(values, level: float = 0.95, resamples: int = DEFAULT_RESAMPLES,
+                 seed: int | Sequence[int] = 0) -> dict:
+    """Mean of the finite ``values`` with its percentile-bootstrap interval.
+
+    Returns ``{"mean", "lo", "hi", "n"}`` (NaN bounds for fewer than 2 values, all NaN for none).
+    """
+    v = np.asarray(values, dtype=float).reshape(-1)
+    v = v[np.isfinite(v)]
+    n = int(v.size)
+    if n == 0:
+        return {"mean": float("nan"), "lo": float("nan"), "hi": float("nan"), "n": 0}
+    mean = float(v.mean())
+    if n < 2:
+        return {"mean": mean, "lo": float("nan"), "hi": float("nan"), "n": n}
+    if not 0.0 < level < 1.0 or resamples < 1:
+        raise ValueError(f"bootstrap needs 0 < level < 1 and resamples >= 1, got {level}, {resamples}")
+    rng = np.random.default_rng(seed)
+    means = np.empty(resamples)
+    step = max(1, 4_000_000 // n)  # bound the index array
+    for lo in range(0, resamples, step):
+        m = min(step, resamples - lo)
+        means[lo:lo + m] = v[rng.integers(0, n, (m, n))].mean(axis=1)
+    tail = 0.5 * (1.0 - level)
+    lo_q, hi_q = np.quantile(means, [tail, 1.0 - tail])
+    return {"mean": mean, "lo": float(min(lo_q, mean)), "hi": float(max(hi_q, mean)), "n": n}
+
+
+def ie_by_k(err: np.ndarray, k: np.ndarray, ks: Sequence[int], mask: np.ndarray | None = None,
+            level: float = 0.95, resamples: int = DEFAULT_RESAMPLES, seed: int = 0, tag: str = "") -> dict:
+    """``{str(k): bootstrap_ci(err at k)}`` for the ks with queries among ``mask``.
+
+    The generator of each k is seeded by ``(seed, k, crc32(tag))``: the same resamples for every
+    predictor with the same number of finite errors.
+    """
+    mask = np.ones(k.shape, dtype=bool) if mask is None else mask
+    out = {}
+    for kk in ks:
+        sel = mask & (k == kk)
+        if sel.any():
+            out[str(kk)] = bootstrap_ci(err[sel], level, resamples, [seed, int(kk), zlib.crc32(tag.encode())])
+    return out
+
+
+def cross_fit_error_models(points: np.ndarray, tti: np.ndarray, truth: np.ndarray, fold: np.ndarray,
+                           edges: Sequence[float] = TTI_EDGES, min_count: int = 10) -> dict[int, ErrorModel]:
+    """One :class:`ErrorModel` per fold, each fitted on the rows of the *other* folds only.
+
+    A fold whose other folds have no finite row gets no model (missing key).
+    """
+    fold = np.asarray(fold)
+    models: dict[int, ErrorModel] = {}
+    for f in np.unique(fold):
+        other = fold != f
+        try:
+            models[int(f)] = fit_error_model(points[other], tti[other], truth[other], edges, min_count)
+        except ValueError:
+            continue
+    return models
+
+
+def cross_fitted_covariance(models: Mapping[int, ErrorModel], tti: np.ndarray, fold: np.ndarray) -> np.ndarray:
+    """Covariance ``(Q, 2, 2)`` of each row from its own fold's model (NaN without a model)."""
+    tti = np.asarray(tti, dtype=float)
+    fold = np.asarray(fold)
+    cov = np.full((tti.size, 2, 2), np.nan)
+    for f, model in models.items():
+        sel = fold == f
+        if sel.any():
+            cov[sel] = model.covariance(tti[sel])
+    return cov
+
+
+def best_per_k(ie: Mapping[str, Mapping[str, dict]]) -> dict:
+    """Per k, the predictor with the lowest mean IE and whether its interval overlaps the runner-up's.
+
+    ``ie`` is ``{name: {k: {"mean", "lo", "hi"}}}``; returns ``{k: {"predictor", "mean",
+    "runner_up", "runner_up_mean", "overlap"}}`` (no runner-up entries with one predictor).
+    """
+    ks = sorted({k for entry in ie.values() for k in entry}, key=int)
+    out = {}
+    for k in ks:
+        rows = [(e[k]["mean"], name) for name, e in ie.items() if k in e and np.isfinite(e[k]["mean"])]
+        if not rows:
+            continue
+        rows.sort()
+        (m0, best), rest = rows[0], rows[1:]
+        cell: dict = {"predictor": best, "mean": m0}
+        if rest:
+            m1, second = rest[0]
+            a, b = ie[best][k], ie[second][k]
+            overlap = not (np.isfinite(a["hi"]) and np.isfinite(b["lo"]) and a["hi"] < b["lo"])
+            cell.update(runner_up=second, runner_up_mean=m1, overlap=bool(overlap))
+        out[k] = cell
+    return out

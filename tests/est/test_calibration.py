@@ -1,0 +1,187 @@
+"""Error models, Mahalanobis distances, ellipse coverage and the calibrated predictor."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from oipp_est.calibration import (
+    CHI2_95_2D,
+    TTI_EDGES,
+    CalibratedPredictor,
+    ErrorModel,
+    chi2_quantile_2d,
+    coverage,
+    fit_error_model,
+    mahalanobis2,
+    sigma_radius,
+)
+from oipp_est.types import ImpactBatch, ImpactEstimate, Observation
+
+TRUE_COV = np.array([[0.04, 0.012], [0.012, 0.01]])  # m^2, correlated, anisotropic
+
+
+def _gaussian(rng, n, cov):
+    points = rng.uniform(-1, 1, (n, 3))
+    truth = points.copy()
+    truth[:, :2] += rng.multivariate_normal(np.zeros(2), cov, size=n)
+    return points, truth
+
+
+def test_chi2_constant_and_closed_form():
+    assert chi2_quantile_2d(0.95) == pytest.approx(CHI2_95_2D, rel=1e-12)
+    assert chi2_quantile_2d(0.5) == pytest.approx(2 * math.log(2))
+    with pytest.raises(ValueError, match="level"):
+        chi2_quantile_2d(1.0)
+
+
+def test_coverage_of_the_true_covariance_is_the_level(rng):
+    points, truth = _gaussian(rng, 20_000, TRUE_COV)
+    cov = np.broadcast_to(TRUE_COV, (20_000, 2, 2))
+    assert coverage(points, cov, truth) == pytest.approx(0.95, abs=0.01)
+    assert coverage(points, cov, truth, level=0.5) == pytest.approx(0.5, abs=0.015)
+
+
+def test_overconfident_covariance_is_flagged(rng):
+    points, truth = _gaussian(rng, 20_000, TRUE_COV)
+    frac = coverage(points, TRUE_COV / 4, truth)
+    # expected 1 - exp(-CHI2_95_2D / 8) = 0.527: far below the nominal 95 %
+    assert frac < 0.9
+    assert frac == pytest.approx(1 - math.exp(-CHI2_95_2D / 8), abs=0.015)
+    under = coverage(points, TRUE_COV * 4, truth)
+    assert under > 0.99  # an under-confident one covers more than the level
+
+
+def test_mahalanobis_matches_the_inverse_and_flags_bad_rows(rng):
+    points, truth = _gaussian(rng, 5, TRUE_COV)
+    covs = np.stack([TRUE_COV * (i + 1) for i in range(5)])
+    r = truth[:, :2] - points[:, :2]
+    expect = np.einsum("qi,qij,qj->q", r, np.linalg.inv(covs), r)
+    np.testing.assert_allclose(mahalanobis2(points, covs, truth), expect, rtol=1e-12)
+    covs[1] = [[1.0, 1.0], [1.0, 1.0]]  # singular
+    covs[2, 0, 0] = np.nan
+    covs[3] = -np.eye(2)  # not positive definite
+    pts = points.copy()
+    pts[4, 0] = np.inf
+    d2 = mahalanobis2(pts, covs, truth)
+    assert np.isfinite(d2[0]) and np.isnan(d2[1:]).all()
+    assert np.isnan(coverage(pts[1:], covs[1:], truth[1:]))
+
+
+def test_fit_recovers_a_known_covariance_per_bin(rng):
+    edges = (0.0, 0.2, 0.5, float("inf"))
+    covs = [np.diag([0.0004, 0.0001]), TRUE_COV / 4, TRUE_COV]
+    tti, points, truth = [], [], []
+    for (lo, hi), cov in zip([(0.0, 0.2), (0.2, 0.5), (0.5, 1.5)], covs, strict=True):
+        p, t = _gaussian(rng, 8000, cov)
+        points.append(p)
+        truth.append(t)
+        tti.append(rng.uniform(lo, hi, 8000))
+    model = fit_error_model(np.concatenate(points), np.concatenate(tti), np.concatenate(truth), edges)
+    assert model.counts == (8000, 8000, 8000)
+    for b, cov in enumerate(covs):
+        np.testing.assert_allclose(model.cov[b], cov, rtol=0.06, atol=0.03 * cov.max())
+    q = model.covariance(np.array([0.1, 0.3, 0.9, 7.0, -1.0, np.nan]))
+    np.testing.assert_array_equal(q, model.cov[[0, 1, 2, 2, 0, 0]])
+
+
+def test_mean_residual_is_kept_and_floor_added():
+    bias = np.array([0.3, -0.1])
+    points = np.zeros((20, 2))
+    truth = np.tile(bias, (20, 1))
+    model = fit_error_model(points, np.full(20, 0.05), truth, floor=1e-4)
+    np.testing.assert_allclose(model.cov[0], np.outer(bias, bias) + 1e-4 * np.eye(2))
+
+
+def test_sparse_bin_borrows_its_nearest_neighbours(rng):
+    edges = (0.0, 1.0, 2.0, 3.0, 4.0)
+    n = np.array([30, 3, 30, 30])
+    tti = np.concatenate([rng.uniform(b, b + 1, k) for b, k in enumerate(n)])
+    res = rng.normal(0, 1, (tti.size, 2)) * np.repeat([1.0, 5.0, 2.0, 3.0], n)[:, None]
+    model = fit_error_model(np.zeros((tti.size, 2)), tti, res, edges, min_count=10, floor=0.0)
+    assert model.counts == (30, 3, 30, 30)
+    second = lambda r: r.T @ r / r.shape[0]  # noqa: E731
+    own = [res[(tti >= b) & (tti < b + 1)] for b in range(4)]
+    np.testing.assert_allclose(model.cov[0], second(own[0]))  # enough rows: its own
+    np.testing.assert_allclose(model.cov[1], second(np.vstack(own[:3])))  # borrowed both neighbours
+    # fewer rows than min_count in total: every bin uses all rows
+    few = fit_error_model(np.zeros((4, 2)), [0.5, 1.5, 2.5, 3.5], res[:4], edges, min_count=10, floor=0.0)
+    for b in range(4):
+        np.testing.assert_allclose(few.cov[b], second(res[:4]))
+
+
+def test_fit_ignores_non_finite_rows_and_needs_one(rng):
+    points, truth = _gaussian(rng, 50, TRUE_COV)
+    tti = rng.uniform(0, 1, 50)
+    clean = fit_error_model(points, tti, truth)
+    points[3, 1] = np.nan
+    tti[7] = np.nan
+    truth[9, 0] = np.inf
+    dirty = fit_error_model(points, tti, truth)
+    assert sum(dirty.counts) == 47 and sum(clean.counts) == 50
+    with pytest.raises(ValueError, match="no finite row"):
+        fit_error_model(np.full((3, 2), np.nan), [0.1, 0.2, 0.3], np.zeros((3, 2)))
+    with pytest.raises(ValueError, match="tti"):
+        fit_error_model(np.zeros((3, 2)), [0.1, 0.2], np.zeros((3, 2)))
+
+
+def test_dict_round_trip_through_strict_json(rng):
+    points, truth = _gaussian(rng, 200, TRUE_COV)
+    model = fit_error_model(points, rng.uniform(0, 1, 200), truth)
+    text = json.dumps(model.as_dict(), allow_nan=False)
+    back = ErrorModel.from_dict(json.loads(text))
+    assert back == model and back.edges == TTI_EDGES
+
+
+@pytest.mark.parametrize(("change", "field"), [
+    ({"cov": [[[1.0, 0.0], [0.0, 1.0]]]}, "cov"),
+    ({"counts": [1, 2, 3]}, "counts"),
+    ({"counts": [1.5, 2]}, "counts"),
+    ({"edges": [0.0, 0.5, 0.2, "inf"]}, "edges"),
+    ({"cov": "x"}, "cov"),
+])
+def test_from_dict_rejects_bad_shapes(change, field):
+    good = ErrorModel((0.0, 0.5, float("inf")), np.stack([np.eye(2)] * 2), (3, 4)).as_dict()
+    with pytest.raises(ValueError, match=field):
+        ErrorModel.from_dict({**good, **change})
+    missing = dict(good)
+    missing.pop(field)
+    with pytest.raises(ValueError, match=f"missing field '{field}'"):
+        ErrorModel.from_dict(missing)
+
+
+class _Fixed:
+    """A stand-in predictor: fixed points and times to impact, a native covariance of 1 m^2."""
+
+    name = "fixed"
+
+    def __init__(self, tti):
+        self.tti = np.asarray(tti, dtype=float)
+
+    def predict_many(self, queries, plane_height):
+        n = len(queries)
+        return ImpactBatch(np.full((n, 3), [1.0, 2.0, plane_height]), self.tti[:n], np.stack([np.eye(2)] * n))
+
+    def predict(self, obs, end, plane_height):
+        return ImpactEstimate(np.array([1.0, 2.0, plane_height]), float(self.tti[end]), None, np.eye(2))
+
+
+def test_calibrated_predictor_uses_the_model_at_the_bases_tti():
+    model = ErrorModel(TTI_EDGES, np.stack([np.eye(2) * (b + 1) * 1e-3 for b in range(7)]), (1,) * 7)
+    tti = np.array([0.05, 0.25, 0.7, 5.0, np.nan])
+    base = _Fixed(tti)
+    cal = CalibratedPredictor(base, model)
+    obs = Observation(np.arange(5.0), np.zeros((5, 3)), np.zeros((5, 9)))
+    queries = [(obs, i) for i in range(5)]
+    batch = cal.predict_many(queries, 0.63)
+    np.testing.assert_array_equal(batch.points, base.predict_many(queries, 0.63).points)
+    np.testing.assert_array_equal(batch.time_to_impact, tti)
+    np.testing.assert_allclose(batch.cov[:, 0, 0], [1e-3, 3e-3, 6e-3, 7e-3, 1e-3])
+    one = cal.predict(obs, 2, 0.63)
+    np.testing.assert_allclose(one.cov, model.cov[5])
+    assert one.time_to_impact == 0.7 and cal.name == "fixed+cal"
+    assert CalibratedPredictor(base, model, name="x").name == "x"
+    np.testing.assert_allclose(sigma_radius(batch.cov), np.sqrt(batch.cov[:, 0, 0]))

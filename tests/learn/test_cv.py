@@ -1,0 +1,235 @@
+"""Leave-objects-out cross-validation: folds, fold reuse, intervals, cross-fitting, ``oipp cv``."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from learn_synth import truth_observe
+
+from oipp_ctrl.cli import main
+from oipp_est.calibration import fit_error_model
+from oipp_est.data.store import save_dataset
+from oipp_learn.cv import (
+    FoldMismatchError,
+    best_per_k,
+    bootstrap_ci,
+    check_checkpoint,
+    cross_fit_error_models,
+    cross_fitted_covariance,
+    fold_split,
+    make_folds,
+    train_fold_model,
+)
+from oipp_learn.train import TrainConfig, prepare_data
+
+TINY = TrainConfig(max_future=120, batch_size=16, max_epochs=2, windows_per_epoch=32, val_windows=16,
+                   norm_windows=256, max_minutes=0, augment_copies=1)
+TINY_TOML = """
+max_future = 120
+batch_size = 16
+max_epochs = 2
+windows_per_epoch = 32
+val_windows = 16
+norm_windows = 256
+max_minutes = 0
+augment_copies = 1
+"""
+OBJECTS = [f"obj{i:02d}" for i in range(12)]
+
+
+@pytest.mark.parametrize("k", [2, 4, 5, 12])
+def test_folds_deal_every_object_to_exactly_one_fold(k):
+    folds = make_folds(list(reversed(OBJECTS)) + OBJECTS[:3], k, seed=3)  # order and repeats do not matter
+    assert len(folds) == k
+    flat = [o for f in folds for o in f]
+    assert sorted(flat) == OBJECTS  # every object once
+    sizes = [len(f) for f in folds]
+    assert max(sizes) - min(sizes) <= 1
+    assert folds == make_folds(OBJECTS, k, seed=3)
+    if k < 12:
+        assert folds != make_folds(OBJECTS, k, seed=4)
+
+
+def test_fold_counts_are_checked():
+    for bad in (1, 13):
+        with pytest.raises(ValueError, match="--folds"):
+            make_folds(OBJECTS, bad)
+
+
+def test_fold_split_holds_the_fold_out_whole(flights):
+    folds = make_folds(flights.objects, 3, seed=0)
+    for unseen in folds:
+        split = fold_split(flights, unseen, seed=0)
+        assert split.unseen == unseen
+        assert set(split.seen) == set(flights.objects) - set(unseen)
+        for o in unseen:
+            assert split.train[o] == () and split.val[o] == () and len(split.test[o]) == 10
+        for o in split.seen:
+            assert len(split.train[o]) == 8 and len(split.val[o]) == 1 and len(split.test[o]) == 1
+
+
+def test_bootstrap_interval_contains_the_mean_and_shrinks(rng):
+    small = rng.lognormal(-2, 0.8, 40)
+    large = rng.lognormal(-2, 0.8, 4000)
+    a, b = bootstrap_ci(small, seed=1), bootstrap_ci(large, seed=1)
+    for ci, v in ((a, small), (b, large)):
+        assert ci["lo"] <= ci["mean"] <= ci["hi"] and ci["mean"] == pytest.approx(v.mean())
+    assert (b["hi"] - b["lo"]) < 0.3 * (a["hi"] - a["lo"])  # ~ 1/sqrt(100) = 0.1
+    # the normal-theory width is the right size: 2 * 1.96 * std / sqrt(n)
+    expect = 2 * 1.96 * large.std() / np.sqrt(large.size)
+    assert b["hi"] - b["lo"] == pytest.approx(expect, rel=0.15)
+    assert bootstrap_ci(small, seed=1) == a  # seeded
+    with_nan = bootstrap_ci(np.append(small, np.nan), seed=1)
+    assert with_nan["n"] == 40 and with_nan["mean"] == pytest.approx(a["mean"])
+    assert np.isnan(bootstrap_ci([0.3])["lo"]) and bootstrap_ci([])["n"] == 0
+
+
+def test_cross_fitted_calibration_never_uses_the_scored_fold(rng):
+    n = 300
+    fold = np.repeat([0, 1, 2], n)
+    scale = np.repeat([1.0, 0.01, 0.01], n)  # fold 0 is 100x worse than the others
+    points = np.zeros((3 * n, 3))
+    truth = points.copy()
+    truth[:, :2] = rng.normal(0, 1, (3 * n, 2)) * scale[:, None]
+    tti = rng.uniform(0, 1, 3 * n)
+    models = cross_fit_error_models(points, tti, truth, fold)
+    assert sorted(models) == [0, 1, 2]
+    # the model scoring fold 0 saw only folds 1 and 2: centimetre errors
+    assert models[0].cov[:, 0, 0].max() < 5e-4
+    # those scoring folds 1 and 2 include fold 0's metre errors
+    assert models[1].cov[:, 0, 0].min() > 0.1 and models[2].cov[:, 0, 0].min() > 0.1
+    other = fold != 1
+    np.testing.assert_allclose(models[1].cov, fit_error_model(points[other], tti[other], truth[other]).cov)
+    cov = cross_fitted_covariance(models, tti, fold)
+    np.testing.assert_array_equal(cov[fold == 0], models[0].covariance(tti[fold == 0]))
+    assert np.isnan(cross_fitted_covariance({0: models[0]}, tti, fold)[fold == 1]).all()
+
+
+def test_best_per_k_and_overlap():
+    ie = {"a": {"10": {"mean": 0.1, "lo": 0.08, "hi": 0.12}, "30": {"mean": 0.3, "lo": 0.2, "hi": 0.4}},
+          "b": {"10": {"mean": 0.2, "lo": 0.15, "hi": 0.25}, "30": {"mean": 0.25, "lo": 0.2, "hi": 0.3}}}
+    best = best_per_k(ie)
+    assert best["10"] == {"predictor": "a", "mean": 0.1, "runner_up": "b", "runner_up_mean": 0.2, "overlap": False}
+    assert best["30"]["predictor"] == "b" and best["30"]["overlap"] is True
+
+
+def test_fold_checkpoint_is_reused_and_another_split_refused(flights, tmp_path):
+    folds = make_folds(flights.objects, 3, seed=0)
+    split = fold_split(flights, folds[0], seed=0)
+    calls = []
+
+    def data_fn():
+        calls.append(1)
+        return prepare_data(flights, split, TINY, 0, truth_observe, "truth")
+
+    out = tmp_path / "fold0" / "dpe.pt"
+    first = train_fold_model(data_fn, split, "dpe", TINY, out, seed=0, progress=False)
+    assert not first["reused"] and first["summary"]["epochs"] == 2 and calls == [1]
+    stat, data = out.stat().st_mtime_ns, out.read_bytes()
+    again = train_fold_model(data_fn, split, "dpe", TINY, out, seed=0, progress=False)
+    assert again["reused"] and calls == [1]  # no data prepared, nothing trained
+    assert out.stat().st_mtime_ns == stat and out.read_bytes() == data
+    other = fold_split(flights, folds[1], seed=0)
+    with pytest.raises(FoldMismatchError, match="another split"):
+        train_fold_model(data_fn, other, "dpe", TINY, out, seed=0, progress=False)
+    reshuffled = fold_split(flights, folds[0], seed=1)  # same objects, other throw ids
+    with pytest.raises(FoldMismatchError, match="another split"):
+        check_checkpoint(out, reshuffled)
+    with pytest.raises(FoldMismatchError, match="max_epochs"):
+        check_checkpoint(out, split, TrainConfig(**{**TINY.__dict__, "max_epochs": 3}))
+    with pytest.raises(FoldMismatchError, match="seed"):
+        check_checkpoint(out, split, TINY, seed=5)
+    with pytest.raises(FoldMismatchError, match="model"):
+        check_checkpoint(out, split, TINY, 0, model="oipp-dpe")
+    assert out.read_bytes() == data and not check_checkpoint(tmp_path / "none.pt", split)
+
+
+@pytest.fixture(scope="module")
+def cv_run(tmp_path_factory):
+    from learn_synth import drag_flight
+
+    from oipp_est.types import Dataset
+
+    root = tmp_path_factory.mktemp("cv")
+    rng = np.random.default_rng(7)
+    trajs = [drag_flight(rng, name, i, drag) for name, drag in (("ball", 0.0), ("box", 0.1), ("leaf", 0.3))
+             for i in range(10)]
+    save_dataset(Dataset(tuple(trajs), "synthetic"), root / "data")
+    (root / "tiny.toml").write_text(TINY_TOML)
+
+    def run(*extra, name="cv.json", code=0):
+        args = ["cv", "--data", str(root / "data"), "--format", "oipp", "--folds", "3", "--predictors",
+                "ekf-physics,dpe", "--out-dir", str(root / "out"), "--json", str(root / name), "--config",
+                str(root / "tiny.toml"), "--ks", "60,30,10", "--resamples", "300", *extra]
+        assert main(args) == code
+        return json.loads((root / name).read_text()) if code == 0 else None
+
+    first = run("--catch", "paper", "--controllers", "pid", "--trials", "2")
+    return root, run, first
+
+
+def test_cv_json_layout(cv_run):
+    root, _, res = cv_run
+    cfg = res["config"]
+    assert cfg["folds"] == 3 and sorted(o for f in cfg["objects_per_fold"] for o in f) == ["ball", "box", "leaf"]
+    assert json.loads((root / "cv.config.json").read_text()) == cfg
+    assert cfg["train_config"]["max_epochs"] == 2 and cfg["seed"] == 0
+    assert [f["unseen"] for f in res["folds"]] == cfg["objects_per_fold"]
+    assert res["ci"]["resamples"] == 300 and "bootstrap" in res["ci"]["method"]
+    for name in ("ekf-physics", "dpe"):
+        e = res["predictors"][name]
+        assert set(e["ie"]) == {"60", "30", "10"}
+        for c in e["ie"].values():
+            assert c["lo"] <= c["mean"] <= c["hi"] and c["n"] == 30
+        assert set(e["objects"]) == {"ball", "box", "leaf"} and set(e["folds"]) == {"0", "1", "2"}
+        assert set(e["coverage"]) == {"1-10", "11-30", "31-60"}
+        assert all(0.0 <= v <= 1.0 for v in e["coverage"].values())
+        assert set(e["error_models"]) == {"0", "1", "2"}
+    assert "coverage_native" in res["predictors"]["ekf-physics"]
+    assert "coverage_native" not in res["predictors"]["dpe"]
+    assert all(not t["reused"] for t in res["predictors"]["dpe"]["training"].values())
+    assert set(res["best"]) == {"60", "30", "10"}
+    c = res["catch"]
+    assert set(c["results"]) == {"ekf-physics/pid", "dpe/pid"} and c["calibrated"] is True
+    assert set(c["results"]["dpe/pid"]) == {"unseen"} and list(c["bound"]["unseen"]) == ["0.05", "0.10", "0.15", "0.20"]
+    assert c["trials"] == 6 and set(c["folds"]) == {"0", "1", "2"}
+    for suffix in (".png", ".md", ".queries.npz"):
+        assert (root / "cv.json").with_suffix(suffix).stat().st_size > 0
+    assert "| ekf-physics |" in (root / "cv.md").read_text()
+
+
+def test_cv_coverage_is_cross_fitted(cv_run):
+    root, _, res = cv_run
+    z = np.load(root / "cv.queries.npz")
+    fold, tti, pts, truth = z["fold"], z["dpe__tti"], z["dpe__points"], z["truth"]
+    for f in range(3):
+        other = fold != f
+        model = fit_error_model(pts[other], tti[other], truth[other])
+        np.testing.assert_allclose(z["dpe__cov_cv"][fold == f], model.covariance(tti[fold == f]))
+        assert model.as_dict() == res["predictors"]["dpe"]["error_models"][str(f)]
+        # every object scored in fold f is absent from the rows its calibration used
+        assert not set(z["obj"][fold == f]) & set(z["obj"][other])
+
+
+def test_cv_rerun_reuses_the_fold_checkpoints(cv_run, capsys):
+    root, run, first = cv_run
+    ckpts = sorted((root / "out").glob("fold*/dpe.pt"))
+    assert len(ckpts) == 3
+    before = [(p.stat().st_mtime_ns, p.read_bytes()) for p in ckpts]
+    again = run(name="again.json")
+    assert [(p.stat().st_mtime_ns, p.read_bytes()) for p in ckpts] == before
+    assert all(t["reused"] for t in again["predictors"]["dpe"]["training"].values())
+    assert again["predictors"]["dpe"]["ie"] == first["predictors"]["dpe"]["ie"]
+    capsys.readouterr()
+    run("--seed", "1", name="other.json", code=2)  # other folds and throw ids: never reused
+    assert "another split" in capsys.readouterr().err
+    assert [(p.stat().st_mtime_ns, p.read_bytes()) for p in ckpts] == before
+    assert not (root / "other.json").exists()
+
+
+def test_cv_refuses_unknown_predictors(cv_run, capsys):
+    _, run, _ = cv_run
+    run("--predictors", "ekf-physics,gpt", name="bad.json", code=2)
+    assert "unknown predictor(s) ['gpt']" in capsys.readouterr().err
