@@ -1,30 +1,149 @@
 """The ``oipp`` console script: one dispatcher, each command registered by its own module.
 
 Each command module exposes ``register(subparsers)``, which adds its parser and sets
-``func`` to a callable taking the parsed namespace and returning an exit code.
+``func`` to a callable taking the parsed namespace and returning an exit code. Command
+modules import their heavy dependencies (torch, casadi, scikit-learn, matplotlib, ...) inside
+the functions that run a command, so that building the parser (``oipp --help``) stays fast.
+
+Every parser of every command shares :class:`HelpFormatter` (defaults shown) and a one-line
+description. :func:`main` applies the error policy of ``docs/errors.md``: an expected user
+error prints one line ``oipp <command>: error: <message>`` and exits 2, an interrupt exits 130,
+anything else is a bug and keeps its traceback; ``--debug`` (or ``OIPP_DEBUG=1``) re-raises.
 """
 
 from __future__ import annotations
 
 import argparse
+import copy
 import importlib
+import os
 import sys
+
+DESCRIPTION = "OIPP: impact-point prediction of thrown objects and catching control."
+"""The one-line description of ``oipp --help``."""
 
 COMMAND_MODULES = (
     "oipp_est.data.commands",  # oipp data summary|analyze
     "oipp_est.world.commands",  # oipp world generate|calibrate
     "oipp_ctrl.evaluate_command",  # oipp evaluate
     "oipp_learn.commands",  # oipp train, oipp tsne
-    "oipp_learn.cv_command",  # oipp cv
+    "oipp_ctrl.cv_command",  # oipp cv
     "oipp_ctrl.commands",  # oipp catch, oipp loop
     "oipp_ctrl.runtime.commands",  # oipp serve, oipp replay, oipp bench
 )
 
+EXIT_USER_ERROR = 2
+"""Exit status of a usage error (argparse's) and of every expected user error."""
+
+EXIT_INTERRUPTED = 130
+"""Exit status after Ctrl-C (128 + SIGINT, as shells report it)."""
+
+PATH_ERRORS = (FileNotFoundError, FileExistsError, IsADirectoryError, NotADirectoryError, PermissionError)
+"""Operating-system errors about a path the user gave: user errors (so is ``tomllib.TOMLDecodeError``)."""
+
+USER_ERRORS = (
+    "oipp_est.types.DataError",
+    "oipp_est.types.CheckpointError",
+    "oipp_est.world.settings.WorldConfigError",
+    "oipp_ctrl.registry.UnknownPredictorError",
+    "oipp_ctrl.runtime.transport.TransportError",
+)
+"""The project's own exceptions for bad input, by ``module.Class``. They are looked up among the
+modules already imported when an error happens (an exception of a module that was never imported
+cannot have been raised), so that the dispatcher imports none of them up front."""
+
+DEBUG_ENV = "OIPP_DEBUG"
+"""Environment variable that, set to 1, makes :func:`main` re-raise with the full traceback."""
+
+EPILOG = ("Run 'oipp COMMAND --help' for the options of a command. Exit status: 0 success; 2 usage or input "
+          "error (one line on stderr); 130 interrupted; 1 with a traceback: a bug. --debug or OIPP_DEBUG=1 shows "
+          "the traceback of every error (docs/errors.md).")
+
+
+def one_line(text: str | None) -> str | None:
+    """The first paragraph of ``text`` on one line (a command's help, never a whole docstring)."""
+    if not text:
+        return text
+    return " ".join(text.strip().split("\n\n")[0].split())
+
+
+def _shows_default(action: argparse.Action) -> bool:
+    """Whether the help of ``action`` should end with its default."""
+    default = action.default
+    if default is None or default is False or default is argparse.SUPPRESS:
+        return False
+    if isinstance(default, list | tuple) and not default:
+        return False
+    if action.help is argparse.SUPPRESS or "(default" in (action.help or ""):
+        return False
+    return bool(action.option_strings) or action.nargs in (argparse.OPTIONAL, argparse.ZERO_OR_MORE)
+
+
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Argparse's defaults formatter, quiet about ``None`` / ``False`` / empty defaults and
+    about helps that already state their default; options without a help get their default."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        return f"{text} (default: %(default)s)".lstrip() if _shows_default(action) else text
+
+    def _format_action(self, action: argparse.Action) -> str:
+        if not action.help and _shows_default(action):
+            action = copy.copy(action)
+            action.help = "(default: %(default)s)"
+        return super()._format_action(action)
+
+
+class _SubParsers(argparse._SubParsersAction):
+    """Sub-commands whose help and description are one line (the description defaults to the
+    help) and which remember their full name (``oipp data summary``) for error messages."""
+
+    def add_parser(self, name: str, **kwargs) -> argparse.ArgumentParser:
+        help_line = kwargs.get("help")
+        if help_line not in (None, argparse.SUPPRESS):
+            kwargs["help"] = help_line = one_line(help_line)
+        else:
+            help_line = None
+        kwargs["description"] = one_line(kwargs.get("description") or help_line)
+        parser = super().add_parser(name, **kwargs)
+        parser.set_defaults(_command=parser.prog)
+        return parser
+
+
+class Parser(argparse.ArgumentParser):
+    """The parser class of ``oipp`` and of all its sub-commands (see :class:`HelpFormatter`)."""
+
+    def __init__(self, *args, formatter_class: type = HelpFormatter, **kwargs) -> None:
+        super().__init__(*args, formatter_class=formatter_class, **kwargs)
+        self.register("action", "parsers", _SubParsers)
+
+
+def version() -> str:
+    """The installed version of the ``oipp`` distribution."""
+    from importlib import metadata  # here: ~50 ms to import, needed by --version only
+
+    try:
+        return metadata.version("oipp")
+    except metadata.PackageNotFoundError:
+        return "unknown (not installed)"
+
+
+class _VersionAction(argparse._VersionAction):
+    """``--version``, which looks the version up only when asked."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        self.version = f"%(prog)s {version()}"
+        super().__call__(parser, namespace, values, option_string)
+
 
 def build_parser() -> argparse.ArgumentParser:
     """The full argument parser with every available command."""
-    parser = argparse.ArgumentParser(prog="oipp", description=__doc__.splitlines()[0])
-    sub = parser.add_subparsers(dest="command", required=True)
+    parser = Parser(prog="oipp", description=DESCRIPTION, epilog=EPILOG)
+    parser.add_argument("--version", action=_VersionAction, help="print the version of oipp and exit")
+    parser.add_argument("--debug", action="store_true",
+                        help=f"re-raise errors with their full traceback (also: {DEBUG_ENV}=1)")
+    parser.set_defaults(_command="oipp")
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND", parser_class=Parser)
     for name in COMMAND_MODULES:
         try:
             module = importlib.import_module(name)
@@ -36,10 +155,58 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def user_error_types() -> tuple[type[BaseException], ...]:
+    """The exception classes that are user errors, among the modules imported so far."""
+    import tomllib
+
+    found: list[type[BaseException]] = [*PATH_ERRORS, tomllib.TOMLDecodeError]
+    for qualified in USER_ERRORS:
+        module, _, cls = qualified.rpartition(".")
+        if module in sys.modules:
+            found.append(getattr(sys.modules[module], cls))
+    return tuple(found)
+
+
+def error_message(exc: BaseException) -> str:
+    """The one-line message of a user error."""
+    if isinstance(exc, OSError) and exc.filename is not None and exc.strerror:
+        text = f"{exc.filename}: {exc.strerror}"
+    else:
+        text = str(exc) or type(exc).__name__
+    return "; ".join(line.strip() for line in text.splitlines() if line.strip())
+
+
+def _debugging(args: argparse.Namespace) -> bool:
+    return bool(args.debug) or os.environ.get(DEBUG_ENV, "") not in ("", "0")
+
+
 def main(argv: list[str] | None = None) -> int:
-    """Entry point: parse ``argv`` and run the chosen command."""
+    """Entry point: parse ``argv``, run the chosen command and return its exit status.
+
+    Usage errors exit through argparse (status 2). A user error (:data:`USER_ERRORS`,
+    :data:`PATH_ERRORS`, a TOML syntax error, ``SystemExit`` with a message) prints one line
+    ``oipp <command>: error: <message>`` to stderr and returns 2; Ctrl-C returns 130; any other
+    exception propagates with its traceback. With ``--debug`` or ``OIPP_DEBUG=1`` every
+    exception propagates.
+    """
     args = build_parser().parse_args(argv)
-    return int(args.func(args) or 0)
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        if _debugging(args):
+            raise
+        print(f"{args._command}: interrupted", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except SystemExit as exc:
+        if _debugging(args) or not isinstance(exc.code, str):
+            raise
+        print(f"{args._command}: error: {error_message(exc)}", file=sys.stderr)
+        return EXIT_USER_ERROR
+    except Exception as exc:
+        if _debugging(args) or not isinstance(exc, user_error_types()):
+            raise
+        print(f"{args._command}: error: {error_message(exc)}", file=sys.stderr)
+        return EXIT_USER_ERROR
 
 
 if __name__ == "__main__":

@@ -30,12 +30,14 @@ DEFAULT_FORMAT = "sim"
 
 
 def _add_catcher_flags(p: argparse.ArgumentParser) -> None:
+    from oipp_est.data.loaders import FORMATS  # light: numpy only
+
     p.add_argument("--protocol", default="quadruped", help="paper | quadruped | path to a TOML (default: %(default)s)")
     p.add_argument("--predictor", default="ekf-physics", help="predictor name (default: %(default)s)")
     p.add_argument("--checkpoint", action="append", default=[], metavar="NAME=PATH",
                    help="checkpoint of a learned predictor (repeatable)")
     p.add_argument("--controller", default="mpc", help="pid | pid-paper | p | mpc (default: %(default)s)")
-    p.add_argument("--format", default=DEFAULT_FORMAT,
+    p.add_argument("--format", default=DEFAULT_FORMAT, choices=FORMATS,
                    help="data format: sets the filter preset and the plane (default: %(default)s)")
     p.add_argument("--data", default=None,
                    help="dataset folder: the throws replayed, the SVR's training throws (unused for --format sim)")
@@ -47,22 +49,23 @@ def _add_transport_flags(p: argparse.ArgumentParser) -> None:
     from oipp_ctrl.runtime.transport import TransportConfig
 
     d = TransportConfig()
-    p.add_argument("--transport", choices=("udp", "ros2"), default=d.kind, help="(default: %(default)s)")
+    p.add_argument("--transport", choices=("udp", "ros2"), default=d.kind,
+                   help="UDP datagrams or ROS 2 (DDS through cyclonedds)")
     p.add_argument("--host", default=d.host, help="UDP address (default: %(default)s)")
     p.add_argument("--catcher-port", type=int, default=d.catcher_port,
                    help="UDP port of the catcher (default: %(default)s)")
     p.add_argument("--source-port", type=int, default=d.source_port,
                    help="UDP port of the source (default: %(default)s)")
     p.add_argument("--domain-id", type=int, default=d.domain_id, help="DDS domain (default: %(default)s)")
-    p.add_argument("--object-topic", default=d.object_topic, help="(default: %(default)s)")
+    p.add_argument("--object-topic", default=d.object_topic, help="ROS 2 topic of the object samples")
     p.add_argument("--object-type", choices=("point", "pose"), default=d.object_type,
                    help="PointStamped or PoseStamped (default: %(default)s)")
     p.add_argument("--base-topic", default=d.base_topic, help="nav_msgs/Odometry of the base (default: %(default)s)")
-    p.add_argument("--command-topic", default=d.command_topic, help="(default: %(default)s)")
+    p.add_argument("--command-topic", default=d.command_topic, help="ROS 2 topic of the base velocity commands")
     p.add_argument("--command-type", choices=("twist-stamped", "twist"), default=d.command_type,
-                   help="(default: %(default)s)")
-    p.add_argument("--impact-topic", default=d.impact_topic, help="(default: %(default)s)")
-    p.add_argument("--frame-id", default=d.frame_id, help="(default: %(default)s)")
+                   help="TwistStamped or Twist")
+    p.add_argument("--impact-topic", default=d.impact_topic, help="ROS 2 topic of the predicted impact point")
+    p.add_argument("--frame-id", default=d.frame_id, help="frame of the ROS 2 messages (z up)")
     p.add_argument("--network", action="store_true",
                    help="DDS on the machine's interfaces (default: loopback only, no multicast)")
 
@@ -85,6 +88,15 @@ def _plane(args) -> float:
     return DEFAULT_PLANE_HEIGHT[args.format] if args.plane_height is None else args.plane_height
 
 
+def _load(args, plane_height: float):
+    """The dataset of ``--data`` / ``--format`` (``--format sim`` needs no folder)."""
+    from oipp_est.data.loaders import load
+
+    if args.data is None and args.format != "sim":
+        raise SystemExit(f"--format {args.format} needs --data DIR (only --format sim has built-in throws)")
+    return load(args.data, args.format, plane_height=plane_height).dataset
+
+
 def _ekf(fmt: str):
     from oipp_est.ekf import EKFConfig
 
@@ -93,10 +105,9 @@ def _ekf(fmt: str):
 
 def _svr_training(args):
     """Training and validation throws of the seen objects (the SVR's), as ``oipp catch`` takes them."""
-    from oipp_est.data.loaders import load
     from oipp_est.data.split import augment, make_split, subset
 
-    ds = load(args.data, args.format, plane_height=_plane(args)).dataset
+    ds = _load(args, _plane(args))
     split = make_split(ds, None, None, seed=args.seed)
     return augment(subset(ds, split, "train", "seen"), rng=args.seed), subset(ds, split, "val", "seen")
 
@@ -155,9 +166,8 @@ def _serve_argv(args, stats: Path) -> list[str]:
 def _pick_throws(args, config):
     """Throws to replay (copy 0, crossing after the history) of the chosen objects, in a seeded order."""
     from oipp_ctrl.catching import prepare_case
-    from oipp_est.data.loaders import load
 
-    ds = load(args.data, args.format, plane_height=config.plane_height).dataset
+    ds = _load(args, config.plane_height)
     names = [s.strip() for s in args.objects.split(",")] if args.objects else ds.objects
     ds = ds.select(names)
     trajs = []
@@ -202,7 +212,10 @@ def run_replay(args) -> int:
     from oipp_ctrl.runtime.replay import Faults, back_to_back, replay
     from oipp_ctrl.runtime.transport import open_source
 
-    faults = Faults.parse(args.faults)
+    try:
+        faults = Faults.parse(args.faults)
+    except ValueError as exc:  # a malformed --faults value: a user error
+        raise SystemExit(str(exc)) from exc
     protocol = load_protocol(args.protocol)
     robot = robot_config(protocol)
     config, _ = catch_config(protocol, _plane(args), args.seed)
@@ -276,7 +289,6 @@ def run_bench_tick(args) -> int:
     from oipp_ctrl.registry import make_predictor
     from oipp_ctrl.runtime.bench import bench_predictor, machine
     from oipp_ctrl.runtime.catcher import CatcherConfig
-    from oipp_est.data.loaders import load
     from oipp_est.data.split import make_split, subset
 
     torch.set_num_threads(1)
@@ -285,7 +297,7 @@ def run_bench_tick(args) -> int:
     h = _plane(args)
     catch, _ = catch_config(protocol, h, args.seed)
     ekf = _ekf(args.format)
-    ds = load(args.data, args.format, plane_height=h).dataset
+    ds = _load(args, h)
     split = make_split(ds, None, None, seed=args.seed)
     test = [tr for tr in subset(ds, split, "test", "seen") if tr.copy_id == 0] or [tr for tr in ds if tr.copy_id == 0]
     throws = [test[i] for i in np.linspace(0, len(test) - 1, min(args.throws, len(test))).round().astype(int)]
@@ -319,7 +331,6 @@ def run_bench_tick(args) -> int:
 
 def register(subparsers) -> None:
     """Add the ``serve``, ``replay`` and ``bench`` commands."""
-    fmt = argparse.ArgumentDefaultsHelpFormatter
     p = subparsers.add_parser("serve", help="run a catcher on a transport (ROS 2 or UDP)",
                               description="Run a catcher: object samples and base states in, commands out.")
     _add_catcher_flags(p)
@@ -347,11 +358,11 @@ def register(subparsers) -> None:
     p.add_argument("--json", default="out/replay.json", help="result file (default: %(default)s)")
     p.set_defaults(func=run_replay)
 
-    p = subparsers.add_parser("bench", help="benchmarks", formatter_class=fmt)
+    p = subparsers.add_parser("bench", help="benchmarks of the online catcher")
     sub = p.add_subparsers(dest="bench", required=True)
     b = sub.add_parser("tick", help="per-tick cost of the online catcher against a naive reference")
     _add_catcher_flags(b)
-    b.add_argument("--predictors", default="newton,ekf-physics,oipp-nae", help="(default: %(default)s)")
+    b.add_argument("--predictors", default="newton,ekf-physics,oipp-nae", help="comma-separated predictor names")
     b.add_argument("--throws", type=int, default=5, help="throws timed (default: %(default)s)")
     b.add_argument("--naive-throws", type=int, default=1, help="throws of the naive reference (default: %(default)s)")
     b.add_argument("--json", default=None, help="result file; its config goes beside it")

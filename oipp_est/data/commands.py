@@ -18,16 +18,17 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     summary = dsub.add_parser("summary", help="per-object throws, exclusions, flight time, travel, glitch rate")
     summary.add_argument("dir", nargs="?", help="dataset folder (unused for --format sim)")
-    summary.add_argument("--format", required=True, choices=FORMATS)
+    summary.add_argument("--format", required=True, choices=FORMATS, help="dataset format")
     summary.add_argument("--plane-height", type=float, help="catching plane, m (default per format)")
     summary.add_argument("--up-axis", choices=("y", "z"), help="vertical axis of the files (default per format)")
     summary.add_argument("--json", type=Path, help="also write the summary as JSON")
     summary.set_defaults(func=run_summary)
 
     analyze = dsub.add_parser("analyze", help="mean PDS per object (RQ1), JSON and bar plot")
-    analyze.add_argument("dirs", nargs="+", help="one or more dataset folders")
+    analyze.add_argument("dirs", nargs="*", metavar="DIR", help="dataset folders (none for --format sim)")
     analyze.add_argument("--format", required=True, action="append", choices=FORMATS,
-                         help="format of each folder, given once per folder (or once for all)")
+                         help="format of each folder, in order, given once per folder (or once for all); "
+                              "each --format sim adds the built-in simulated dataset, which takes no folder")
     analyze.add_argument("--plane-height", type=float,
                          help="exclude throws that never cross this plane, m (default: keep all throws)")
     analyze.add_argument("--json", type=Path, required=True, help="output JSON")
@@ -76,18 +77,39 @@ def run_summary(args: argparse.Namespace) -> int:
     return 0
 
 
+def dataset_pairs(dirs: list[str], formats: list[str]) -> list[tuple[str | None, str]]:
+    """(folder or None, format) per dataset of ``oipp data analyze``.
+
+    One format other than ``sim`` applies to every folder; otherwise the formats pair with the
+    folders in order, each ``sim`` taking none.
+    """
+    if len(formats) == 1 and formats[0] != "sim":
+        if not dirs:
+            raise SystemExit(f"--format {formats[0]} needs at least one dataset folder")
+        return [(d, formats[0]) for d in dirs]
+    with_folder = [f for f in formats if f != "sim"]
+    if len(with_folder) != len(dirs):
+        raise SystemExit(f"give --format once, or once per dataset with a folder for every format but sim "
+                         f"({len(dirs)} folders for {len(with_folder)} formats that read one)")
+    folders = iter(dirs)
+    return [(None if f == "sim" else next(folders), f) for f in formats]
+
+
 def run_analyze(args: argparse.Namespace) -> int:
     """Mean PDS per object of one or more datasets: JSON and a Fig.-3-like bar plot."""
-    formats = args.format * len(args.dirs) if len(args.format) == 1 else args.format
-    if len(formats) != len(args.dirs):
-        raise SystemExit(f"give --format once, or once per folder ({len(args.dirs)} folders, {len(formats)} formats)")
+    pairs = dataset_pairs(args.dirs, args.format)
+    formats = [fmt for _, fmt in pairs]
     objects: dict[str, dict] = {}
     groups: list[tuple[str, list[str]]] = []
-    for path, fmt in zip(args.dirs, formats, strict=True):
+    for path, fmt in pairs:
         stats = _stats(_load(path, fmt, args.plane_height))
+        dataset = fmt if path is None else Path(path).name
         for name, s in stats.items():
-            objects[name] = {**s, "dataset": Path(path).name, "format": fmt}
-        groups.append((Path(path).name, list(stats)))
+            if name in objects:
+                raise SystemExit(f"object {name!r} is in both {objects[name]['dataset']} and {dataset}: "
+                                 f"analyze them in separate runs")
+            objects[name] = {**s, "dataset": dataset, "format": fmt}
+        groups.append((dataset, list(stats)))
     out = {"objects": objects, "config": {"dirs": args.dirs, "formats": formats, "plane_height": args.plane_height}}
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(out, indent=1))

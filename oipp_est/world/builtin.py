@@ -4,8 +4,10 @@
 20 catalogue objects (seen first, then unseen; originals only, copy 0) with the default
 :class:`~oipp_est.world.simulation.WorldConfig`, or reads them from the cache. The cache lives
 under ``$OIPP_CACHE`` (default ``~/.cache/oipp``) in the project format, in a folder named by a
-hash of everything that defines the data (format version, counts, seed, config); a cache
-folder that cannot be read is regenerated.
+hash of everything that defines the data (format version, counts, seed, config). Reading it
+checks the manifest's ``meta`` against that definition and every object's arrays against the
+manifest's sha256; a cache folder that fails a check or cannot be read is rebuilt, with a note
+on stderr.
 """
 
 from __future__ import annotations
@@ -14,18 +16,20 @@ import hashlib
 import json
 import os
 import shutil
+import sys
 import tempfile
 from pathlib import Path
 
-from oipp_est.types import Dataset
+from oipp_est.types import DataError, Dataset
 from oipp_est.world.catalogue import CATALOGUE
 from oipp_est.world.simulation import WorldConfig, simulate
 
 DATASET_NAME = "sim"
 """Name of the built-in dataset."""
 
-CACHE_VERSION = 1
-"""Bump when the simulator changes what a given config produces (invalidates caches)."""
+CACHE_VERSION = 2
+"""Bump when the simulator changes what a given config produces, or the cache's layout changes
+(invalidates caches). 2: the cache's manifest carries the arrays' sha256."""
 
 
 def cache_root() -> Path:
@@ -60,6 +64,24 @@ def _catalogue_order(ds: Dataset) -> Dataset:
     return Dataset(tuple(trajs), DATASET_NAME)
 
 
+def _discard(folder: Path) -> None:
+    """Remove a damaged cache entry (a folder, or a file in its place)."""
+    if folder.is_dir() and not folder.is_symlink():
+        shutil.rmtree(folder, ignore_errors=True)
+    else:
+        folder.unlink(missing_ok=True)
+
+
+def _read_cache(folder: Path, meta: dict) -> Dataset:
+    """The cached dataset in ``folder``, verified (raises DataError or OSError when it is not valid)."""
+    from oipp_est.data.store import load_dataset, read_manifest
+
+    manifest = read_manifest(folder)
+    if manifest.get("meta") != json.loads(json.dumps(meta)):
+        raise DataError(f"{folder / 'manifest.json'}: field meta does not describe this cache's dataset")
+    return _catalogue_order(load_dataset(folder, require_checksums=True))
+
+
 def load_builtin(throws_per_object: int = 100, seed: int = 0, use_cache: bool = True) -> Dataset:
     """The built-in simulated dataset (deterministic in ``throws_per_object`` and ``seed``).
 
@@ -72,16 +94,17 @@ def load_builtin(throws_per_object: int = 100, seed: int = 0, use_cache: bool = 
     use_cache : bool
         Read from / write to the cache folder (see module docstring).
     """
-    from oipp_est.data.store import load_dataset, save_dataset
+    from oipp_est.data.store import save_dataset
 
     config = WorldConfig()
     meta = dataset_meta(throws_per_object, seed, config)
     folder = cache_root() / f"sim-{cache_key(meta)}"
-    if use_cache and (folder / "manifest.json").is_file():
+    if use_cache and (folder.exists() or folder.is_symlink()):
         try:
-            return _catalogue_order(load_dataset(folder))
-        except (OSError, ValueError, KeyError):  # DataError is a ValueError
-            shutil.rmtree(folder, ignore_errors=True)
+            return _read_cache(folder, meta)
+        except (OSError, ValueError) as exc:  # DataError is a ValueError
+            print(f"oipp: note: rebuilding the simulator cache {folder}: {exc}", file=sys.stderr)
+            _discard(folder)
     ds = generate(throws_per_object, seed, config)
     if use_cache:
         folder.parent.mkdir(parents=True, exist_ok=True)

@@ -13,7 +13,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.signal import lfilter
 
 from oipp_est.world.aero import STATE_SIZE, ForceParams
 from oipp_est.world.catalogue import ObjectSpec
@@ -127,6 +126,8 @@ def sample_gust(n: int, points: int, spacing: float, rng: np.random.Generator,
     (``h = spacing``, s), started from the stationary law, run by ``scipy.signal.lfilter``.
     Returns ``(n, points, 3)`` m/s, or None when ``config.gust_std`` is 0 (still air).
     """
+    from scipy.signal import lfilter  # imported here: scipy.signal takes ~1 s to import
+
     if config.gust_std <= 0.0:
         return None
     phi = np.exp(-spacing / config.gust_time)

@@ -120,6 +120,10 @@ def test_same_seed_same_json_regardless_of_jobs(run, tiny_data, tmp_path):
     assert other["details"]["ekf-physics/mpc"] != first["details"]["ekf-physics/mpc"]
 
 
-def test_unknown_controller_is_refused(tiny_data, tmp_path):
-    with pytest.raises(SystemExit, match="unknown controller"):
-        _catch(tiny_data, tmp_path, "--controllers", "pid,lqr")
+def test_unknown_controller_is_refused(tiny_data, tmp_path, capsys):
+    args = ["catch", "--data", str(tiny_data), "--format", "oipp", "--predictors", "oracle", "--controllers",
+            "pid,lqr", "--json", str(tmp_path / "c.json"), "--table", str(tmp_path / "c.md"),
+            "--plot-dir", str(tmp_path / "plots")]
+    assert main(args) == 2
+    assert "oipp catch: error: unknown controller(s)" in capsys.readouterr().err
+    assert not (tmp_path / "c.json").exists()

@@ -333,3 +333,243 @@ def test_similar_seen_objects_come_first():
     seen = tuple(o for o in REAL_PDS if o not in ("boomerang", "rain_visor", "chip_star"))
     real = similar_seen_first(Split(seen, ("boomerang", "rain_visor", "chip_star")))
     assert real[:5] == ("soft_frisbee", "cardboard", "sand_can", "carpet", "ball")
+
+
+# --- loaders: bad files are named, never silently accepted ----------------------------------
+
+def _one_csv(tmp_path, n=120):
+    t, p, _ = parabola(n=n)
+    f = tmp_path / "ball" / "ball_0.csv"
+    write_csv(f, t, yup(p))
+    return f, t, p
+
+
+def test_csv_loader_keeps_the_first_sample_after_a_utf8_bom(tmp_path):
+    f, t, p = _one_csv(tmp_path)
+    f.write_bytes(b"\xef\xbb\xbf" + f.read_bytes())
+    tr = load(tmp_path, "oipp-csv").dataset[0]
+    assert tr.n == t.size
+    np.testing.assert_allclose(tr.p, p, atol=1e-12)
+
+
+@pytest.mark.parametrize(("content", "match"), [
+    (lambda text: text.encode("utf-16"), "not UTF-8 text"),
+    (lambda text: text.encode("utf-16-le"), "NUL byte"),
+    (lambda text: bytes(range(256)) * 4, "not UTF-8 text"),
+])
+def test_csv_loader_names_binary_and_utf16_files(tmp_path, content, match):
+    f, _, _ = _one_csv(tmp_path)
+    f.write_bytes(content(f.read_text()))
+    with pytest.raises(DataError, match=match) as info:
+        load(tmp_path, "oipp-csv")
+    assert str(f) in str(info.value)
+
+
+def test_loaders_name_a_folder_named_like_a_recording(tmp_path):
+    _one_csv(tmp_path)
+    (tmp_path / "ball" / "ball_1.csv").mkdir()
+    with pytest.raises(DataError, match=r"ball_1\.csv: not a file"):
+        load(tmp_path, "oipp-csv")
+    (tmp_path / "trimmed_Bottle_1" / "trimmed_Bottle_0.npz").mkdir(parents=True)
+    with pytest.raises(DataError, match=r"trimmed_Bottle_0\.npz: not a file"):
+        load(tmp_path, "nae-npz")
+
+
+@pytest.mark.parametrize(("row", "line", "match"), [
+    (0, "0.0,1.0,abc,2.0", "row 0: non-numeric"),  # a damaged first sample is no header
+    (4, "0.0333333333333333,1.0,2.0,2.0,7.0", "row 4: expected 4 columns t,x,y,z, got 5"),
+    (5, "0.0416666666666667,1e9,1.5,0.1", r"row 5: coordinate beyond 100 m in \[1000000000.0"),
+    (6, "0.05,0.1,inf,0.1", "row 6: NaN or infinite position"),
+])
+def test_csv_loader_rejects_bad_rows_naming_file_and_row(tmp_path, row, line, match):
+    f, _, _ = _one_csv(tmp_path)
+    lines = f.read_text().splitlines()
+    lines[row] = line
+    f.write_text("\n".join(lines) + "\n")
+    with pytest.raises(DataError, match=match) as info:
+        load(tmp_path, "oipp-csv")
+    assert str(f) in str(info.value)
+
+
+def test_csv_loader_rejects_times_in_milliseconds_and_implausible_durations(tmp_path):
+    t, p, _ = parabola()
+    f = tmp_path / "ball" / "ball_0.csv"
+    write_csv(f, t * 1000.0, yup(p))
+    with pytest.raises(DataError, match=r"ball_0\.csv: median time step 8\.33333, outside 0\.001-0\.1 s"):
+        load(tmp_path, "oipp-csv")
+    late = t.copy()
+    late[60:] += 400.0  # one step of 400 s in a recording in seconds
+    write_csv(f, late, yup(p))
+    longest = r"ball_0\.csv: lasts 400\.99\d* s, more than 10 s \(longest step 400\.008 s before row 60\)"
+    with pytest.raises(DataError, match=longest):
+        load(tmp_path, "oipp-csv")
+
+
+def _nae_folder(tmp_path):
+    folder = tmp_path / "trimmed_Bottle_1"
+    folder.mkdir()
+    return folder / "trimmed_Bottle_0.npz"
+
+
+@pytest.mark.parametrize(("write", "match"), [
+    (lambda f, t, p: f.write_bytes(b""), "unreadable npz"),
+    (lambda f, t, p: (np.savez(f, time_step=t, position=p), f.write_bytes(f.read_bytes()[:300])), "unreadable npz"),
+    (lambda f, t, p: np.save(f.with_suffix(".npy"), p) or f.write_bytes(f.with_suffix(".npy").read_bytes()),
+     "a single .npy array"),
+    (lambda f, t, p: np.savez(f, time_step=t, position=p + 0.5j), "field 'position' has dtype complex128"),
+    (lambda f, t, p: np.savez(f, time_step=t > 0, position=p), "field 'time_step' has dtype bool"),
+    (lambda f, t, p: np.savez(f, time_step=np.stack([t, t], 1), position=p), r"'time_step' has shape \(120, 2\)"),
+    (lambda f, t, p: np.savez(f, time_step=t * 1000, position=p), "median time step 8.33333"),
+    (lambda f, t, p: np.savez(f, time_step=t, position=p * 1000), "row 0: coordinate beyond 100 m"),
+])
+def test_nae_loader_names_file_and_field_of_bad_archives(tmp_path, write, match):
+    t, p, _ = parabola()
+    f = _nae_folder(tmp_path)
+    write(f, t, yup(p))
+    with pytest.raises(DataError, match=match) as info:
+        load(tmp_path, "nae-npz")
+    assert str(f) in str(info.value)
+
+
+def test_loading_a_folder_format_without_a_folder_is_a_data_error():
+    with pytest.raises(DataError, match="format 'oipp-csv' needs a dataset folder"):
+        load(None, "oipp-csv")
+
+
+# --- project format: the manifest and the arrays are checked --------------------------------
+
+def _mutate(path, change):
+    manifest = json.loads((path / "manifest.json").read_text())
+    manifest = change(manifest)
+    (path / "manifest.json").write_text(json.dumps(manifest))
+
+
+def _set(keys, value):
+    def change(manifest):
+        node = manifest
+        for key in keys[:-1]:
+            node = node[key]
+        node[keys[-1]] = value
+        return manifest
+    return change
+
+
+@pytest.mark.parametrize(("change", "match"), [
+    (lambda m: [m], r"field \(top level\): expected a JSON object"),
+    (_set(["objects"], ["ball"]), "field objects: expected an object"),
+    (_set(["objects", "ball"], "ball.npz"), r'field objects\["ball"\]: expected an object'),
+    (lambda m: (m["objects"]["ball"].pop("file"), m)[1], r'field objects\["ball"\]: missing \'file\''),
+    (_set(["objects", "ball", "file"], 3), r'field objects\["ball"\]\["file"\]: expected a file name, got 3'),
+    (_set(["objects", "ball", "trajectories"], {"0": 1}), r'\["trajectories"\]: expected a list of rows'),
+    (_set(["objects", "ball", "trajectories", 0], [0, 0, 120]), r'\["trajectories"\]\[0\]: expected \[throw_id'),
+    (_set(["objects", "ball", "trajectories", 0, 2], "120"), r'\["trajectories"\]\[0\]\[2\]: expected n \(int\)'),
+    (_set(["objects", "ball", "trajectories", 0, 0], 1.5), r'\["trajectories"\]\[0\]\[0\]: expected throw_id'),
+    (_set(["objects", "ball", "trajectories", 0, 1], True), r'\["trajectories"\]\[0\]\[1\]: expected copy_id'),
+    (_set(["objects", "ball", "trajectories", 0, 3], None), r'\["trajectories"\]\[0\]\[3\]: expected source'),
+    (_set(["objects", "ball", "trajectories", 0, 2], -5), r"\[2\]: n = -5, a trajectory needs at least 2"),
+    (_set(["objects", "ball", "sha256"], 7), r'\["sha256"\]: expected a hex digest'),
+    (_set(["name"], ["x"]), "field name: expected a string"),
+    (_set(["meta"], 1), "field meta: expected an object"),
+    (lambda m: (m.pop("objects"), m)[1], "missing field 'objects'"),
+])
+def test_project_format_names_the_manifest_field_of_the_wrong_shape(tmp_path, change, match):
+    save_dataset(Dataset((make_traj(),)), tmp_path)
+    _mutate(tmp_path, change)
+    with pytest.raises(DataError, match=match) as info:
+        load_dataset(tmp_path)
+    assert str(tmp_path / "manifest.json") in str(info.value)
+
+
+@pytest.mark.parametrize("file", ["../../etc/passwd", "/etc/passwd", "sub/ball.npz", "..", ""])
+def test_project_format_refuses_files_outside_its_folder(tmp_path, file):
+    save_dataset(Dataset((make_traj(),)), tmp_path)
+    _mutate(tmp_path, _set(["objects", "ball", "file"], file))
+    with pytest.raises(DataError, match="is not a file name inside"):
+        load_dataset(tmp_path)
+
+
+def test_project_format_detects_edited_arrays_and_reads_folders_without_checksums(tmp_path):
+    from oipp_est.data.store import _write_npz
+
+    tr = make_traj()
+    save_dataset(Dataset((tr,)), tmp_path)
+    p = tr.p.copy()
+    p[40, 2] += 0.25
+    _write_npz(tmp_path / "ball.npz", {"t": tr.t, "p": p, "p_true": tr.p_true, "v_true": tr.v_true,
+                                       "a_true": tr.a_true})
+    with pytest.raises(DataError, match=r"ball\.npz: arrays do not match the sha256"):
+        load_dataset(tmp_path)
+    _mutate(tmp_path, lambda m: (m["objects"]["ball"].pop("sha256"), m)[1])
+    assert load_dataset(tmp_path)[0].p[40, 2] == p[40, 2]  # written before checksums existed: read as it is
+    with pytest.raises(DataError, match=r"field objects\[\"ball\"\]: missing 'sha256'"):
+        load_dataset(tmp_path, require_checksums=True)
+
+
+def test_project_format_checks_its_samples_and_dtypes(tmp_path):
+    from oipp_est.data.store import _write_npz
+
+    tr = make_traj()
+    save_dataset(Dataset((tr, make_traj(throw=1))), tmp_path / "far")
+    far = np.concatenate([tr.p, tr.p])
+    far[130, 0] = 1e9
+    _write_npz(tmp_path / "far" / "ball.npz", {"t": np.concatenate([tr.t, tr.t]), "p": far})
+    _mutate(tmp_path / "far", lambda m: (m["objects"]["ball"].pop("sha256"), m)[1])
+    with pytest.raises(DataError, match=r"ball\.npz: row 130: coordinate beyond 100 m"):
+        load_dataset(tmp_path / "far")
+    save_dataset(Dataset((tr,)), tmp_path / "complex")
+    _write_npz(tmp_path / "complex" / "ball.npz", {"t": tr.t, "p": tr.p + 0j})
+    _mutate(tmp_path / "complex", lambda m: (m["objects"]["ball"].pop("sha256"), m)[1])
+    with pytest.raises(DataError, match="field 'p' has dtype complex128"):
+        load_dataset(tmp_path / "complex")
+    (tmp_path / "complex" / "ball.npz").write_bytes(b"PK\x03\x04 truncated")
+    with pytest.raises(DataError, match=r"ball\.npz: unreadable"):
+        load_dataset(tmp_path / "complex")
+
+
+# --- the simulator's cache is verified and rebuilt ------------------------------------------
+
+def _poison_values(folder):
+    from oipp_est.data.store import _write_npz
+
+    with np.load(folder / "ball.npz") as npz:
+        arrays = {k: npz[k] for k in npz.files}
+    arrays["p"][3, 2] = 7.0
+    _write_npz(folder / "ball.npz", arrays)
+
+
+@pytest.mark.parametrize("poison", [
+    lambda f: _poison_values(f),
+    lambda f: _mutate(f, _set(["objects"], [1, 2])),
+    lambda f: _mutate(f, _set(["objects", "ball", "trajectories", 0], "x")),
+    lambda f: _mutate(f, _set(["meta", "seed"], 99)),
+    lambda f: _mutate(f, lambda m: (m["objects"]["ball"].pop("sha256"), m)[1]),
+    lambda f: (f / "manifest.json").write_text("{not json"),
+    lambda f: (f / "manifest.json").unlink(),
+    lambda f: (f / "carpet.npz").write_bytes(b""),
+])
+def test_builtin_cache_is_verified_and_rebuilt_with_a_note(tmp_path, monkeypatch, capsys, poison):
+    from oipp_est.world.builtin import load_builtin
+
+    monkeypatch.setenv("OIPP_CACHE", str(tmp_path))
+    fresh = load_builtin(2, 3, use_cache=False)
+    load_builtin(2, 3)
+    (folder,) = tmp_path.glob("sim-*")
+    assert "rebuilding" not in capsys.readouterr().err
+    poison(folder)
+    for _ in range(2):  # rebuilt once, then read from the repaired cache
+        back = load_builtin(2, 3)
+        assert [tr.label for tr in back] == [tr.label for tr in fresh]
+        for a, b in zip(back, fresh, strict=True):
+            np.testing.assert_array_equal(a.p, b.p)
+    err = capsys.readouterr().err
+    assert err.count(f"oipp: note: rebuilding the simulator cache {folder}") == 1
+
+
+@pytest.mark.real
+def test_real_recordings_keep_their_throws_and_exclusions(oipp_real, nae_real):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        oipp = load(oipp_real, "oipp-csv", plane_height=0.63)
+        nae = load(nae_real, "nae-npz", plane_height=1.5)
+    assert (len(oipp.dataset), len(oipp.excluded), len(oipp.gaps)) == (1195, 5, 0)
+    assert (len(nae.dataset), len(nae.excluded), len(nae.gaps)) == (315, 107, 0)

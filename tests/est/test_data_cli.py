@@ -31,3 +31,47 @@ def test_summary_reports_exclusions_and_glitches(oipp_real, tmp_path, capsys):
     assert 0.15 < stats["ball"]["glitch_rate"] < 0.4
     assert stats["empty_bottle"]["excluded"] >= 1
     assert "excluded empty_bottle#" in capsys.readouterr().out
+
+
+def _small_builtin(monkeypatch, tmp_path):
+    """``--format sim`` loads 2 throws per object (cached under tmp_path) instead of 100."""
+    from oipp_est.world import builtin
+
+    real = builtin.load_builtin
+    monkeypatch.setenv("OIPP_CACHE", str(tmp_path / "cache"))
+    monkeypatch.setattr(builtin, "load_builtin", lambda: real(2, 3))
+
+
+def test_summary_and_analyze_of_the_simulator_need_no_folder(monkeypatch, tmp_path, capsys):
+    _small_builtin(monkeypatch, tmp_path)
+    out = tmp_path / "s.json"
+    assert main(["data", "summary", "--format", "sim", "--json", str(out)]) == 0
+    assert json.loads(out.read_text())["objects"]["ball"]["throws"] == 2
+    assert main(["data", "analyze", "--format", "sim", "--json", str(out)]) == 0
+    objects = json.loads(out.read_text())["objects"]
+    assert objects["ball"]["dataset"] == "sim" and objects["ball"]["pds_mean"] > 0
+    assert "sim           ball" in capsys.readouterr().out
+
+
+def test_analyze_pairs_formats_with_folders():
+    from oipp_est.data.commands import dataset_pairs
+
+    assert dataset_pairs(["a", "b"], ["oipp-csv"]) == [("a", "oipp-csv"), ("b", "oipp-csv")]
+    assert dataset_pairs([], ["sim"]) == [(None, "sim")]
+    assert dataset_pairs(["a"], ["sim", "nae-npz"]) == [(None, "sim"), ("a", "nae-npz")]
+    for dirs, formats in ((["a"], ["sim"]), ([], ["oipp-csv"]), (["a", "b"], ["oipp-csv", "sim"])):
+        with pytest.raises(SystemExit, match="folder"):
+            dataset_pairs(dirs, formats)
+
+
+def test_data_commands_report_a_bad_file_in_one_line(tmp_path, capsys):
+    bad = tmp_path / "ball" / "ball_0.csv"
+    bad.parent.mkdir()
+    bad.write_text("".join(f"{i / 120},0.0,1.5,{1e9 if i == 7 else 0.0}\n" for i in range(30)))
+    assert main(["data", "summary", str(tmp_path), "--format", "oipp-csv"]) == 2
+    err = capsys.readouterr().err
+    assert err == f"oipp data summary: error: {bad}: row 7: coordinate beyond 100 m in [0.0, 1.5, 1000000000.0] " \
+                  "(positions must be in metres)\n"
+    assert main(["data", "analyze", str(tmp_path), str(tmp_path), "--format", "oipp-csv", "--format", "nae-npz",
+                 "--format", "oipp", "--json", str(tmp_path / "a.json")]) == 2
+    assert capsys.readouterr().err.startswith("oipp data analyze: error: give --format once")

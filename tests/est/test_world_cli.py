@@ -28,11 +28,12 @@ def test_generate_writes_the_project_format_with_the_same_bytes_for_the_same_see
     assert meta["seed"] == 4 and meta["config"]["sensor"]["noise_std"] == 0.001
 
 
-def test_generate_rejects_unknown_config_keys(tmp_path):
+def test_generate_rejects_unknown_config_keys(tmp_path, capsys):
     bad = tmp_path / "bad.toml"
     bad.write_text("[sensor]\nnoise = 1\n")
-    with pytest.raises(ValueError, match="noise"):
-        main(["world", "generate", "--out", str(tmp_path / "x"), "--config", str(bad), "--throws-per-object", "1"])
+    assert main(["world", "generate", "--out", str(tmp_path / "x"), "--config", str(bad),
+                 "--throws-per-object", "1"]) == 2
+    assert "unknown key(s) ['noise']" in capsys.readouterr().err
 
 
 @pytest.mark.real
