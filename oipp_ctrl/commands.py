@@ -44,7 +44,7 @@ from oipp_ctrl.catching import (
     success_rates,
     trial_starts,
 )
-from oipp_ctrl.evaluate_command import parse_checkpoints
+from oipp_ctrl.evaluate_command import count, name_list, parse_checkpoints, positive_int
 from oipp_ctrl.robot import RobotConfig
 from oipp_est.types import Dataset, Predictor, Split, Trajectory
 
@@ -141,22 +141,24 @@ def register(subparsers) -> None:
                               description=__doc__.splitlines()[0])
     p.add_argument("--data", default=None, help="dataset folder (unused for --format sim)")
     p.add_argument("--format", required=True)
-    p.add_argument("--predictors", default="oracle,ekf-physics", help="comma-separated; 'oracle' = truth")
-    p.add_argument("--controllers", default="pid,mpc", help="comma-separated from pid, pid-paper, p, mpc")
+    p.add_argument("--predictors", type=name_list, default="oracle,ekf-physics",
+                   help="comma-separated; 'oracle' = truth")
+    p.add_argument("--controllers", type=name_list, default="pid,mpc",
+                   help="comma-separated from pid, pid-paper, p, mpc, mpc-hedge")
     p.add_argument("--protocol", default="paper", help="paper | quadruped | path to a TOML")
     p.add_argument("--accel-limit", type=float, default=None, help="m/s^2 (0: none)")
     p.add_argument("--start-radius", type=float, default=None, help="start disc radius, m")
     p.add_argument("--latency", type=float, default=None, help="observation-to-command latency, s")
-    p.add_argument("--trials", type=int, default=None, help="trials per object")
+    p.add_argument("--trials", type=positive_int, default=None, help="trials per object")
     p.add_argument("--target-smoothing", type=float, default=None,
                    help="low-pass time constant on the predicted point and impact time, s (0: off)")
-    p.add_argument("--objects-per-group", type=int, default=None, help="objects per seen/unseen group (0: all)")
+    p.add_argument("--objects-per-group", type=count, default=None, help="objects per seen/unseen group (0: all)")
     p.add_argument("--plane-height", type=float, default=None, help="catching plane, m (default per format)")
     p.add_argument("--seen", default=None, help="seen objects A,B (default: the documented split)")
     p.add_argument("--unseen", default=None, help="unseen objects C,D or 'all'")
     p.add_argument("--checkpoint", action="append", default=[], metavar="NAME=PATH")
     p.add_argument("--seed", type=int, default=0, help="seed of split, predictors and start positions")
-    p.add_argument("--jobs", type=int, default=1, help="worker processes over predictor/controller pairs")
+    p.add_argument("--jobs", type=positive_int, default=1, help="worker processes over predictor/controller pairs")
     p.add_argument("--json", required=True)
     p.add_argument("--table", required=True)
     p.add_argument("--plot-dir", required=True)

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from oipp_ctrl.evaluate_command import parse_ks
+from oipp_ctrl.evaluate_command import name_list, parse_ks, positive_int
 from oipp_est.data.loaders import DEFAULT_PLANE_HEIGHT, FORMATS
 
 # torch, casadi, sklearn, scipy and matplotlib are imported by run() only (``oipp --help`` stays fast)
@@ -52,7 +52,8 @@ def register(subparsers) -> None:
     p.add_argument("--data", default=None, help="dataset folder (unused for --format sim)")
     p.add_argument("--format", required=True, choices=FORMATS)
     p.add_argument("--folds", type=int, required=True, help="number of folds of whole objects (>= 2)")
-    p.add_argument("--predictors", default="ekf-physics", help="comma-separated: classical and learned names")
+    p.add_argument("--predictors", type=name_list, default="ekf-physics",
+                   help="comma-separated: classical and learned names")
     p.add_argument("--out-dir", required=True, help="fold checkpoints (fold<f>/<name>.pt) and the EKF cache")
     p.add_argument("--json", required=True, help="output JSON (plot, table, arrays and config beside it)")
     p.add_argument("--config", default="cpu", help="training config: cpu, paper or a TOML path")
@@ -61,14 +62,15 @@ def register(subparsers) -> None:
     p.add_argument("--plane-height", type=float, default=None, help="catching plane, m (default per format)")
     p.add_argument("--ekf-preset", default=None, help="EKF preset of queries (default: sim for sim data, else real)")
     p.add_argument("--seed", type=int, default=0, help="seed of folds, splits, training, bootstrap and trials")
-    p.add_argument("--resamples", type=int, default=2000, help="bootstrap resamples of each interval")
+    p.add_argument("--resamples", type=positive_int, default=2000, help="bootstrap resamples of each interval")
     p.add_argument("--catch", default=None, metavar="PROTOCOL",
                    help="also catch each fold's unseen objects (paper | quadruped | a TOML path)")
-    p.add_argument("--controllers", default="mpc", help="controllers of --catch, comma-separated")
-    p.add_argument("--trials", type=int, default=None, help="catching trials per object (default: the protocol's)")
+    p.add_argument("--controllers", type=name_list, default="mpc", help="controllers of --catch, comma-separated")
+    p.add_argument("--trials", type=positive_int, default=None,
+                   help="catching trials per object (default: the protocol's)")
     p.add_argument("--calibrated", action=argparse.BooleanOptionalAction, default=True,
                    help="catch with every predictor wrapped in its fold's cross-fitted error model (default on)")
-    p.add_argument("--jobs", type=int, default=1, help="worker processes of the catching")
+    p.add_argument("--jobs", type=positive_int, default=1, help="worker processes of the catching")
     p.set_defaults(func=run)
 
 

@@ -53,6 +53,29 @@ def parse_ks(text: str) -> tuple[int, ...]:
     return tuple(sorted(set(ks)))
 
 
+def name_list(text: str) -> str:
+    """An argparse type: a comma-separated list with at least one name (returned as given)."""
+    if not any(part.strip() for part in text.split(",")):
+        raise argparse.ArgumentTypeError(f"expected one or more comma-separated names, got {text!r}")
+    return text
+
+
+def positive_int(text: str) -> int:
+    """An argparse type: an integer >= 1."""
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
+    return value
+
+
+def count(text: str) -> int:
+    """An argparse type: an integer >= 0."""
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
+    return value
+
+
 def parse_checkpoints(items: list[str]) -> dict[str, str]:
     """``--checkpoint NAME=PATH`` arguments as a name -> path mapping."""
     out = {}
@@ -70,7 +93,7 @@ def register(subparsers) -> None:
                               description=__doc__.splitlines()[0])
     p.add_argument("--data", default=None, help="dataset folder (unused for --format sim)")
     p.add_argument("--format", required=True, choices=FORMATS)
-    p.add_argument("--predictors", default="newton,svr,ekf-physics", help="comma-separated names")
+    p.add_argument("--predictors", type=name_list, default="newton,svr,ekf-physics", help="comma-separated names")
     p.add_argument("--checkpoint", action="append", default=[], metavar="NAME=PATH",
                    help="checkpoint of a learned predictor (repeatable)")
     p.add_argument("--plane-height", type=float, default=None,
@@ -79,7 +102,7 @@ def register(subparsers) -> None:
     p.add_argument("--unseen", default=None, help="unseen objects C,D or 'all' (all objects not seen)")
     p.add_argument("--ks", type=parse_ks, default=None,
                    help="steps to impact, e.g. 60,30,10 or 1:80 (default 1,2,3,5,10,...,80)")
-    p.add_argument("--history", type=int, default=15, help="fewest observed samples per query")
+    p.add_argument("--history", type=positive_int, default=15, help="fewest observed samples per query")
     p.add_argument("--ekf-preset", default=None,
                    help="EKF preset of observations and classical predictors (default: sim for sim data, else real)")
     p.add_argument("--seed", type=int, default=0, help="seed of split, augmentation and predictors")

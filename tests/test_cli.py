@@ -268,3 +268,18 @@ def test_runtime_commands_need_data_only_outside_the_simulator(capsys):
     with pytest.raises(SystemExit) as info:
         main(["serve", "--format", "csv"])
     assert info.value.code == 2 and "invalid choice: 'csv'" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(("flag", "value", "message"), [
+    ("--controllers", ",", "one or more comma-separated names"),
+    ("--predictors", " , ", "one or more comma-separated names"),
+    ("--jobs", "0", "integer >= 1"),
+    ("--trials", "-3", "integer >= 1"),
+    ("--objects-per-group", "-1", "integer >= 0"),
+])
+def test_catch_refuses_empty_lists_and_impossible_counts(flag, value, message, capsys, tmp_path):
+    with pytest.raises(SystemExit) as exc:
+        main(["catch", "--format", "sim", flag, value, "--json", str(tmp_path / "c.json"),
+              "--table", str(tmp_path / "c.md"), "--plot-dir", str(tmp_path / "p")])
+    assert exc.value.code == 2 and message in capsys.readouterr().err
+    assert not (tmp_path / "c.json").exists()
