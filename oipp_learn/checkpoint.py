@@ -108,6 +108,14 @@ def load_checkpoint(path: str | Path, expect_model: str | None = None) -> tuple[
     name = payload["model"]
     if expect_model is not None and name != expect_model:
         raise CheckpointError(f"{path}: checkpoint holds model {name!r}, expected {expect_model!r}")
+    model, window = model_from_payload(payload, path)
+    return model, window, payload
+
+
+def model_from_payload(payload: dict, path: str | Path) -> tuple[ImpactNet, WindowConfig]:
+    """The network and window of a checkpoint dict (or of a network nested in one); ``path`` names
+    it in errors."""
+    name = payload["model"]
     try:
         spec = ModelSpec(**payload["spec"])
         norm = Normalizer.from_dict(payload["normalizer"])
@@ -123,4 +131,4 @@ def load_checkpoint(path: str | Path, expect_model: str | None = None) -> tuple[
     except RuntimeError as exc:
         raise CheckpointError(f"{path}: weights do not fit model {name!r}: {exc}") from exc
     model.eval()
-    return model, window, payload
+    return model, window

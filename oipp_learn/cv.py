@@ -96,8 +96,9 @@ def check_checkpoint(path: str | Path, split: Split, cfg=None, seed: int | None 
                                 f"this fold's unseen {list(split.unseen)}, or other throw ids); {hint}")
     if model is not None and payload.get("model") != model:
         raise FoldMismatchError(f"{path}: checkpoint holds model {payload.get('model')!r}, expected {model!r}; {hint}")
-    if cfg is not None and payload.get("train_config") != asdict(cfg):
-        theirs = payload.get("train_config") or {}
+    # a field the stored config lacks was added later: that run had its default
+    theirs = asdict(type(cfg)()) | (payload.get("train_config") or {}) if cfg is not None else {}
+    if cfg is not None and theirs != asdict(cfg):
         diff = sorted(k for k in set(theirs) | set(asdict(cfg)) if theirs.get(k) != asdict(cfg).get(k))
         raise FoldMismatchError(f"{path}: checkpoint trained with another config (differs in {diff}); {hint}")
     if seed is not None and payload.get("seed") != seed:
@@ -136,7 +137,10 @@ def train_fold_model(data_fn, split: Split, name: str, cfg, out: str | Path, see
         return {"path": str(out), "reused": True, "summary": None}
     from oipp_learn.train import train_model
 
-    summary = train_model(data_fn(), name, cfg, out, seed=seed, resume=False, progress=progress)
+    out = Path(out)
+    # an interrupted run (its resume state, or a fusion's member runs) is continued, not started again
+    started = out.with_name(out.name + ".state.pt").exists() or out.with_name(out.stem + ".members").exists()
+    summary = train_model(data_fn(), name, cfg, out, seed=seed, resume=started, progress=progress)
     return {"path": str(out), "reused": False, "summary": summary}
 
 

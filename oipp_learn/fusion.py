@@ -12,8 +12,8 @@ the state is known well). The fusion answers every query with both and blends th
                                      {E[e_n \\cdot e_n] + E[e_p \\cdot e_p] - 2 E[e_n \\cdot e_p]}
 
 the variance-minimising weight of two correlated estimates (Bates and Granger), fitted per
-bin of the physics rollout's predicted time to impact ``tau`` and interpolated linearly
-between bin centres; the time to impact is blended the same way with its own weights. The
+bin of the physics rollout's predicted time to impact ``tau`` (:data:`FUSION_EDGES`) and
+interpolated linearly between bin centres; the time to impact is blended the same way with its own weights. The
 covariance of the blended point is the :class:`~oipp_est.calibration.ErrorModel` of the
 blended residuals, evaluated at ``tau``.
 
@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from oipp_est.baselines.physics import PhysicsConfig, PhysicsPredictor
-from oipp_est.calibration import TTI_EDGES, ErrorModel, fit_error_model
+from oipp_est.calibration import ErrorModel, fit_error_model
 from oipp_est.ekf import EKFConfig
 from oipp_est.impact import trajectory_impact
 from oipp_est.types import CheckpointError, ImpactBatch, ImpactEstimate, Observation, Query, Split, Trajectory
@@ -49,6 +49,10 @@ RECOMMENDED = "recommended"
 
 FIT_KS = (1, 2, 3, 4, 5, 7, 10, 13, 16, 20, 25, 30, 35, 40, 45, 50, 55, 60, 70, 80, 90, 100)
 """Steps to impact of the fitting queries (every throw is asked at each of them)."""
+
+FUSION_EDGES = (0.0, 0.04, 0.08, 0.12, 0.16, 0.2, 0.3, 0.45, 0.6, 0.8, float("inf"))
+"""Bins of the late member's predicted time to impact for the blend, s: finer near the impact,
+where the weight falls to zero within a few ticks."""
 
 MIN_BIN = 30
 """Fewest fitting queries per time-to-impact bin; smaller bins borrow their neighbours' queries."""
@@ -138,7 +142,7 @@ class FusionTable:
 
 
 def fit_table(net: ImpactBatch, phys: ImpactBatch, truth: np.ndarray, truth_tti: np.ndarray,
-              edges: Sequence[float] = TTI_EDGES, min_count: int = MIN_BIN) -> FusionTable:
+              edges: Sequence[float] = FUSION_EDGES, min_count: int = MIN_BIN) -> FusionTable:
     """Fit the blend on queries answered by both members.
 
     Parameters
@@ -200,13 +204,14 @@ class FusionPredictor:
         The early member (a DPE-type network by default).
     table : FusionTable
         Fitted blend weights and error covariance.
-    physics : PhysicsPredictor, optional
-        The late member (default: EKF-physics on the default filter, as fitted).
+    physics : Predictor, optional
+        The late member (default: EKF-physics on the default filter; the physics-residual
+        network where the fusion was trained with ``fusion_late = "residual"``).
     """
 
     name = FUSION_NAME
 
-    def __init__(self, net, table: FusionTable, physics: PhysicsPredictor | None = None) -> None:
+    def __init__(self, net, table: FusionTable, physics=None) -> None:
         self.net = net
         self.table = table
         self.filter_config = EKFConfig()
@@ -229,9 +234,9 @@ class FusionPredictor:
 
     def online(self) -> FusionOnline:
         """The online form: both members' online forms fed by the same filter."""
-        from oipp_est.online import PhysicsOnline
+        from oipp_est.online import online_form
 
-        return FusionOnline(self.net.online(), PhysicsOnline(self.physics), self.table)
+        return FusionOnline(online_form(self.net), online_form(self.physics), self.table)
 
 
 class FusionOnline:
@@ -293,10 +298,11 @@ def inner_split(split: Split, held_out: Sequence[str]) -> Split:
     return Split(keep, tuple(held_out), part["train"], part["val"], part["test"])
 
 
-def load_fusion(path: str | Path, payload: dict, net) -> FusionPredictor:
-    """The :class:`FusionPredictor` of a checkpoint already read (``net`` its LearnedPredictor)."""
+def load_fusion(path: str | Path, payload: dict, net, late=None) -> FusionPredictor:
+    """The :class:`FusionPredictor` of a checkpoint already read (``net`` its LearnedPredictor,
+    ``late`` the late member when it is a network, else EKF-physics)."""
     try:
         table = FusionTable.from_dict(payload["fusion"])
     except (KeyError, ValueError) as exc:
         raise CheckpointError(f"{path}: malformed fusion table ({exc})") from exc
-    return FusionPredictor(net, table)
+    return FusionPredictor(net, table, late)

@@ -31,7 +31,7 @@ import torch
 
 from oipp_est.ekf import EKFConfig, refilter
 from oipp_est.types import DT, CheckpointError, ImpactBatch, ImpactEstimate, Observation, Query
-from oipp_learn.checkpoint import load_checkpoint
+from oipp_learn.checkpoint import load_checkpoint, model_from_payload
 from oipp_learn.losses import plane_crossing
 from oipp_learn.models import MODEL_SPECS, ImpactNet
 from oipp_learn.windows import WindowConfig, history_from_states
@@ -210,5 +210,7 @@ def load_predictor(name_or_path: str, expect_model: str | None = None):
     model, window, payload = load_checkpoint(path, expect_model=expect_model)
     net = LearnedPredictor(model, window)
     if payload["model"] == FUSION_NAME:
-        return load_fusion(path, payload, net)
+        late = payload.get("fusion_late")
+        late = None if late is None else LearnedPredictor(*model_from_payload(late, path))
+        return load_fusion(path, payload, net, late)
     return net

@@ -101,6 +101,8 @@ class TrainConfig:
     """Network of the ``oipp-fusion`` model (its early member)."""
     fusion_groups: int = 3
     """Groups of seen objects of the fusion's inner leave-objects-out fit."""
+    fusion_late: str = "ekf-physics"
+    """Late member of the fusion: ``"ekf-physics"`` or a model name (e.g. ``"residual"``), trained alongside."""
 
     def __post_init__(self) -> None:
         for name in ("batch_size", "max_epochs", "history", "max_future"):
@@ -386,11 +388,13 @@ def train_model(
 
 def train_fusion(data: PreparedData, cfg: TrainConfig, out: str | Path, seed: int = 0, resume: bool = False,
                  progress: bool = True, overwrite: bool = False) -> dict:
-    """Train ``oipp-fusion`` (:mod:`oipp_learn.fusion`): inner leave-objects-out networks, the
-    blend fitted on their out-of-object answers, then the network on every seen object.
+    """Train ``oipp-fusion`` (:mod:`oipp_learn.fusion`): inner leave-objects-out members, the
+    blend fitted on their out-of-object answers, then the members on every seen object.
 
-    Writes ``out`` (the fusion checkpoint), ``out.json`` and the networks' own files under
-    ``<out stem>.members/`` (``inner<g>.pt`` and ``net.pt``, each resumable as any training).
+    The early member is the network ``cfg.fusion_net``; the late one EKF-physics or, with
+    ``cfg.fusion_late`` a model name, that network (trained the same way). Writes ``out`` (the
+    fusion checkpoint), ``out.json`` and the members' own runs under ``<out stem>.members/``
+    (``inner<g>.pt``, ``late_inner<g>.pt``, ``net.pt``, ``late.pt``, each resumable).
     """
     from oipp_est.baselines.physics import PhysicsConfig, PhysicsPredictor
     from oipp_est.data.split import subset
@@ -404,41 +408,52 @@ def train_fusion(data: PreparedData, cfg: TrainConfig, out: str | Path, seed: in
         raise FileExistsError(f"{out}: a training run exists here; pass --resume to continue it "
                               "or --overwrite to start again")
     t0 = time.monotonic()
+    learned_late = cfg.fusion_late != "ekf-physics"
+
+    def member(part: PreparedData, name: str, file: str) -> tuple[LearnedPredictor, dict]:
+        path = members / file
+        started = path.with_name(path.name + ".state.pt").exists()
+        run = train_model(part, name, cfg, path, seed=seed, resume=resume and started, progress=progress,
+                          overwrite=overwrite)
+        model, window, payload = load_checkpoint(path)
+        return LearnedPredictor(model, window), payload | {"run": run}
+
     physics = PhysicsPredictor(PhysicsConfig(ekf=EKFConfig()))
     groups = inner_groups(data.split.seen, cfg.fusion_groups, seed)
-    nets, physs, truths, ttis, inner = [], [], [], [], []
+    nets, lates, truths, ttis, inner = [], [], [], [], []
     for g, held in enumerate(groups):
-        split = inner_split(data.split, held)
-        part = prepare_data(data.dataset, split, cfg, seed, data.observe, data.observe_key, data.cache_dir)
-        started = (members / f"inner{g}.pt.state.pt").exists()
-        run = train_model(part, cfg.fusion_net, cfg, members / f"inner{g}.pt", seed=seed, resume=resume and started,
-                          progress=progress, overwrite=overwrite)
-        inner.append({"held_out": list(held), "epochs": run["epochs"], "best_val_ie": run["best_val_ie"]})
+        part = prepare_data(data.dataset, inner_split(data.split, held), cfg, seed, data.observe, data.observe_key,
+                            data.cache_dir)
+        net, info = member(part, cfg.fusion_net, f"inner{g}.pt")
+        late = member(part, cfg.fusion_late, f"late_inner{g}.pt")[0] if learned_late else physics
+        inner.append({"held_out": list(held), "epochs": info["run"]["epochs"],
+                      "best_val_ie": info["run"]["best_val_ie"]})
         trajs = [tr for p in ("train", "val") for tr in subset(data.dataset, data.split, p, "seen")
                  if tr.object_name in held and tr.copy_id == 0]
         obs = cached_observe(trajs, data.observe, f"{data.dataset.name}|{data.observe_key}|", data.cache_dir)
         queries, truth, tti = fit_queries(trajs, obs, cfg.plane_height, cfg.history)
-        model, window, _ = load_checkpoint(members / f"inner{g}.pt")
-        nets.append(LearnedPredictor(model, window).predict_many(queries, cfg.plane_height))
-        physs.append(physics.predict_many(queries, cfg.plane_height))
+        nets.append(net.predict_many(queries, cfg.plane_height))
+        lates.append(late.predict_many(queries, cfg.plane_height))
         truths.append(truth)
         ttis.append(tti)
-    net_all, phys_all = (ImpactBatch(np.concatenate([b.points for b in batch]),
-                                     np.concatenate([b.time_to_impact for b in batch])) for batch in (nets, physs))
-    table = fit_table(net_all, phys_all, np.concatenate(truths), np.concatenate(ttis))
-    started = (members / "net.pt.state.pt").exists()
-    run = train_model(data, cfg.fusion_net, cfg, members / "net.pt", seed=seed, resume=resume and started,
-                      progress=progress, overwrite=overwrite)
-    model, window, payload = load_checkpoint(members / "net.pt")
+    net_all, late_all = (ImpactBatch(np.concatenate([b.points for b in batch]),
+                                     np.concatenate([b.time_to_impact for b in batch])) for batch in (nets, lates))
+    table = fit_table(net_all, late_all, np.concatenate(truths), np.concatenate(ttis))
+    net, payload = member(data, cfg.fusion_net, "net.pt")
+    late_payload = None
+    if learned_late:
+        late_payload = {k: v for k, v in member(data, cfg.fusion_late, "late.pt")[1].items()
+                        if k in ("model", "spec", "state_dict", "normalizer", "window")}
     meta = {k: payload[k] for k in ("train_config", "split", "data", "history", "epoch", "best_val_ie", "seed")}
-    save_checkpoint(out, model, window, name=FUSION_NAME, fusion=table.as_dict(),
-                    fusion_fit={"groups": inner, "queries": int(sum(len(t) for t in ttis)), "net": cfg.fusion_net},
+    n_fit = int(sum(len(t) for t in ttis))
+    save_checkpoint(out, net.model, net.window, name=FUSION_NAME, fusion=table.as_dict(), fusion_late=late_payload,
+                    fusion_fit={"groups": inner, "queries": n_fit, "net": cfg.fusion_net, "late": cfg.fusion_late},
                     **meta)
     summary = {
-        "model": FUSION_NAME, "net": cfg.fusion_net, "seed": seed, "train_config": asdict(cfg), "source": data.source,
-        "inner": inner, "fit_queries": int(sum(len(t) for t in ttis)), "table": table.as_dict(),
-        "epochs": run["epochs"], "stop_reason": run["stop_reason"], "best_val_ie": run["best_val_ie"],
-        "minutes": (time.monotonic() - t0) / 60,
+        "model": FUSION_NAME, "net": cfg.fusion_net, "late": cfg.fusion_late, "seed": seed,
+        "train_config": asdict(cfg), "source": data.source, "inner": inner, "fit_queries": n_fit,
+        "table": table.as_dict(), "epochs": payload["run"]["epochs"], "stop_reason": payload["run"]["stop_reason"],
+        "best_val_ie": payload["run"]["best_val_ie"], "minutes": (time.monotonic() - t0) / 60,
     }
     out.with_suffix(".json").write_text(json.dumps(summary, indent=2, default=str))
     return summary

@@ -6,11 +6,13 @@ import json
 
 import numpy as np
 import pytest
+import torch
 from learn_synth import truth_observe
 
 from oipp_ctrl.cli import main
 from oipp_est.calibration import fit_error_model
 from oipp_est.data.store import save_dataset
+from oipp_learn.checkpoint import read_checkpoint
 from oipp_learn.cv import (
     FoldMismatchError,
     best_per_k,
@@ -144,6 +146,24 @@ def test_fold_checkpoint_is_reused_and_another_split_refused(flights, tmp_path):
     with pytest.raises(FoldMismatchError, match="model"):
         check_checkpoint(out, split, TINY, 0, model="oipp-dpe")
     assert out.read_bytes() == data and not check_checkpoint(tmp_path / "none.pt", split)
+    payload = torch.load(out, weights_only=True)
+    del payload["train_config"]["fusion_late"]  # a checkpoint written before that field existed
+    torch.save(payload, tmp_path / "older.pt")
+    assert check_checkpoint(tmp_path / "older.pt", split, TINY, 0, model="dpe")
+    with pytest.raises(FoldMismatchError, match="fusion_late"):
+        check_checkpoint(tmp_path / "older.pt", split, TrainConfig(**{**TINY.__dict__, "fusion_late": "residual"}))
+
+
+def test_an_interrupted_fold_run_is_continued(flights, tmp_path):
+    folds = make_folds(flights.objects, 3, seed=0)
+    split = fold_split(flights, folds[0], seed=0)
+    out = tmp_path / "dpe.pt"
+    train_fold_model(lambda: prepare_data(flights, split, TINY, 0, truth_observe, "truth"), split, "dpe",
+                     TrainConfig(**{**TINY.__dict__, "max_epochs": 1}), out, seed=0, progress=False)
+    out.unlink()  # killed before the checkpoint was written: only the resume state is left
+    run = train_fold_model(lambda: prepare_data(flights, split, TINY, 0, truth_observe, "truth"), split, "dpe",
+                           TINY, out, seed=0, progress=False)
+    assert run["summary"]["epochs"] == 2 and [h["epoch"] for h in read_checkpoint(out)["history"]] == [0, 1]
 
 
 @pytest.fixture(scope="module")

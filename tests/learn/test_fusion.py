@@ -136,3 +136,24 @@ def test_inner_networks_never_saw_their_held_out_objects(flights, tmp_path):
         stored = read_checkpoint(tmp_path / "f.members" / f"inner{g}.pt")["split"]
         assert set(group["held_out"]).isdisjoint(stored["seen"]) and set(group["held_out"]) == set(stored["unseen"])
     assert read_checkpoint(tmp_path / "f.pt")["split"]["seen"] == ["ball", "box", "leaf"]
+
+
+def test_a_learned_late_member_is_trained_and_stored(flights, tmp_path):
+    split = make_split(flights, ("ball", "box", "leaf"), (), seed=0)
+    cfg = replace(TINY, fusion_late="residual")
+    data = prepare_data(flights, split, cfg, seed=0, observe=lambda trs: observe_many(trs, EKFConfig()))
+    summary = train_model(data, FUSION_NAME, cfg, tmp_path / "f.pt", seed=0, progress=False)
+    assert summary["late"] == "residual"
+    assert sorted(p.name for p in (tmp_path / "f.members").glob("*.pt") if ".state" not in p.name) == [
+        "inner0.pt", "inner1.pt", "late.pt", "late_inner0.pt", "late_inner1.pt", "net.pt"]
+    pred = load_predictor(str(tmp_path / "f.pt"))
+    assert pred.physics.model.spec.name == "residual"
+    obs = observe_many([flights[0]], EKFConfig())[0]
+    queries = [(obs, end) for end in (20, 40, 60)]
+    late = load_predictor(str(tmp_path / "f.members" / "late.pt")).predict_many(queries, 0.63)
+    np.testing.assert_allclose(pred.members(queries, 0.63)[1].points, late.points)
+    online = pred.online()
+    ekf = OnlineEKF(online.filter_config)
+    for i in range(61):
+        online.update(obs.t[i], obs.p[i], ekf.step(obs.t[i], obs.p[i]))
+    np.testing.assert_allclose(online.predict(0.63).point, pred.predict_many(queries, 0.63).points[2], atol=1e-4)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import asdict
+
 import numpy as np
 import pytest
 from learn_synth import drag_flight, truth_observation
@@ -19,14 +21,36 @@ EARLY_IE = 0.5
 weights are off by more than 1 m there)."""
 
 
-@pytest.mark.parametrize("name", sorted(MODEL_SPECS))
+SHIPPED = sorted([*MODEL_SPECS, "oipp-fusion"])
+
+
+@pytest.fixture(scope="module")
+def default_sim_split():
+    """The default split of the built-in simulated dataset, as a checkpoint stores it."""
+    from oipp_est.data.loaders import load
+    from oipp_est.data.split import make_split
+    from oipp_learn.train import TrainConfig, split_to_dict
+
+    return split_to_dict(make_split(load(None, "sim", plane_height=0.63).dataset)), TrainConfig.named("cpu")
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_shipped_checkpoints_are_the_documented_training_runs(name, default_sim_split):
+    """Trained on the default split (so that no test throw of `oipp evaluate --format sim` was seen in
+    training) with the shipped cpu config."""
+    split, cfg = default_sim_split
+    payload = read_checkpoint(shipped_checkpoint(name))
+    assert payload["split"] == split
+    assert payload["train_config"] == asdict(cfg)
+
+
+@pytest.mark.parametrize("name", SHIPPED)
 def test_shipped_checkpoint(name):
     path = shipped_checkpoint(name)
     assert path.stat().st_size <= MAX_BYTES
     payload = read_checkpoint(path)
     assert payload["model"] == name
     assert payload["data"]["format"] == "sim"  # never weights trained on the real recordings
-    assert payload["train_config"] == read_checkpoint(shipped_checkpoint("dpe"))["train_config"]
     pred = load_predictor(name)
     traj = drag_flight(np.random.default_rng(0), "ball", 0, 0.05)
     obs = truth_observation(traj)

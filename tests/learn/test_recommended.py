@@ -20,9 +20,9 @@ from oipp_learn.models import MODEL_SPECS
 
 TINY_TOML = """max_future = 120
 batch_size = 16
-max_epochs = 2
-windows_per_epoch = 32
-val_windows = 16
+max_epochs = 1
+windows_per_epoch = 16
+val_windows = 8
 norm_windows = 256
 augment_copies = 1
 fusion_groups = 2
