@@ -34,6 +34,11 @@ class ControlInput:
         Whether a prediction exists yet.
     cov : (B, 2, 2) float or None
         Covariance of the predicted point, m^2, where the predictor gives one.
+    scenarios : (B, S, 2) float or None
+        An explicit mixture of impact points, m, for controllers that plan over scenarios
+        (``mpc-hedge``): where given it replaces the scenarios drawn from ``cov``.
+    scenario_weights : (B, S) float or None
+        Their probabilities (normalised by the controller; None: equal).
     """
 
     position: np.ndarray
@@ -43,6 +48,8 @@ class ControlInput:
     time_to_go: np.ndarray
     has_target: np.ndarray
     cov: np.ndarray | None = None
+    scenarios: np.ndarray | None = None
+    scenario_weights: np.ndarray | None = None
 
 
 class Controller(Protocol):

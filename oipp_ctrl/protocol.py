@@ -2,7 +2,8 @@
 
 A protocol is a packaged TOML file (``oipp_ctrl/configs/catch_<name>.toml``: ``paper`` or
 ``quadruped``) or a path to one, with the sections ``[catch]`` (the trial protocol),
-``[robot]`` (the base's limits) and one per controller (``[pid]``, ``[p]``, ``[mpc]``).
+``[robot]`` (the base's limits) and one per controller (``[pid]``, ``[p]``, ``[mpc]``,
+``[mpc-hedge]``: the hedging MPC starts from ``[mpc]`` and its own section overrides it).
 :func:`load_protocol` reads it, :func:`robot_config` and :func:`catch_config` turn it into
 the library's frozen configs exactly as the command line does, and :func:`make_controller`
 builds a controller by name with the protocol's gains and weights.
@@ -15,6 +16,7 @@ from dataclasses import fields
 from pathlib import Path
 
 from oipp_ctrl.catching import CatchConfig
+from oipp_ctrl.hedge import HedgeConfig, HedgeController
 from oipp_ctrl.interface import Controller
 from oipp_ctrl.mpc import MPCConfig, MPCController
 from oipp_ctrl.pid import PIDConfig, PIDController, p_controller, paper_pid
@@ -23,9 +25,10 @@ from oipp_ctrl.robot import RobotConfig
 CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 """Folder of the packaged protocol TOML files."""
 
-CONTROLLERS = ("pid", "pid-paper", "p", "mpc")
+CONTROLLERS = ("pid", "pid-paper", "p", "mpc", "mpc-hedge")
 """Controller names: the PID with the protocol's tuned gains (TOML ``[pid]``), the PID with the
-authors' public gains, a plain P (tuned gain from the TOML ``[p]``), the OSQP MPC."""
+authors' public gains, a plain P (tuned gain from the TOML ``[p]``), the OSQP MPC, and the MPC
+that plans over scenarios of the predicted impact (:mod:`oipp_ctrl.hedge`)."""
 
 
 def load_protocol(name_or_path: str) -> dict:
@@ -82,4 +85,8 @@ def make_controller(name: str, robot: RobotConfig, protocol: dict) -> Controller
         return PIDController(p_controller(protocol.get("p", {}).get("gain", 20.0)), robot, "p")
     if name == "mpc":
         return MPCController(MPCConfig(**_known(protocol.get("mpc", {}), MPCConfig, "mpc")), robot, "mpc")
+    if name == "mpc-hedge":
+        settings = {**_known(protocol.get("mpc", {}), MPCConfig, "mpc"),
+                    **_known(protocol.get("mpc-hedge", {}), HedgeConfig, "mpc-hedge")}
+        return HedgeController(HedgeConfig(**settings), robot, "mpc-hedge")
     raise ValueError(f"unknown controller {name!r}; choose from {', '.join(CONTROLLERS)}")
