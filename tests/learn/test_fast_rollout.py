@@ -46,9 +46,10 @@ def throws() -> list[Observation]:
 
 
 def _ticks(obs: Observation, stride: int = 6) -> list[int]:
-    """Every ``stride``-th tick from sample 14 to two samples past the last one above the plane."""
+    """Every ``stride``-th tick from sample 14, and the two samples past the last one above the plane."""
     last = int(np.nonzero(obs.states[:, 2] > PLANE)[0].max())
-    return list(range(14, min(last + 3, obs.states.shape[0]), stride))
+    ends = set(range(14, last + 1, stride)) | {last + 1, last + 2}
+    return sorted(e for e in ends if e < obs.states.shape[0])
 
 
 def _assert_same(out, ref, where: str) -> None:
@@ -67,14 +68,26 @@ def test_shipped_predict_equals_torch_over_simulated_throws(name, shipped, throw
     learned = shipped[name]
     fast = fast_predictor(learned)
     assert (fast.name, fast.window, fast.learned) == (learned.name, learned.window, learned)
-    n_started = 0
     for i, obs in enumerate(throws):
         for end in _ticks(obs):
             ref = learned.predict(obs, end, PLANE)
             _assert_same(fast.predict(obs, end, PLANE), ref, f"{name} throw {i} tick {end}")
-            n_started += ref.time_to_impact == 0.0
-    if MODEL_SPECS[name].kind == "rollout":
-        assert n_started > 0  # the ticks past the plane start below it: impact at the start
+
+
+def test_ticks_past_the_plane_exercise_the_impact_at_the_start(shipped, throws):
+    """The ticks past the plane start below it; a rollout whose first step descends has its impact
+    at the start (time 0), and the fast path agrees there. Whether the first step descends depends
+    on the weights (the shipped OIPP-NAE and its FC variant rise for one step first), so the branch
+    is required of the rollout models together, not of each."""
+    started = []
+    for name in ROLLOUT:
+        fast = fast_predictor(shipped[name])
+        for obs in throws:
+            last = int(np.nonzero(obs.states[:, 2] > PLANE)[0].max())
+            ref = shipped[name].predict(obs, last + 1, PLANE)
+            _assert_same(fast.predict(obs, last + 1, PLANE), ref, f"{name} tick {last + 1}")
+            started.append(ref.time_to_impact == 0.0)
+    assert any(started)
 
 
 @pytest.fixture(scope="module")

@@ -41,7 +41,8 @@ def test_shipped_checkpoints_are_the_documented_training_runs(name, default_sim_
     split, cfg = default_sim_split
     payload = read_checkpoint(shipped_checkpoint(name))
     assert payload["split"] == split
-    assert payload["train_config"] == asdict(cfg)
+    # fields added to the config after a checkpoint was trained read as their defaults
+    assert asdict(type(cfg)()) | payload["train_config"] == asdict(cfg)
 
 
 @pytest.mark.parametrize("name", SHIPPED)
