@@ -1,0 +1,37 @@
+"""Control: the robot base, PID, MPC and hedging MPC, protocols, the closed loop, the runtime.
+
+The public names below are imported on first use (``from oipp_ctrl import make_controller``),
+so that the command line starts fast; docs/api.md shows them at work."""
+
+from __future__ import annotations
+
+import importlib
+
+_NAMES = {
+    "make_predictor": "registry", "CLASSICAL_PREDICTORS": "registry", "LEARNED_PREDICTORS": "registry",
+    "UnknownPredictorError": "registry",
+    "make_controller": "protocol", "load_protocol": "protocol", "robot_config": "protocol",
+    "catch_config": "protocol", "CONTROLLERS": "protocol",
+    "Robot": "robot", "RobotConfig": "robot",
+    "PIDConfig": "pid", "PIDController": "pid", "paper_pid": "pid", "p_controller": "pid",
+    "MPCConfig": "mpc", "MPCController": "mpc",
+    "HedgeConfig": "hedge", "HedgeController": "hedge",
+    "ControlInput": "interface", "Controller": "interface",
+    "CatchConfig": "catching", "prepare_case": "catching", "predict_cases": "catching",
+    "oracle_predictions": "catching", "trial_starts": "catching", "simulate_throw": "catching",
+    "run_controller": "catching", "success_rates": "catching",
+    "Catcher": "runtime", "CatcherConfig": "runtime", "Command": "runtime",
+}
+"""Public name -> the module (below this package) that defines it."""
+
+__all__ = sorted(_NAMES)
+
+
+def __getattr__(name: str):
+    if name not in _NAMES:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(importlib.import_module(f"{__name__}.{_NAMES[name]}"), name)
+
+
+def __dir__() -> list[str]:
+    return __all__

@@ -1,0 +1,42 @@
+"""Estimation: data, the world simulator, the EKF, the classical predictors, calibration, metrics.
+
+The public names below are imported on first use (``from oipp_est import load, observe_many``),
+so that importing the package stays cheap; docs/api.md shows them at work."""
+
+from __future__ import annotations
+
+import importlib
+
+_NAMES = {
+    "Trajectory": "types", "Dataset": "types", "Observation": "types", "ImpactEstimate": "types",
+    "ImpactBatch": "types", "Predictor": "types", "Split": "types", "DataError": "types", "CheckpointError": "types",
+    "Query": "types",
+    "load": "data.loaders", "LoadResult": "data.loaders", "FORMATS": "data.loaders",
+    "DEFAULT_PLANE_HEIGHT": "data.loaders",
+    "make_split": "data.split", "describe_split": "data.split", "augment": "data.split", "subset": "data.split",
+    "save_dataset": "data.store", "load_dataset": "data.store",
+    "EKFConfig": "ekf", "observe": "ekf", "observe_many": "ekf", "run_filter": "ekf", "refilter": "ekf",
+    "OnlineEKF": "ekf_online",
+    "NewtonConfig": "baselines.newton", "NewtonPredictor": "baselines.newton",
+    "SVRConfig": "baselines.svr", "SVRPredictor": "baselines.svr",
+    "PhysicsConfig": "baselines.physics", "PhysicsPredictor": "baselines.physics",
+    "ErrorModel": "calibration", "fit_error_model": "calibration", "coverage": "calibration",
+    "CalibratedPredictor": "calibration",
+    "EvalConfig": "evaluation", "evaluate": "evaluation", "build_queries": "evaluation",
+    "trajectory_impact": "impact",
+    "online_form": "online", "OnlinePredictor": "online",
+    "load_builtin": "world.builtin", "generate": "world.builtin",
+}
+"""Public name -> the module (below this package) that defines it."""
+
+__all__ = sorted(_NAMES)
+
+
+def __getattr__(name: str):
+    if name not in _NAMES:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return getattr(importlib.import_module(f"{__name__}.{_NAMES[name]}"), name)
+
+
+def __dir__() -> list[str]:
+    return __all__

@@ -27,3 +27,34 @@ def test_python_examples_run(path, capsys):
         exec(compile(block, str(path), "exec"), scope)  # noqa: S102 - the docs' own examples
         out = capsys.readouterr().out
         assert "done" in out, f"{path.name}: the example did not end its throw: {out!r}"
+
+
+API = ROOT / "docs" / "api.md"
+
+
+def test_the_api_page_covers_every_task():
+    text = API.read_text()
+    for task in ("Load a recording", "Predict the impact point", "Control one step", "Run a closed loop",
+                 "Plug in your own predictor", "Plug in your own controller"):
+        assert f"## {task}" in text
+    assert len(python_blocks(API)) == 6
+
+
+@pytest.mark.parametrize("index", range(6))
+def test_api_examples_run(index, capsys):
+    block = python_blocks(API)[index]
+    assert len(block.strip().splitlines()) <= 40, "an API example stays short"
+    exec(compile(block, f"{API}#{index}", "exec"), {})  # noqa: S102 - the docs' own examples
+    assert capsys.readouterr().out.strip(), "every example prints its result"
+
+
+@pytest.mark.parametrize("package", ["oipp_est", "oipp_learn", "oipp_ctrl"])
+def test_every_public_name_resolves(package):
+    import importlib
+
+    module = importlib.import_module(package)
+    assert module.__all__ and sorted(module.__all__) == sorted(dir(module))
+    for name in module.__all__:
+        assert getattr(module, name) is not None, f"{package}.{name}"
+    with pytest.raises(AttributeError, match="no attribute"):
+        module.not_a_public_name  # noqa: B018
