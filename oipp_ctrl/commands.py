@@ -159,9 +159,9 @@ def register(subparsers) -> None:
     p.add_argument("--checkpoint", action="append", default=[], metavar="NAME=PATH")
     p.add_argument("--seed", type=int, default=0, help="seed of split, predictors and start positions")
     p.add_argument("--jobs", type=positive_int, default=1, help="worker processes over predictor/controller pairs")
-    p.add_argument("--json", required=True)
-    p.add_argument("--table", required=True)
-    p.add_argument("--plot-dir", required=True)
+    p.add_argument("--json", default=None, help="result JSON (its config beside it as .config.json)")
+    p.add_argument("--table", default=None, help="Markdown table file (the table is printed in any case)")
+    p.add_argument("--plot-dir", default=None, help="folder for the success and path plots")
     p.set_defaults(func=run_catch)
     from oipp_ctrl.analysis import register_loop
 
@@ -309,7 +309,7 @@ def catch_benchmark(ds: Dataset, split: Split, groups: Mapping[str, Sequence[str
 def run_catch(args) -> int:
     """The ``catch`` command."""
     from oipp_ctrl import report
-    from oipp_ctrl.protocol import CONTROLLERS, load_protocol, make_controller
+    from oipp_ctrl.protocol import CONTROLLERS, load_protocol
     from oipp_est.data.loaders import DEFAULT_PLANE_HEIGHT, load
     from oipp_est.data.split import describe_split, make_split, similar_seen_first
     from oipp_est.ekf import EKFConfig
@@ -345,14 +345,26 @@ def run_catch(args) -> int:
         "ekf": dataclasses.asdict(ekf),
     }
     result["config"] = run_config
-    report.write_json(args.json, result)
-    report.write_json(Path(args.json).with_suffix(".config.json"), run_config)
+    if args.json:
+        report.write_json(args.json, result)
+        report.write_json(Path(args.json).with_suffix(".config.json"), run_config)
     title = f"Catching success, {args.protocol} protocol, {args.format} data"
-    Path(args.table).parent.mkdir(parents=True, exist_ok=True)
     matrix_radius = 0.10 if 0.10 in config.radii else config.radii[0]
     matrix = report.radius_matrix(result, matrix_radius)
-    Path(args.table).write_text(report.markdown_table(result, title) + "\n" + matrix)
-    plot_dir = Path(args.plot_dir)
+    if args.table:
+        Path(args.table).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.table).write_text(report.markdown_table(result, title) + "\n" + matrix)
+    if args.plot_dir:
+        _plot_catch(Path(args.plot_dir), result, cases, starts, predictions, outputs, names, robot, protocol)
+    print(report.markdown_table(result, title))
+    return 0
+
+
+def _plot_catch(plot_dir: Path, result, cases, starts, predictions, outputs, names, robot, protocol) -> None:
+    """Success against radius, and one throw's paths per group, as PNGs in ``plot_dir``."""
+    from oipp_ctrl import report
+    from oipp_ctrl.protocol import make_controller
+
     plot_dir.mkdir(parents=True, exist_ok=True)
     report.plot_success(result, plot_dir / "success_vs_radius.png")
     for group in ("seen", "unseen"):
@@ -369,5 +381,3 @@ def run_catch(args) -> int:
         report.plot_paths(case.label, case.impact, targets, paths, plot_dir / f"paths_{group}.png")
         report.paths_over_time(case.t_ticks, case.impact, targets, paths, plot_dir / f"error_vs_time_{group}.png",
                                case.t_impact)
-    print(report.markdown_table(result, title))
-    return 0

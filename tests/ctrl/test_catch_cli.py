@@ -127,3 +127,14 @@ def test_unknown_controller_is_refused(tiny_data, tmp_path, capsys):
     assert main(args) == 2
     assert "oipp catch: error: unknown controller(s)" in capsys.readouterr().err
     assert not (tmp_path / "c.json").exists()
+
+
+def test_output_files_are_optional(tiny_data, tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(["catch", "--data", str(tiny_data), "--format", "oipp", "--predictors", "oracle", "--controllers",
+                 "pid", "--trials", "2", "--seen", "ball", "--unseen", "box"]) == 0
+    assert "| oracle | pid |" in capsys.readouterr().out
+    assert list(tmp_path.iterdir()) == []
+    assert main(["catch", "--data", str(tiny_data), "--format", "oipp", "--predictors", "oracle", "--controllers",
+                 "pid", "--trials", "2", "--seen", "ball", "--unseen", "box", "--json", "c.json"]) == 0
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["c.config.json", "c.json"]
