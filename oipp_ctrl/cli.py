@@ -107,6 +107,8 @@ class _SubParsers(argparse._SubParsersAction):
         kwargs["description"] = one_line(kwargs.get("description") or help_line)
         parser = super().add_parser(name, **kwargs)
         parser.set_defaults(_command=parser.prog)
+        flags = ", ".join("--" + f for f in OUTPUT_FLAGS)
+        parser.add_argument("--force", action="store_true", help=f"overwrite the output files ({flags}) if they exist")
         return parser
 
 
@@ -180,6 +182,20 @@ def _debugging(args: argparse.Namespace) -> bool:
     return bool(args.debug) or os.environ.get(DEBUG_ENV, "") not in ("", "0")
 
 
+OUTPUT_FLAGS = ("json", "table", "plot")
+"""Output-file flags that a command run never overwrites without ``--force``."""
+
+
+def refuse_clobbering(args: argparse.Namespace) -> None:
+    """Raise :class:`FileExistsError` before anything runs when an output file exists (no ``--force``)."""
+    if getattr(args, "force", False):
+        return
+    for flag in OUTPUT_FLAGS:
+        value = getattr(args, flag, None)
+        if isinstance(value, str | os.PathLike) and os.path.isfile(value):
+            raise FileExistsError(f"{value} exists (--{flag}); pass --force to overwrite it, or choose another path")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point: parse ``argv``, run the chosen command and return its exit status.
 
@@ -191,6 +207,7 @@ def main(argv: list[str] | None = None) -> int:
     """
     args = build_parser().parse_args(argv)
     try:
+        refuse_clobbering(args)
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         if _debugging(args):

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import time
 import warnings
 from pathlib import Path
@@ -159,9 +158,9 @@ def run(args: argparse.Namespace) -> int:
     }
     written = []
     if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        with open(args.json, "w") as fh:
-            json.dump(result, fh, indent=1, default=lambda o: float(o) if isinstance(o, np.floating) else str(o))
+        from oipp_ctrl.report import write_json
+
+        write_json(args.json, result, default=lambda o: float(o) if isinstance(o, np.floating) else str(o))
         written.append(args.json)
     if args.plot:
         Path(args.plot).parent.mkdir(parents=True, exist_ok=True)

@@ -60,11 +60,14 @@ def radius_matrix(result: dict, radius: float) -> str:
     return "\n".join(lines) + "\n"
 
 
-def write_json(path: str | Path, payload: dict) -> None:
-    """Write ``payload`` as indented JSON (parents created)."""
+def write_json(path: str | Path, payload: dict, default=None) -> None:
+    """Write ``payload`` as indented JSON (parents created), atomically: a temporary file beside
+    it, renamed over it, so that a kill never leaves half a file."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(payload, indent=2, sort_keys=False) + "\n")
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(payload, indent=2, sort_keys=False, default=default) + "\n")
+    tmp.replace(path)
 
 
 _LINESTYLES = ("-", "--", ":", "-.")

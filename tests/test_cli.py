@@ -253,8 +253,19 @@ def test_loop_prints_margins_with_their_meaning_and_both_plots(tmp_path, capsys)
     assert "gain margin 0.00" not in text
     assert "gain margin: the factor by which the loop gain can grow before the closed loop goes unstable" in text
     assert out.stat().st_size > 10_000 and (tmp_path / "plots" / "loop_y.png").stat().st_size > 10_000
-    assert main(["loop", "--plot", str(out), "--kp", "-1", "4"]) == 2
+    assert main(["loop", "--plot", str(out), "--kp", "-1", "4", "--force"]) == 2
     assert "oipp loop: error: PIDConfig.kp must be two gains >= 0" in capsys.readouterr().err
+
+
+def test_existing_outputs_are_never_overwritten_without_force(tmp_path, capsys):
+    out = tmp_path / "loop.png"
+    out.write_bytes(b"keep me")
+    assert main(["loop", "--plot", str(out)]) == 2
+    assert f"{out} exists (--plot); pass --force" in capsys.readouterr().err
+    assert out.read_bytes() == b"keep me" and not (tmp_path / "loop_y.png").exists()  # nothing ran
+    assert main(["loop", "--plot", str(out), "--force"]) == 0
+    assert out.read_bytes() != b"keep me"
+    assert all(any(a.dest == "force" for a in sub._actions) for sub in _subparsers(build_parser()))
 
 
 # --- the runtime commands -----------------------------------------------------------------
@@ -283,3 +294,16 @@ def test_catch_refuses_empty_lists_and_impossible_counts(flag, value, message, c
               "--table", str(tmp_path / "c.md"), "--plot-dir", str(tmp_path / "p")])
     assert exc.value.code == 2 and message in capsys.readouterr().err
     assert not (tmp_path / "c.json").exists()
+
+
+def _subparsers(parser):
+    """Every leaf sub-command parser of ``parser``."""
+    import argparse
+
+    out = []
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for sub in action.choices.values():
+                leaves = _subparsers(sub)
+                out.extend(leaves or [sub])
+    return out

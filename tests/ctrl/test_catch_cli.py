@@ -116,7 +116,7 @@ def test_same_seed_same_json_regardless_of_jobs(run, tiny_data, tmp_path):
     for res in (first, again):
         res.pop("timing")
     assert again == first
-    other = _catch(tiny_data, tmp_path, "--seed", "5")
+    other = _catch(tiny_data, tmp_path, "--seed", "5", "--force")
     assert other["details"]["ekf-physics/mpc"] != first["details"]["ekf-physics/mpc"]
 
 

@@ -47,7 +47,9 @@ def test_summary_and_analyze_of_the_simulator_need_no_folder(monkeypatch, tmp_pa
     out = tmp_path / "s.json"
     assert main(["data", "summary", "--format", "sim", "--json", str(out)]) == 0
     assert json.loads(out.read_text())["objects"]["ball"]["throws"] == 2
-    assert main(["data", "analyze", "--format", "sim", "--json", str(out)]) == 0
+    assert main(["data", "analyze", "--format", "sim", "--json", str(out)]) == 2  # never clobbered silently
+    assert "pass --force" in capsys.readouterr().err
+    assert main(["data", "analyze", "--format", "sim", "--json", str(out), "--force"]) == 0
     objects = json.loads(out.read_text())["objects"]
     assert objects["ball"]["dataset"] == "sim" and objects["ball"]["pds_mean"] > 0
     assert "sim           ball" in capsys.readouterr().out
