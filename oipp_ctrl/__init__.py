@@ -5,7 +5,7 @@ so that the command line starts fast; docs/api.md shows them at work."""
 
 from __future__ import annotations
 
-import importlib
+from oipp_est.lazy import lazy_exports
 
 _NAMES = {
     "make_predictor": "registry", "CLASSICAL_PREDICTORS": "registry", "LEARNED_PREDICTORS": "registry",
@@ -24,14 +24,4 @@ _NAMES = {
 }
 """Public name -> the module (below this package) that defines it."""
 
-__all__ = sorted(_NAMES)
-
-
-def __getattr__(name: str):
-    if name not in _NAMES:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    return getattr(importlib.import_module(f"{__name__}.{_NAMES[name]}"), name)
-
-
-def __dir__() -> list[str]:
-    return __all__
+__getattr__, __dir__, __all__ = lazy_exports(__name__, _NAMES)

@@ -6,7 +6,7 @@ so that importing the package does not load torch; docs/api.md shows them at wor
 
 from __future__ import annotations
 
-import importlib
+from oipp_est.lazy import lazy_exports
 
 _NAMES = {
     "TrainConfig": "train", "prepare_data": "train", "train_model": "train", "default_observe": "train",
@@ -19,14 +19,4 @@ _NAMES = {
 }
 """Public name -> the module (below this package) that defines it."""
 
-__all__ = sorted(_NAMES)
-
-
-def __getattr__(name: str):
-    if name not in _NAMES:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    return getattr(importlib.import_module(f"{__name__}.{_NAMES[name]}"), name)
-
-
-def __dir__() -> list[str]:
-    return __all__
+__getattr__, __dir__, __all__ = lazy_exports(__name__, _NAMES)

@@ -7,7 +7,7 @@ that the command line starts without loading the predictors.
 
 from __future__ import annotations
 
-import importlib
+from oipp_est.lazy import lazy_exports
 
 _NAMES = {
     "Catcher": "catcher", "CatcherConfig": "catcher", "Command": "catcher", "TickTiming": "catcher",
@@ -15,10 +15,4 @@ _NAMES = {
     "serve": "serve", "replay": "replay", "Faults": "replay",
 }
 
-__all__ = sorted(_NAMES)
-
-
-def __getattr__(name: str):
-    if name not in _NAMES:
-        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
-    return getattr(importlib.import_module(f"{__name__}.{_NAMES[name]}"), name)
+__getattr__, __dir__, __all__ = lazy_exports(__name__, _NAMES)
