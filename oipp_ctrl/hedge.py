@@ -90,7 +90,6 @@ OSQP is re-raised. A mixture with more points than the QP holds raises ValueErro
 from __future__ import annotations
 
 import math
-import signal
 from dataclasses import dataclass
 
 import casadi as ca
@@ -107,9 +106,6 @@ from oipp_ctrl.mpc import (
     _valid_cov,
 )
 from oipp_ctrl.robot import RobotConfig, polygon_halfplanes
-
-_SOLVED = int(osqp.SolverStatus.OSQP_SOLVED)
-_INTERRUPTED = int(osqp.SolverStatus.OSQP_SIGINT)
 
 _OSQP_INFTY = 1e30
 """OSQP's infinity: an upper bound sent in a per-tick update must not be ``inf`` (OSQP clamps
@@ -413,45 +409,14 @@ class HedgeController(MPCController):
         points, weights = sigma_points(target, cov, cfg)
         return points, weights, 0
 
-    def _reach(self, node: int, v0: np.ndarray, offset: np.ndarray, dist: float) -> float:
-        """Distance the base can cover towards ``offset`` by the impact node (the point MPC's clip)."""
-        rob = self.robot
-        t = self._node_list[node - 1]
-        vmax = rob.max_speed
-        s0 = min(max(float(v0.dot(offset)) / dist, 0.0), vmax)
-        if rob.accel_limit is None:
-            reach = vmax * t
-        else:
-            t_top = min(t, (vmax - s0) / rob.accel_limit)
-            reach = s0 * t_top + 0.5 * rob.accel_limit * (t_top * t_top) + vmax * (t - t_top)
-        return reach * self.config.clip_margin
-
     def _trial(self, inp: ControlInput, b: int, d: int) -> tuple[float, float]:
         """Command of trial b: from a solve, or from the fallback on a bad input or failed solve."""
         cfg, rob = self.config, self.robot
         dt = rob.dt
-        px, py = inp.position[b].tolist()
-        tx, ty = inp.target[b].tolist()
-        vx, vy = inp.velocity[b].tolist()
-        t_go = float(inp.time_to_go[b])
-        sx = sy = 0.0
-        if d:
-            pending = inp.pending[:, b]
-            rows = pending.tolist()
-            sx, sy = rows[0]
-            for rx, ry in rows[1:]:
-                sx += rx
-                sy += ry
-            v0 = pending[-1]
-            v0x, v0y = rows[-1]
-        else:
-            v0 = inp.velocity[b]
-            v0x, v0y = vx, vy
-        if not math.isfinite(px + py + tx + ty + vx + vy + sx + sy + t_go):
-            self.faults += 1
-            if not math.isfinite(v0x + v0y):
-                v0x, v0y = self._last_u[b]
-            return self._fallback(b, v0x, v0y)
+        fallback, start = self._start(inp, b, d)
+        if fallback is not None:
+            return fallback
+        px, py, tx, ty, sx, sy, v0, v0x, v0y, t_go = start
         points, weights, main = self._scenarios(inp, b, np.array((tx, ty)))
         p0 = np.array((px + dt * sx, py + dt * sy))
         node = self.impact_node(t_go - d * dt)
@@ -491,21 +456,7 @@ class HedgeController(MPCController):
         elif self._dirty:
             qp.warm_start(self._cold_x, self._cold_y)
             qp.update_rho(cfg.rho)
-        self._dirty = True
-        self.solves += 1
-        qp.solve()
-        status = qp.info.status_val
-        if status == _INTERRUPTED:
-            signal.raise_signal(signal.SIGINT)
-        solution = qp.solution
-        x, y = solution.x, solution.y
-        finite = math.isfinite(x.dot(x) + y.dot(y))
-        if not finite:
-            self._setup_solver()
-        solved = finite and status == _SOLVED
-        if not solved:
-            self.fallbacks += 1
-        self._last_solved = -1
+        x, y, finite, solved = self._solve()
         if solved or (finite and not has_plan):
             world = np.array(x, dtype=float)
             pairs = world[: 2 * self._n_pairs].reshape(-1, 2)

@@ -508,10 +508,13 @@ class MPCController:
         self._last_u = rows
         return np.array(rows, dtype=float).reshape(batch, 2)
 
-    def _trial(self, inp: ControlInput, b: int, d: int) -> tuple[float, float]:
-        """Command of trial b: from a solve, or from the fallback on a bad input or failed solve."""
-        cfg, rob = self.config, self.robot
-        dt = rob.dt
+    def _start(self, inp: ControlInput, b: int, d: int) -> tuple[tuple[float, float] | None, tuple]:
+        """Trial b's inputs and the state its plan starts from, once the pending commands are applied.
+
+        Returns ``(None, (px, py, tx, ty, sx, sy, v0, v0x, v0y, t_go))`` (``s`` the sum of the
+        pending velocities, ``v0`` the velocity they leave), or, on a non-finite input, the
+        fallback command (a counted fault) and ``()``.
+        """
         px, py = inp.position[b].tolist()
         tx, ty = inp.target[b].tolist()
         vx, vy = inp.velocity[b].tolist()
@@ -533,7 +536,52 @@ class MPCController:
             self.faults += 1
             if not math.isfinite(v0x + v0y):
                 v0x, v0y = self._last_u[b]
-            return self._fallback(b, v0x, v0y)
+            return self._fallback(b, v0x, v0y), ()
+        return None, (px, py, tx, ty, sx, sy, v0, v0x, v0y, t_go)
+
+    def _reach(self, node: int, v0: np.ndarray, offset: np.ndarray, dist: float) -> float:
+        """Distance the base can cover towards ``offset`` (``dist`` its length, > 0) by the impact
+        node: straight, accelerating at the limit from its speed along it, then at top speed."""
+        rob = self.robot
+        t = self._node_list[node - 1]
+        vmax = rob.max_speed
+        s0 = min(max(float(v0.dot(offset)) / dist, 0.0), vmax)
+        if rob.accel_limit is None:
+            reach = vmax * t
+        else:
+            t_top = min(t, (vmax - s0) / rob.accel_limit)
+            reach = s0 * t_top + 0.5 * rob.accel_limit * (t_top * t_top) + vmax * (t - t_top)
+        return reach * self.config.clip_margin
+
+    def _solve(self) -> tuple[np.ndarray, np.ndarray, bool, bool]:
+        """One OSQP solve: ``(x, y, finite, solved)``; a Ctrl-C that OSQP caught is
+        re-raised, a solver left non-finite is set up again, a failure is counted as a fallback."""
+        qp = self._qp
+        self._dirty = True
+        self.solves += 1
+        qp.solve()
+        status = qp.info.status_val
+        if status == _INTERRUPTED:  # OSQP caught a Ctrl-C: hand it to the handler in place
+            signal.raise_signal(signal.SIGINT)
+        solution = qp.solution
+        x, y = solution.x, solution.y
+        finite = math.isfinite(x.dot(x) + y.dot(y))
+        if not finite:
+            self._setup_solver()
+        solved = finite and status == _SOLVED
+        if not solved:
+            self.fallbacks += 1
+        self._last_solved = -1
+        return x, y, finite, solved
+
+    def _trial(self, inp: ControlInput, b: int, d: int) -> tuple[float, float]:
+        """Command of trial b: from a solve, or from the fallback on a bad input or failed solve."""
+        cfg, rob = self.config, self.robot
+        dt = rob.dt
+        fallback, start = self._start(inp, b, d)
+        if fallback is not None:
+            return fallback
+        px, py, tx, ty, sx, sy, v0, v0x, v0y, t_go = start
         weight_world = None
         if inp.cov is not None and cfg.use_cov:
             weight_world = _cov_weight(inp.cov[b], cfg.cov_scale)
@@ -547,15 +595,7 @@ class MPCController:
         dist = math.sqrt(offset.dot(offset))  # np.linalg.norm of a vector
         if cfg.clip_target and dist != 0.0:
             # the target moved onto the disc the base can reach by the impact node, when beyond it
-            t = self._node_list[node - 1]
-            vmax = rob.max_speed
-            s0 = min(max(float(v0.dot(offset)) / dist, 0.0), vmax)
-            if rob.accel_limit is None:
-                reach = vmax * t
-            else:
-                t_top = min(t, (vmax - s0) / rob.accel_limit)
-                reach = s0 * t_top + 0.5 * rob.accel_limit * (t_top * t_top) + vmax * (t - t_top)
-            reach *= cfg.clip_margin
+            reach = self._reach(node, v0, offset, dist)
             if not dist <= reach:
                 k = reach / dist
                 ox, oy = (p0x + ox * k) - p0x, (p0y + oy * k) - p0y
@@ -598,21 +638,7 @@ class MPCController:
             # size), not from another trial's solution: a trial's commands never depend on the others
             qp.warm_start(self._cold_x, self._cold_y)
             qp.update_rho(cfg.rho)
-        self._dirty = True
-        self.solves += 1
-        qp.solve()
-        status = qp.info.status_val
-        if status == _INTERRUPTED:  # OSQP caught a Ctrl-C: hand it to the handler in place
-            signal.raise_signal(signal.SIGINT)
-        solution = qp.solution
-        x, y = solution.x, solution.y
-        finite = math.isfinite(x.dot(x) + y.dot(y))
-        if not finite:
-            self._setup_solver()
-        solved = finite and status == _SOLVED
-        if not solved:
-            self.fallbacks += 1
-        self._last_solved = -1
+        x, y, finite, solved = self._solve()
         if solved or (finite and not has_plan):
             # (without a previous plan to shift, take the unconverged iterate: projected below)
             np.matmul(x.reshape(-1, 2), rot, out=self._x[b].reshape(-1, 2))  # back to the world frame
