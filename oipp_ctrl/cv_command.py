@@ -25,12 +25,11 @@ import argparse
 import dataclasses
 import json
 import time
-import warnings
 from pathlib import Path
 
 import numpy as np
 
-from oipp_ctrl.evaluate_command import name_list, parse_ks, positive_int
+from oipp_ctrl.evaluate_command import load_reporting_exclusions, name_list, parse_ks, positive_int
 from oipp_est.data.loaders import DEFAULT_PLANE_HEIGHT, FORMATS
 
 # torch, casadi, sklearn, scipy and matplotlib are imported by run() only (``oipp --help`` stays fast)
@@ -179,7 +178,6 @@ def run(args: argparse.Namespace) -> int:
 
     from oipp_ctrl import registry
     from oipp_est.calibration import CalibratedPredictor
-    from oipp_est.data.loaders import load
     from oipp_est.data.split import augment, subset
     from oipp_est.ekf import EKFConfig
     from oipp_est.evaluation import DEFAULT_KS, EvalConfig, band_coverage, batch_errors, build_queries, predict_queries
@@ -214,11 +212,7 @@ def run(args: argparse.Namespace) -> int:
     if args.catch:
         robot = robot_config(protocol)
         catch_cfg, _ = catch_config(protocol, h, args.seed, trials_per_object=args.trials)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # the exclusions are printed below and kept in the JSON
-        loaded = load(args.data, args.format, plane_height=h)
-    for label, reason in loaded.excluded:
-        print(f"excluded {label}: {reason}")
+    loaded = load_reporting_exclusions(args.data, args.format, h)
     ds = loaded.dataset
     folds = cv.make_folds(ds.objects, args.folds, args.seed)
     for f, objs in enumerate(folds):

@@ -75,6 +75,18 @@ def count(text: str) -> int:
     return value
 
 
+def load_reporting_exclusions(data, fmt: str, plane_height: float):
+    """``oipp_est.data.loaders.load`` with each excluded throw printed as one line (not warned)."""
+    from oipp_est.data.loaders import load
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the exclusions are printed below and kept in the JSON
+        loaded = load(data, fmt, plane_height=plane_height)
+    for label, reason in loaded.excluded:
+        print(f"excluded {label}: {reason}")
+    return loaded
+
+
 def parse_checkpoints(items: list[str]) -> dict[str, str]:
     """``--checkpoint NAME=PATH`` arguments as a name -> path mapping."""
     out = {}
@@ -113,18 +125,13 @@ def register(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     """Execute ``oipp evaluate``."""
     from oipp_ctrl.registry import make_predictor
-    from oipp_est.data.loaders import load
     from oipp_est.data.split import augment, describe_split, make_split, subset
     from oipp_est.ekf import EKFConfig
     from oipp_est.evaluation import DEFAULT_KS, EvalConfig, coverage_table, evaluate, plot, table, validation_queries
 
     start = time.perf_counter()
     h = DEFAULT_PLANE_HEIGHT[args.format] if args.plane_height is None else args.plane_height
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # the exclusions are printed below and kept in the JSON
-        loaded = load(args.data, args.format, plane_height=h)
-    for label, reason in loaded.excluded:
-        print(f"excluded {label}: {reason}")
+    loaded = load_reporting_exclusions(args.data, args.format, h)
     ds = loaded.dataset
     seen, unseen = _names(args.seen), _names(args.unseen)
     split = make_split(ds, seen, unseen, seed=args.seed)
