@@ -31,3 +31,24 @@ def truth_observation(traj: Trajectory) -> Observation:
 def truth_observe(trajs) -> list[Observation]:
     """``observe_many`` stand-in."""
     return [truth_observation(tr) for tr in trajs]
+
+
+def _tiny_config():
+    from oipp_learn.train import TrainConfig
+
+    return TrainConfig(max_future=120, batch_size=16, max_epochs=2, windows_per_epoch=32, val_windows=16,
+                       norm_windows=256, max_minutes=0, augment_copies=1)
+
+
+TINY = _tiny_config()
+"""A training config of seconds: a few small batches, two epochs (the tests' shared one)."""
+
+
+def toml_of(cfg) -> str:
+    """The TOML file of ``cfg``: the fields that differ from the defaults (for ``oipp train --config``)."""
+    import json
+    from dataclasses import fields
+
+    default = type(cfg)()
+    return "".join(f"{f.name} = {json.dumps(getattr(cfg, f.name))}\n" for f in fields(cfg)
+                   if getattr(cfg, f.name) != getattr(default, f.name))

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from learn_synth import truth_observe
+from learn_synth import TINY, toml_of, truth_observe
 
 from oipp_ctrl.cli import main
 from oipp_est.calibration import fit_error_model
@@ -26,18 +26,7 @@ from oipp_learn.cv import (
 )
 from oipp_learn.train import TrainConfig, prepare_data
 
-TINY = TrainConfig(max_future=120, batch_size=16, max_epochs=2, windows_per_epoch=32, val_windows=16,
-                   norm_windows=256, max_minutes=0, augment_copies=1)
-TINY_TOML = """
-max_future = 120
-batch_size = 16
-max_epochs = 2
-windows_per_epoch = 32
-val_windows = 16
-norm_windows = 256
-max_minutes = 0
-augment_copies = 1
-"""
+TINY_TOML = toml_of(TINY)
 OBJECTS = [f"obj{i:02d}" for i in range(12)]
 
 

@@ -6,6 +6,7 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
+from learn_synth import TINY as TINY_BASE
 from learn_synth import truth_observe
 
 from oipp_est.calibration import ErrorModel
@@ -25,10 +26,9 @@ from oipp_learn.fusion import (
     inner_split,
 )
 from oipp_learn.predictor import load_predictor
-from oipp_learn.train import TrainConfig, prepare_data, train_model
+from oipp_learn.train import prepare_data, train_model
 
-TINY = TrainConfig(max_future=120, batch_size=16, max_epochs=2, windows_per_epoch=32, val_windows=16,
-                   norm_windows=256, max_minutes=0, augment_copies=1, fusion_groups=2)
+TINY = replace(TINY_BASE, fusion_groups=2)
 
 
 def test_blend_weight_by_hand():

@@ -5,21 +5,13 @@ from __future__ import annotations
 import json
 
 import pytest
+from learn_synth import TINY, toml_of
 
 from oipp_ctrl.cli import main
 from oipp_est.data.store import save_dataset
 from oipp_learn.checkpoint import load_checkpoint
 
-TINY_TOML = """
-max_future = 120
-batch_size = 16
-max_epochs = 2
-windows_per_epoch = 32
-val_windows = 16
-norm_windows = 256
-max_minutes = 0
-augment_copies = 1
-"""
+TINY_TOML = toml_of(TINY)
 
 
 def test_train_and_tsne_commands(flights, tmp_path, capsys):

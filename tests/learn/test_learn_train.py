@@ -8,7 +8,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
-from learn_synth import truth_observe
+from learn_synth import TINY, truth_observe
 
 from oipp_est.data.split import make_split
 from oipp_learn.checkpoint import load_checkpoint
@@ -18,9 +18,6 @@ from oipp_learn.physics import AeroConfig, AeroModel
 from oipp_learn.predictor import LearnedPredictor, load_predictor
 from oipp_learn.train import CONFIG_DIR, TrainConfig, epoch_batches, prepare_data, train_model
 from oipp_learn.windows import Normalizer, ThrowBank, WindowConfig
-
-TINY = TrainConfig(max_future=120, batch_size=16, max_epochs=2, windows_per_epoch=32, val_windows=16,
-                   norm_windows=256, max_minutes=0, augment_copies=1)
 
 
 @pytest.mark.parametrize("name", ["oipp-dpe", "oipp-nae", "residual"])

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 
 import numpy as np
 import pytest
-from learn_synth import drag_flight
+from learn_synth import TINY, drag_flight, toml_of
 
 from oipp_ctrl.cli import main
 from oipp_ctrl.registry import make_predictor
@@ -18,15 +19,7 @@ from oipp_learn.commands import TRAINABLE
 from oipp_learn.fusion import FusionPredictor
 from oipp_learn.models import MODEL_SPECS
 
-TINY_TOML = """max_future = 120
-batch_size = 16
-max_epochs = 1
-windows_per_epoch = 16
-val_windows = 8
-norm_windows = 256
-augment_copies = 1
-fusion_groups = 2
-"""
+TINY_TOML = toml_of(replace(TINY, max_epochs=1, windows_per_epoch=16, val_windows=8, fusion_groups=2))
 
 
 @pytest.fixture(scope="module")
