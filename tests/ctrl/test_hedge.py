@@ -4,7 +4,6 @@ point MPC, the scenario tree's structure, failures and bad inputs, configuration
 from __future__ import annotations
 
 import copy
-from types import SimpleNamespace
 
 import numpy as np
 import osqp
@@ -15,6 +14,7 @@ from oipp_ctrl.interface import ControlInput
 from oipp_ctrl.mpc import MPCConfig, MPCController
 from oipp_ctrl.protocol import CONTROLLERS, load_protocol, make_controller
 from oipp_ctrl.robot import Robot, RobotConfig
+from tests.ctrl.solver_proxy import SolverProxy
 
 PAPER = RobotConfig()
 QUADRUPED = RobotConfig(accel_limit=4.0, latency=0.03)
@@ -243,26 +243,6 @@ def test_a_short_mixture_fills_the_slots_without_changing_it():
 
 
 # -- failures and bad inputs ----------------------------------------------------------------
-class _SolverProxy:
-    """OSQP's solver as the controller drives it, reporting another status and/or solution."""
-
-    def __init__(self, qp, status=None, x=None):
-        self._qp, self._status, self._x = qp, status, x
-
-    def __getattr__(self, name):
-        return getattr(self._qp, name)
-
-    @property
-    def info(self):
-        info = self._qp.info
-        return info if self._status is None else SimpleNamespace(status_val=self._status, iter=info.iter)
-
-    @property
-    def solution(self):
-        sol = self._qp.solution
-        return sol if self._x is None else SimpleNamespace(x=self._x, y=sol.y)
-
-
 @pytest.mark.parametrize("failure", ["max_iter", "nan"])
 @pytest.mark.parametrize("has_plan", [False, True])
 def test_solver_failure_gives_a_finite_safe_command_and_is_counted(failure, has_plan):
@@ -275,7 +255,7 @@ def test_solver_failure_gives_a_finite_safe_command_and_is_counted(failure, has_
     plan, first_solver = ctrl.plan(0), ctrl._solver
     bad_x = np.full(ctrl.n_var, np.nan) if failure == "nan" else None
     status = osqp.SolverStatus.OSQP_MAX_ITER_REACHED if failure == "max_iter" else osqp.SolverStatus.OSQP_SOLVED
-    ctrl._qp = _SolverProxy(ctrl._qp, status=status, x=bad_x)
+    ctrl._qp = SolverProxy(ctrl._qp, status=status, x=bad_x)
     v0 = robot.preview_velocities()[-1, 0]
     u = ctrl.command(_inp(robot, target, 0.6 - QUADRUPED.dt, cov))
     assert ctrl.fallbacks == 1
@@ -288,7 +268,7 @@ def test_solver_failure_gives_a_finite_safe_command_and_is_counted(failure, has_
         np.testing.assert_array_equal(ctrl.plan(0), np.vstack([plan[1:], plan[-1:]]))
         np.testing.assert_allclose(u[0], plan[1], atol=QUADRUPED.max_dv)
     robot.step(u)
-    if isinstance(ctrl._qp, _SolverProxy):
+    if isinstance(ctrl._qp, SolverProxy):
         ctrl._qp = ctrl._qp._qp
     u = ctrl.command(_inp(robot, target, 0.6 - 2 * QUADRUPED.dt, cov))  # the real solver again
     assert ctrl.fallbacks == 1 and np.isfinite(u).all()

@@ -7,7 +7,6 @@ import os
 import signal
 import threading
 import time
-from types import SimpleNamespace
 
 import numpy as np
 import osqp
@@ -19,6 +18,7 @@ import oipp_ctrl.mpc as mpc_module
 from oipp_ctrl.interface import ControlInput
 from oipp_ctrl.mpc import MPCConfig, MPCController
 from oipp_ctrl.robot import Robot, RobotConfig, saturate_norm
+from tests.ctrl.solver_proxy import SolverProxy
 
 PAPER = RobotConfig()
 QUADRUPED = RobotConfig(accel_limit=4.0, latency=0.03)
@@ -106,28 +106,6 @@ def test_on_target_at_impact_time_with_delay_and_accel_limit(t_go):
     assert np.linalg.norm(positions[-1] - target) < 0.005  # millimetre task accuracy (measured ~1 mm)
 
 
-class _SolverProxy:
-    """OSQP's solver as the controller drives it, reporting another status and/or solution."""
-
-    def __init__(self, qp, status=None, x=None):
-        self._qp, self._status, self._x = qp, status, x
-
-    def __getattr__(self, name):
-        return getattr(self._qp, name)
-
-    @property
-    def info(self):
-        info = self._qp.info
-        if self._status is None:
-            return info
-        return SimpleNamespace(status_val=self._status, iter=info.iter, solve_time=info.solve_time)
-
-    @property
-    def solution(self):
-        sol = self._qp.solution
-        return sol if self._x is None else SimpleNamespace(x=self._x, y=sol.y)
-
-
 def test_solver_failure_falls_back_to_shifted_plan():
     ctrl = MPCController(MPCConfig(), PAPER)
     robot = Robot(PAPER, np.zeros((1, 2)))
@@ -135,7 +113,7 @@ def test_solver_failure_falls_back_to_shifted_plan():
     ctrl.reset(1)
     robot.step(ctrl.command(_inp(robot, target, 0.5)))
     planned_u = ctrl.plan(0)
-    ctrl._qp = _SolverProxy(ctrl._qp, status=osqp.SolverStatus.OSQP_MAX_ITER_REACHED)
+    ctrl._qp = SolverProxy(ctrl._qp, status=osqp.SolverStatus.OSQP_MAX_ITER_REACHED)
     u = ctrl.command(_inp(robot, target, 0.5 - PAPER.dt))
     assert ctrl.fallbacks == 1
     np.testing.assert_allclose(u[0], planned_u[1])
@@ -151,7 +129,7 @@ def test_non_finite_solution_never_reaches_the_warm_start(has_plan):
         robot.step(ctrl.command(_inp(robot, target, 0.5)))
     plan = ctrl.plan(0)
     first_solver = ctrl._solver
-    ctrl._qp = _SolverProxy(ctrl._qp, status=osqp.SolverStatus.OSQP_SOLVED, x=np.full(ctrl.n_var, np.nan))
+    ctrl._qp = SolverProxy(ctrl._qp, status=osqp.SolverStatus.OSQP_SOLVED, x=np.full(ctrl.n_var, np.nan))
     v0 = robot.preview_velocities()[-1, 0]
     u = ctrl.command(_inp(robot, target, 0.5 - QUADRUPED.dt))
     assert ctrl.fallbacks == 1
