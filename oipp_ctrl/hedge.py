@@ -94,13 +94,11 @@ from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
-import osqp
 
 from oipp_ctrl.interface import ControlInput
 from oipp_ctrl.mpc import (
     MPCConfig,
     MPCController,
-    _extension_solver,
     _shift_plan,
     _to_csc,
     _valid_cov,
@@ -342,23 +340,6 @@ class HedgeController(MPCController):
         sel = np.zeros(n)
         sel[node - 1] = 1.0
         return np.concatenate([w_pos, w_vel, sel])
-
-    def _setup_solver(self) -> None:
-        """A fresh OSQP (no iterate, initial step size); the weights are loaded at the next solve."""
-        cfg = self.config
-        self._solver = osqp.OSQP()
-        self._solver.setup(
-            self._P_setup, np.zeros(self.n_var), self._A, self._lower, self._upper,
-            verbose=False, eps_abs=cfg.eps_abs, eps_rel=cfg.eps_rel, max_iter=cfg.max_iter,
-            polishing=False, warm_starting=True, check_termination=cfg.check_termination,
-            scaling=cfg.scaling, rho=cfg.rho, sigma=cfg.sigma, alpha=cfg.alpha,
-            adaptive_rho_interval=cfg.adaptive_rho_interval,
-        )
-        self._qp = _extension_solver(self._solver)
-        self._dirty = False
-        self._cold_x, self._cold_y = np.zeros(self.n_var), np.zeros(self.n_con)
-        self._weights_key: tuple | None = None
-        self._last_solved = -1
 
     def _load(self, node: int, weights: np.ndarray, key: tuple) -> None:
         """Give OSQP the Hessian for an impact node and scenario weights; keep the linear term's gain."""
