@@ -13,7 +13,8 @@ import warnings
 import numpy as np
 
 from oipp_est.consistency import nis_plot
-from oipp_est.data.loaders import DEFAULT_PLANE_HEIGHT, load
+from oipp_est.data.formats import plane_height
+from oipp_est.data.loaders import load
 from oipp_est.ekf import EKFConfig
 from oipp_est.ekf_batch import run_filter_batch
 
@@ -29,7 +30,7 @@ def main() -> None:
     args = ap.parse_args()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        ds = load(args.data, args.format, plane_height=DEFAULT_PLANE_HEIGHT[args.format]).dataset
+        ds = load(args.data, args.format, plane_height=plane_height(args.format)).dataset
     cfg = EKFConfig.preset(args.preset)
     runs = {}
     for name, trajs in ds.by_object().items():

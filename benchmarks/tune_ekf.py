@@ -18,7 +18,8 @@ import warnings
 import numpy as np
 
 from oipp_est.baselines.physics import PhysicsConfig, PhysicsPredictor
-from oipp_est.data.loaders import DEFAULT_PLANE_HEIGHT, load
+from oipp_est.data.formats import plane_height
+from oipp_est.data.loaders import load
 from oipp_est.data.split import make_split, subset
 from oipp_est.ekf import EKFConfig, observe_many
 from oipp_est.impact import trajectory_impact
@@ -64,7 +65,7 @@ def main() -> None:
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
-    h = DEFAULT_PLANE_HEIGHT[args.format]
+    h = plane_height(args.format)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         ds = load(args.data, args.format, plane_height=h).dataset

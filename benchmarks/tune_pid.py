@@ -29,7 +29,8 @@ from oipp_ctrl.pid import PIDConfig, PIDController
 from oipp_ctrl.protocol import load_protocol
 from oipp_ctrl.registry import make_predictor
 from oipp_ctrl.robot import RobotConfig
-from oipp_est.data.loaders import DEFAULT_PLANE_HEIGHT, load
+from oipp_est.data.formats import plane_height
+from oipp_est.data.loaders import load
 from oipp_est.data.split import make_split, subset
 from oipp_est.ekf import EKFConfig, observe_many
 
@@ -75,7 +76,7 @@ def main() -> None:
     robot = RobotConfig(**rob)
     cat = {k: v for k, v in protocol["catch"].items() if k != "objects_per_group"}
     cat["trials_per_object"] = args.trials
-    config = CatchConfig(**cat, plane_height=DEFAULT_PLANE_HEIGHT[args.format], seed=args.seed)
+    config = CatchConfig(**cat, plane_height=plane_height(args.format), seed=args.seed)
     cases, trajs = _cases(args, config)
     ekf = EKFConfig.preset("sim" if args.format == "sim" else "real")
     preds = predict_cases(make_predictor("ekf-physics", ekf=ekf), cases, observe_many(trajs, ekf), config.plane_height)

@@ -33,6 +33,7 @@ import numpy as np
 
 from oipp_ctrl.interface import ControlInput, Controller
 from oipp_ctrl.robot import Robot, RobotConfig, reachable
+from oipp_est.data.formats import PAPER_PLANE_HEIGHT
 from oipp_est.impact import trajectory_impact
 from oipp_est.types import DT, Observation, Predictor, Trajectory
 
@@ -49,7 +50,7 @@ class CatchConfig:
     """Trials per object (paper: 100)."""
     start_radius: float = 0.3
     """Radius of the start disc around the true impact, m (paper 0.3; quadruped 1.0)."""
-    plane_height: float = 0.63
+    plane_height: float = PAPER_PLANE_HEIGHT
     """Catching plane height h, m."""
     seed: int = 0
     """Seed of the start positions."""

@@ -27,66 +27,14 @@ Architectures (hidden size 128 everywhere, paper Sec. IV-C and Appendix B)
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
 
 import torch
 from torch import nn
 
 from oipp_est.types import DT, STATE_DIM
 from oipp_learn.physics import AeroModel
+from oipp_learn.specs import ENCODERS, HEADS, MODEL_SPECS, ModelSpec  # noqa: F401 (re-exported)
 from oipp_learn.windows import Normalizer
-
-ENCODERS = ("fc", "lstm", "transformer")
-HEADS = ("nae", "oipp-nae", "dpe", "residual")
-
-
-@dataclass(frozen=True)
-class ModelSpec:
-    """Architecture of one learned predictor."""
-
-    name: str
-    """Model name, e.g. ``"oipp-nae"``."""
-    encoder: str
-    """Encoder E: ``"fc"``, ``"lstm"`` or ``"transformer"``."""
-    head: str
-    """Predictor type: ``"nae"`` (Yu et al.), ``"oipp-nae"``, ``"dpe"`` or ``"residual"``."""
-    hidden: int = 128
-    """Width of every hidden layer, units."""
-    core_layers: int = 2
-    """Layers of the core LSTM."""
-    tf_layers: int = 1
-    """Transformer encoder layers (``transformer`` encoder only)."""
-    tf_heads: int = 4
-    """Attention heads (``transformer`` encoder only)."""
-    tf_ff: int = 256
-    """Feed-forward width of the Transformer layers, units."""
-
-    def __post_init__(self) -> None:
-        if self.encoder not in ENCODERS:
-            raise ValueError(f"unknown encoder {self.encoder!r}; known: {ENCODERS}")
-        if self.head not in HEADS:
-            raise ValueError(f"unknown head {self.head!r}; known: {HEADS}")
-
-    @property
-    def kind(self) -> str:
-        """``"rollout"`` (impact from a predicted path) or ``"direct"`` (DPE-type)."""
-        return "direct" if self.head == "dpe" else "rollout"
-
-    def to_dict(self) -> dict:
-        """Plain dict for a checkpoint."""
-        return asdict(self)
-
-
-MODEL_SPECS: dict[str, ModelSpec] = {
-    "nae": ModelSpec("nae", "fc", "nae"),
-    "dpe": ModelSpec("dpe", "fc", "dpe"),
-    "oipp-nae": ModelSpec("oipp-nae", "lstm", "oipp-nae"),
-    "oipp-dpe": ModelSpec("oipp-dpe", "lstm", "dpe"),
-    "oipp-nae-fc": ModelSpec("oipp-nae-fc", "fc", "oipp-nae"),
-    "oipp-nae-tr": ModelSpec("oipp-nae-tr", "transformer", "oipp-nae"),
-    "residual": ModelSpec("residual", "lstm", "residual"),
-}
-"""The seven shipped models by name."""
 
 
 class PositionalEncoding(nn.Module):

@@ -35,6 +35,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from oipp_est.data.formats import PAPER_PLANE_HEIGHT
 from oipp_est.impact import trajectory_impact
 from oipp_est.types import STATE_DIM, DataError, Observation, Trajectory
 
@@ -45,7 +46,7 @@ class WindowConfig:
 
     history: int = 15
     """Samples in the history window (the paper's T + 1 inputs s_{t-T..t}), count."""
-    plane_height: float = 0.63
+    plane_height: float = PAPER_PLANE_HEIGHT
     """Height h of the catching plane, m."""
     max_future: int = 200
     """Longest future stored per window and longest rollout at prediction, steps (1/120 s)."""

@@ -16,7 +16,7 @@ import pytest
 
 from oipp_ctrl import cli
 from oipp_ctrl.cli import build_parser, main
-from oipp_est.data import commands as data_commands
+from oipp_ctrl.cli import data as data_commands
 from oipp_est.types import CheckpointError, DataError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -126,18 +126,22 @@ def _user_errors():
     from oipp_ctrl.runtime.transport import TransportError
     from oipp_est.world.settings import WorldConfigError
 
+    data, usage = 1, 2
     return [
-        (DataError("throws/ball_0.csv: row 3: NaN or infinite position"), "throws/ball_0.csv: row 3: NaN or infinite"),
-        (CheckpointError("m.pt: format version 9"), "m.pt: format version 9"),
-        (WorldConfigError("w.toml [sensor]: unknown key(s) ['noise']"), "w.toml [sensor]: unknown key(s)"),
-        (UnknownPredictorError("unknown predictor 'gpt'"), "unknown predictor 'gpt'"),
-        (TransportError("port 5005 in use"), "port 5005 in use"),
-        (_toml_error(), "Invalid value (at end of document)"),
-        (FileNotFoundError(errno.ENOENT, "No such file or directory", "a.toml"), "a.toml: No such file or directory"),
-        (IsADirectoryError(errno.EISDIR, "Is a directory", "out"), "out: Is a directory"),
-        (PermissionError(errno.EACCES, "Permission denied", "/x"), "/x: Permission denied"),
-        (SystemExit("give --format once"), "give --format once"),
-        (DataError("first line\n  second line"), "first line; second line"),
+        (DataError("throws/ball_0.csv: row 3: NaN or infinite position"), "throws/ball_0.csv: row 3: NaN or infinite",
+         data),
+        (CheckpointError("m.pt: format version 9"), "m.pt: format version 9", data),
+        (WorldConfigError("w.toml [sensor]: unknown key(s) ['noise']"), "w.toml [sensor]: unknown key(s)", data),
+        (UnknownPredictorError("unknown predictor 'gpt'"), "unknown predictor 'gpt'", usage),
+        (TransportError("port 5005 in use"), "port 5005 in use", usage),
+        (_toml_error(), "Invalid value (at end of document)", data),
+        (FileNotFoundError(errno.ENOENT, "No such file or directory", "a.toml"), "a.toml: No such file or directory",
+         data),
+        (IsADirectoryError(errno.EISDIR, "Is a directory", "out"), "out: Is a directory", data),
+        (PermissionError(errno.EACCES, "Permission denied", "/x"), "/x: Permission denied", data),
+        (FileExistsError("out.json exists (--json); pass --force"), "out.json exists (--json)", usage),
+        (SystemExit("give --format once"), "give --format once", usage),
+        (DataError("first line\n  second line"), "first line; second line", data),
     ]
 
 
@@ -155,17 +159,17 @@ def raising(monkeypatch):
     return arrange
 
 
-def test_user_errors_print_one_line_and_exit_2(raising, capsys):
-    for exc, message in _user_errors():
+def test_user_errors_print_one_line_and_exit_1_for_input_2_for_usage(raising, capsys):
+    for exc, message, code in _user_errors():
         raising(exc)
-        assert main(["data", "summary", "--format", "sim"]) == 2, repr(exc)
+        assert main(["data", "summary", "--format", "sim"]) == code, repr(exc)
         err = capsys.readouterr().err
         assert err.startswith(f"oipp data summary: error: {message}"), err
         assert err.count("\n") == 1 and "Traceback" not in err
 
 
 def test_every_listed_user_error_is_an_exception_class():
-    for qualified in cli.USER_ERRORS:
+    for qualified in cli.DATA_ERRORS + cli.USAGE_ERRORS:
         module, _, name = qualified.rpartition(".")
         assert issubclass(getattr(import_module(module), name), Exception), qualified
     assert set(cli.user_error_types()) >= {DataError, CheckpointError, FileNotFoundError, tomllib.TOMLDecodeError}
@@ -213,7 +217,7 @@ def test_debug_flag_and_environment_reraise(raising, monkeypatch):
 def test_console_script_reports_a_bad_folder_in_one_line(tmp_path):
     missing = tmp_path / "nope"
     done = _run("-m", "oipp_ctrl", "data", "summary", str(missing), "--format", "oipp-csv")
-    assert done.returncode == 2
+    assert done.returncode == 1 and "Traceback" not in done.stderr
     assert done.stderr == f"oipp data summary: error: {missing}: not a folder\n"
     debug = _run("-m", "oipp_ctrl", "data", "summary", str(missing), "--format", "oipp-csv", OIPP_DEBUG="1")
     assert debug.returncode == 1

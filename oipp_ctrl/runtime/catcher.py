@@ -51,6 +51,7 @@ import numpy as np
 
 from oipp_ctrl.interface import ControlInput, Controller
 from oipp_ctrl.robot import Robot, RobotConfig, next_velocity, saturate_norm
+from oipp_est.data.formats import PAPER_PLANE_HEIGHT
 from oipp_est.ekf import EKFConfig
 from oipp_est.ekf_online import OnlineEKF, Posterior
 from oipp_est.online import OnlinePredictor, online_form
@@ -64,7 +65,7 @@ IDLE, TRACKING, CATCHING, DONE = "idle", "tracking", "catching", "done"
 class CatcherConfig:
     """What the catcher needs beyond the predictor, the controller and the robot."""
 
-    plane_height: float = 0.63
+    plane_height: float = PAPER_PLANE_HEIGHT
     """Catching plane z = h, m."""
     history: int = 15
     """Samples before the first prediction (the offline protocol's T)."""
@@ -171,7 +172,7 @@ class Catcher:
 
     @classmethod
     def from_names(cls, predictor: str, controller: str, protocol: str | dict = "paper", *,
-                   plane_height: float = 0.63, checkpoints: dict[str, str] | None = None,
+                   plane_height: float = PAPER_PLANE_HEIGHT, checkpoints: dict[str, str] | None = None,
                    ekf: EKFConfig | None = None, train=None, val=None, seed: int = 0,
                    **config) -> Catcher:
         """A catcher from a protocol (name, TOML path or loaded dict), a predictor and a controller name.

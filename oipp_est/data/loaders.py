@@ -34,15 +34,9 @@ from pathlib import Path
 
 import numpy as np
 
+from oipp_est.data.formats import format_profile
 from oipp_est.impact import crossing_index
 from oipp_est.types import DT, DataError, Dataset, Trajectory
-
-FORMATS = ("oipp-csv", "nae-npz", "oipp", "sim")
-DEFAULT_UP_AXIS = {"oipp-csv": "y", "nae-npz": "y", "oipp": "z", "sim": "z"}
-DEFAULT_PLANE_HEIGHT = {"oipp-csv": 0.63, "nae-npz": 1.5, "oipp": 0.63, "sim": 0.63}
-"""Catching plane per format, m: 0.63 m for OIPP data and the simulator; 1.5 m for the NAE
-recordings, whose trimmed throws end at a median height of 1.3 m (of the 422 recordings in the
-shared data, a 1.0 m plane keeps 64 and 1.5 m keeps 315)."""
 
 MIN_SAMPLES = 15
 """Fewest samples a throw may have: one history of T = 15 samples."""
@@ -256,20 +250,18 @@ def load(path: str | Path | None, fmt: str, up_axis: str | None = None, plane_he
     path : str, Path or None
         Dataset folder (unused for ``"sim"``).
     fmt : str
-        One of :data:`FORMATS`.
+        One of :data:`oipp_est.data.formats.FORMATS`.
     up_axis : {"y", "z"} or None
-        Vertical axis of the files; default per format (:data:`DEFAULT_UP_AXIS`).
+        Vertical axis of the files; default per format (:mod:`oipp_est.data.formats`).
     plane_height : float or None
         When given, throws that never cross z = h descending are excluded (with a warning).
     min_samples : int
         Fewest samples a throw may have; shorter files raise :class:`DataError`.
     """
-    if fmt not in FORMATS:
-        raise DataError(f"unknown format {fmt!r}; choose one of {FORMATS}")
-    up = up_axis or DEFAULT_UP_AXIS[fmt]
+    up = up_axis or format_profile(fmt).up_axis
     if up not in ("y", "z"):
         raise DataError(f"up_axis must be 'y' or 'z', got {up!r}")
-    if path is None and fmt != "sim":
+    if path is None and format_profile(fmt).needs_folder:
         raise DataError(f"format {fmt!r} needs a dataset folder (only 'sim' is built in)")
     if fmt == "sim":
         from oipp_est.world.builtin import load_builtin

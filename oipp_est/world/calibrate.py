@@ -18,12 +18,13 @@ from pathlib import Path
 import numpy as np
 
 from oipp_est.data.analysis import object_stats
+from oipp_est.data.formats import PAPER_PLANE_HEIGHT
 from oipp_est.types import Dataset
 
 FEATURES = ("pds_mean", "vertical_accel", "flight_time", "travel")
 """Statistics compared real vs simulated (ObjectStats field names)."""
 
-PLANE_HEIGHT = 0.63
+PLANE_HEIGHT = PAPER_PLANE_HEIGHT
 """Catching plane used to exclude incomplete real throws, m."""
 
 HIGH_PDS = 0.25

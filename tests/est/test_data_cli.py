@@ -56,7 +56,7 @@ def test_summary_and_analyze_of_the_simulator_need_no_folder(monkeypatch, tmp_pa
 
 
 def test_analyze_pairs_formats_with_folders():
-    from oipp_est.data.commands import dataset_pairs
+    from oipp_ctrl.cli.data import dataset_pairs
 
     assert dataset_pairs(["a", "b"], ["oipp-csv"]) == [("a", "oipp-csv"), ("b", "oipp-csv")]
     assert dataset_pairs([], ["sim"]) == [(None, "sim")]
@@ -70,7 +70,7 @@ def test_data_commands_report_a_bad_file_in_one_line(tmp_path, capsys):
     bad = tmp_path / "ball" / "ball_0.csv"
     bad.parent.mkdir()
     bad.write_text("".join(f"{i / 120},0.0,1.5,{1e9 if i == 7 else 0.0}\n" for i in range(30)))
-    assert main(["data", "summary", str(tmp_path), "--format", "oipp-csv"]) == 2
+    assert main(["data", "summary", str(tmp_path), "--format", "oipp-csv"]) == 1  # an input error
     err = capsys.readouterr().err
     assert err == f"oipp data summary: error: {bad}: row 7: coordinate beyond 100 m in [0.0, 1.5, 1000000000.0] " \
                   "(positions must be in metres)\n"

@@ -32,7 +32,7 @@ def test_generate_rejects_unknown_config_keys(tmp_path, capsys):
     bad = tmp_path / "bad.toml"
     bad.write_text("[sensor]\nnoise = 1\n")
     assert main(["world", "generate", "--out", str(tmp_path / "x"), "--config", str(bad),
-                 "--throws-per-object", "1"]) == 2
+                 "--throws-per-object", "1"]) == 1  # an input error
     assert "unknown key(s) ['noise']" in capsys.readouterr().err
 
 

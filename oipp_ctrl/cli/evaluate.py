@@ -17,85 +17,23 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import time
-import warnings
 from pathlib import Path
 
 import numpy as np
 
-from oipp_est.data.loaders import DEFAULT_PLANE_HEIGHT, FORMATS
+from oipp_ctrl.cli.common import (
+    add_checkpoint_flag,
+    load_reporting_exclusions,
+    name_list,
+    names,
+    parse_checkpoints,
+    parse_ks,
+    positive_int,
+)
+from oipp_est.data.formats import FORMATS, ekf_config, format_profile, plane_height
 
 # the predictors, the filter and the evaluation (scipy, casadi, sklearn, matplotlib) are imported
 # by run() only, so that ``oipp --help`` does not load them
-
-
-def _names(text: str | None) -> tuple[str, ...] | None:
-    if text is None:
-        return None
-    return tuple(s.strip() for s in text.split(",") if s.strip())
-
-
-def parse_ks(text: str) -> tuple[int, ...]:
-    """``"60,30,10"`` or ranges ``"1:80"`` / ``"5:80:5"`` (inclusive), comma-separated."""
-    ks: list[int] = []
-    for part in text.split(","):
-        part = part.strip()
-        if ":" in part:
-            bits = [int(b) for b in part.split(":")]
-            lo, hi, step = bits[0], bits[1], bits[2] if len(bits) > 2 else 1
-            if step < 1:
-                raise argparse.ArgumentTypeError(f"--ks range step must be >= 1, got {part!r}")
-            ks.extend(range(lo, hi + 1, step))
-        elif part:
-            ks.append(int(part))
-    if not ks or min(ks) < 1:
-        raise argparse.ArgumentTypeError(f"--ks needs positive steps to impact, got {text!r}")
-    return tuple(sorted(set(ks)))
-
-
-def name_list(text: str) -> str:
-    """An argparse type: a comma-separated list with at least one name (returned as given)."""
-    if not any(part.strip() for part in text.split(",")):
-        raise argparse.ArgumentTypeError(f"expected one or more comma-separated names, got {text!r}")
-    return text
-
-
-def positive_int(text: str) -> int:
-    """An argparse type: an integer >= 1."""
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
-    return value
-
-
-def count(text: str) -> int:
-    """An argparse type: an integer >= 0."""
-    value = int(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 0, got {text!r}")
-    return value
-
-
-def load_reporting_exclusions(data, fmt: str, plane_height: float):
-    """``oipp_est.data.loaders.load`` with each excluded throw printed as one line (not warned)."""
-    from oipp_est.data.loaders import load
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # the exclusions are printed below and kept in the JSON
-        loaded = load(data, fmt, plane_height=plane_height)
-    for label, reason in loaded.excluded:
-        print(f"excluded {label}: {reason}")
-    return loaded
-
-
-def parse_checkpoints(items: list[str]) -> dict[str, str]:
-    """``--checkpoint NAME=PATH`` arguments as a name -> path mapping."""
-    out = {}
-    for item in items:
-        name, sep, path = item.partition("=")
-        if not sep or not name or not path:
-            raise argparse.ArgumentTypeError(f"--checkpoint expects NAME=PATH, got {item!r}")
-        out[name] = path
-    return out
 
 
 def register(subparsers) -> None:
@@ -105,10 +43,9 @@ def register(subparsers) -> None:
     p.add_argument("--data", default=None, help="dataset folder (unused for --format sim)")
     p.add_argument("--format", required=True, choices=FORMATS)
     p.add_argument("--predictors", type=name_list, default="newton,svr,ekf-physics", help="comma-separated names")
-    p.add_argument("--checkpoint", action="append", default=[], metavar="NAME=PATH",
-                   help="checkpoint of a learned predictor (repeatable)")
+    add_checkpoint_flag(p)
     p.add_argument("--plane-height", type=float, default=None,
-                   help="catching plane z = h, m (default 0.63; 1.5 for nae-npz)")
+                   help="catching plane z = h, m (default: the format's, 0.63 or 1.5 for nae-npz)")
     p.add_argument("--seen", default=None, help="seen objects A,B (default: the documented split; '' for none)")
     p.add_argument("--unseen", default=None, help="unseen objects C,D or 'all' (all objects not seen)")
     p.add_argument("--ks", type=parse_ks, default=None,
@@ -126,26 +63,25 @@ def run(args: argparse.Namespace) -> int:
     """Execute ``oipp evaluate``."""
     from oipp_ctrl.registry import make_predictor
     from oipp_est.data.split import augment, describe_split, make_split, subset
-    from oipp_est.ekf import EKFConfig
     from oipp_est.evaluation import DEFAULT_KS, EvalConfig, coverage_table, evaluate, plot, table, validation_queries
 
     start = time.perf_counter()
-    h = DEFAULT_PLANE_HEIGHT[args.format] if args.plane_height is None else args.plane_height
+    h = plane_height(args.format, args.plane_height)
     loaded = load_reporting_exclusions(args.data, args.format, h)
     ds = loaded.dataset
-    seen, unseen = _names(args.seen), _names(args.unseen)
+    seen, unseen = names(args.seen), names(args.unseen)
     split = make_split(ds, seen, unseen, seed=args.seed)
     print(describe_split(ds, split, seen, unseen))
-    names = _names(args.predictors) or ()
+    chosen = names(args.predictors) or ()
     checkpoints = parse_checkpoints(args.checkpoint)
     train = val = None
-    if "svr" in names:
+    if "svr" in chosen:
         train = augment(subset(ds, split, "train", "seen"), rng=args.seed)
         val = subset(ds, split, "val", "seen")
-    preset = args.ekf_preset or ("sim" if args.format == "sim" else "real")
-    ekf = EKFConfig.preset(preset)
+    preset = args.ekf_preset or format_profile(args.format).ekf_preset
+    ekf = ekf_config(args.format, preset)
     predictors = {n: make_predictor(n, train=train, val=val, checkpoints=checkpoints, seed=args.seed, ekf=ekf)
-                  for n in names}
+                  for n in chosen}
     groups = {"seen": list(subset(ds, split, "test", "seen")), "unseen": list(subset(ds, split, "test", "unseen"))}
     groups = {g: trs for g, trs in groups.items() if trs}
     config = EvalConfig(plane_height=h, ks=tuple(args.ks or DEFAULT_KS), history=args.history)
@@ -154,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
         print("no validation throws of seen objects: coverage only for predictors with their own covariance")
     result = evaluate(predictors, groups, config, ekf, calibration=calib)
     result["config"] = {
-        "data": args.data, "format": args.format, "plane_height": h, "predictors": list(names),
+        "data": args.data, "format": args.format, "plane_height": h, "predictors": list(chosen),
         "checkpoints": checkpoints, "seen": list(split.seen), "unseen": list(split.unseen),
         "ks": list(config.ks), "history": config.history, "seed": args.seed,
         "ekf_preset": preset, "ekf": dataclasses.asdict(ekf),

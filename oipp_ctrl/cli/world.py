@@ -6,16 +6,10 @@ import argparse
 import json
 from pathlib import Path
 
+from oipp_ctrl.cli.common import positive_int
+
 DEFAULT_REAL = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "oipp-real"
 """Default real recordings: ``../shared/data/oipp-real`` beside the project root."""
-
-
-def _positive_int(text: str) -> int:
-    """An argparse type: an integer >= 1."""
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be at least 1, got {value}")
-    return value
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -25,7 +19,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     gen = wsub.add_parser("generate", help="simulate every catalogue object into a project-format folder")
     gen.add_argument("--out", type=Path, required=True, help="output dataset folder")
-    gen.add_argument("--throws-per-object", type=_positive_int, default=100, help="throws of each of the 20 objects")
+    gen.add_argument("--throws-per-object", type=positive_int, default=100, help="throws of each of the 20 objects")
     gen.add_argument("--seed", type=int, default=0, help="simulation seed")
     gen.add_argument("--config", type=Path, help="world TOML (default: the built-in defaults, configs/world.toml)")
     gen.set_defaults(func=run_generate)
@@ -34,7 +28,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     cal.add_argument("--json", type=Path, required=True, help="output JSON table")
     cal.add_argument("--real", type=Path, default=DEFAULT_REAL, help="real OIPP recordings folder")
     cal.add_argument("--plot-dir", type=Path, help="write overlay PNGs of real and simulated flights here")
-    cal.add_argument("--throws-per-object", type=_positive_int, default=100, help="simulated throws per object")
+    cal.add_argument("--throws-per-object", type=positive_int, default=100, help="simulated throws per object")
     cal.add_argument("--seed", type=int, default=0, help="simulation seed")
     cal.set_defaults(func=run_calibrate)
 

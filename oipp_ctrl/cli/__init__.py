@@ -7,7 +7,7 @@ the functions that run a command, so that building the parser (``oipp --help``) 
 
 Every parser of every command shares :class:`HelpFormatter` (defaults shown) and a one-line
 description. :func:`main` applies the error policy of ``docs/errors.md``: an expected user
-error prints one line ``oipp <command>: error: <message>`` and exits 2, an interrupt exits 130,
+error prints one line ``oipp <command>: error: <message>`` and exits 2 (usage) or 1 (input), an interrupt exits 130,
 anything else is a bug and keeps its traceback; ``--debug`` (or ``OIPP_DEBUG=1``) re-raises.
 """
 
@@ -22,42 +22,58 @@ import sys
 DESCRIPTION = "OIPP: impact-point prediction of thrown objects and catching control."
 """The one-line description of ``oipp --help``."""
 
-COMMAND_MODULES = (
-    "oipp_est.data.commands",  # oipp data summary|analyze
-    "oipp_est.world.commands",  # oipp world generate|calibrate
-    "oipp_ctrl.evaluate_command",  # oipp evaluate
-    "oipp_learn.commands",  # oipp train, oipp tsne
-    "oipp_ctrl.cv_command",  # oipp cv
-    "oipp_ctrl.commands",  # oipp catch, oipp loop
-    "oipp_ctrl.runtime.commands",  # oipp serve, oipp replay, oipp bench
-)
+COMMAND_MODULES = tuple(f"oipp_ctrl.cli.{name}" for name in (
+    "data",  # oipp data summary|analyze
+    "world",  # oipp world generate|calibrate
+    "evaluate",  # oipp evaluate
+    "train",  # oipp train
+    "tsne",  # oipp tsne
+    "cv",  # oipp cv
+    "catch",  # oipp catch
+    "loop",  # oipp loop
+    "serve",  # oipp serve
+    "replay",  # oipp replay
+    "bench",  # oipp bench tick
+))
+"""One module per command, in the order ``oipp --help`` lists them; each has ``register(subparsers)``."""
 
-EXIT_USER_ERROR = 2
-"""Exit status of a usage error (argparse's) and of every expected user error."""
+EXIT_USAGE_ERROR = 2
+"""Exit status of a usage error: argparse's, a flag value the command refuses, an output that exists."""
+
+EXIT_DATA_ERROR = 1
+"""Exit status of an input error: a file, recording, checkpoint or config that is missing or malformed.
+(A bug exits 1 too, but with Python's traceback instead of one line.)"""
 
 EXIT_INTERRUPTED = 130
 """Exit status after Ctrl-C (128 + SIGINT, as shells report it)."""
 
-PATH_ERRORS = (FileNotFoundError, FileExistsError, IsADirectoryError, NotADirectoryError, PermissionError)
-"""Operating-system errors about a path the user gave: user errors (so is ``tomllib.TOMLDecodeError``)."""
+PATH_ERRORS = (FileNotFoundError, IsADirectoryError, NotADirectoryError, PermissionError)
+"""Operating-system errors about an input path the user gave: data errors (so is ``tomllib.TOMLDecodeError``)."""
 
-USER_ERRORS = (
+DATA_ERRORS = (
     "oipp_est.types.DataError",
     "oipp_est.types.CheckpointError",
     "oipp_est.world.settings.WorldConfigError",
+)
+"""The project's own exceptions for bad input data, by ``module.Class``: exit :data:`EXIT_DATA_ERROR`."""
+
+USAGE_ERRORS = (
     "oipp_ctrl.registry.UnknownPredictorError",
     "oipp_ctrl.runtime.transport.TransportError",
 )
-"""The project's own exceptions for bad input, by ``module.Class``. They are looked up among the
-modules already imported when an error happens (an exception of a module that was never imported
-cannot have been raised), so that the dispatcher imports none of them up front."""
+"""The project's own exceptions for a bad flag value, by ``module.Class``: exit :data:`EXIT_USAGE_ERROR`
+(so is :class:`FileExistsError`, an output that exists without ``--force``).
+
+Both lists are looked up among the modules already imported when an error happens (an exception
+of a module that was never imported cannot have been raised), so that the dispatcher imports none
+of them up front."""
 
 DEBUG_ENV = "OIPP_DEBUG"
 """Environment variable that, set to 1, makes :func:`main` re-raise with the full traceback."""
 
-EPILOG = ("Run 'oipp COMMAND --help' for the options of a command. Exit status: 0 success; 2 usage or input "
-          "error (one line on stderr); 130 interrupted; 1 with a traceback: a bug. --debug or OIPP_DEBUG=1 shows "
-          "the traceback of every error (docs/errors.md).")
+EPILOG = ("Run 'oipp COMMAND --help' for the options of a command. Exit status: 0 success; 2 usage error; "
+          "1 input error (both one line on stderr); 130 interrupted; 1 with a traceback: a bug. --debug or "
+          "OIPP_DEBUG=1 shows the traceback of every error (docs/errors.md).")
 
 
 def one_line(text: str | None) -> str | None:
@@ -157,16 +173,30 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def user_error_types() -> tuple[type[BaseException], ...]:
-    """The exception classes that are user errors, among the modules imported so far."""
-    import tomllib
-
-    found: list[type[BaseException]] = [*PATH_ERRORS, tomllib.TOMLDecodeError]
-    for qualified in USER_ERRORS:
+def _imported(qualified_names: tuple[str, ...]) -> list[type[BaseException]]:
+    found = []
+    for qualified in qualified_names:
         module, _, cls = qualified.rpartition(".")
         if module in sys.modules:
             found.append(getattr(sys.modules[module], cls))
-    return tuple(found)
+    return found
+
+
+def data_error_types() -> tuple[type[BaseException], ...]:
+    """The exception classes that are input-data errors, among the modules imported so far."""
+    import tomllib
+
+    return (*PATH_ERRORS, tomllib.TOMLDecodeError, *_imported(DATA_ERRORS))
+
+
+def usage_error_types() -> tuple[type[BaseException], ...]:
+    """The exception classes that are usage errors, among the modules imported so far."""
+    return (FileExistsError, *_imported(USAGE_ERRORS))
+
+
+def user_error_types() -> tuple[type[BaseException], ...]:
+    """Every exception class that is a user error (usage or data), among the modules imported so far."""
+    return usage_error_types() + data_error_types()
 
 
 def error_message(exc: BaseException) -> str:
@@ -199,11 +229,12 @@ def refuse_clobbering(args: argparse.Namespace) -> None:
 def main(argv: list[str] | None = None) -> int:
     """Entry point: parse ``argv``, run the chosen command and return its exit status.
 
-    Usage errors exit through argparse (status 2). A user error (:data:`USER_ERRORS`,
-    :data:`PATH_ERRORS`, a TOML syntax error, ``SystemExit`` with a message) prints one line
-    ``oipp <command>: error: <message>`` to stderr and returns 2; Ctrl-C returns 130; any other
-    exception propagates with its traceback. With ``--debug`` or ``OIPP_DEBUG=1`` every
-    exception propagates.
+    Argparse's usage errors exit through argparse (status 2). A user error prints one line
+    ``oipp <command>: error: <message>`` to stderr and returns 2 for a usage error
+    (:data:`USAGE_ERRORS`, an existing output, ``SystemExit`` with a message) or 1 for an input
+    error (:data:`DATA_ERRORS`, :data:`PATH_ERRORS`, a TOML syntax error); Ctrl-C returns 130;
+    any other exception propagates with its traceback. With ``--debug`` or ``OIPP_DEBUG=1``
+    every exception propagates.
     """
     args = build_parser().parse_args(argv)
     try:
@@ -218,12 +249,12 @@ def main(argv: list[str] | None = None) -> int:
         if _debugging(args) or not isinstance(exc.code, str):
             raise
         print(f"{args._command}: error: {error_message(exc)}", file=sys.stderr)
-        return EXIT_USER_ERROR
+        return EXIT_USAGE_ERROR
     except Exception as exc:
         if _debugging(args) or not isinstance(exc, user_error_types()):
             raise
         print(f"{args._command}: error: {error_message(exc)}", file=sys.stderr)
-        return EXIT_USER_ERROR
+        return EXIT_USAGE_ERROR if isinstance(exc, usage_error_types()) else EXIT_DATA_ERROR
 
 
 if __name__ == "__main__":

@@ -8,7 +8,8 @@ import warnings
 from pathlib import Path
 
 from oipp_est.data.analysis import object_stats
-from oipp_est.data.loaders import DEFAULT_PLANE_HEIGHT, FORMATS, LoadResult, load
+from oipp_est.data.formats import FORMATS, plane_height
+from oipp_est.data.loaders import LoadResult, load
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -55,7 +56,7 @@ def _stats(result: LoadResult) -> dict[str, dict]:
 
 def run_summary(args: argparse.Namespace) -> int:
     """Print (and optionally write) the per-object summary of one dataset."""
-    h = DEFAULT_PLANE_HEIGHT[args.format] if args.plane_height is None else args.plane_height
+    h = plane_height(args.format, args.plane_height)
     result = _load(args.dir, args.format, h, args.up_axis)
     stats = _stats(result)
     print(f"{'object':<18}{'throws':>7}{'excl':>6}{'flight s':>10}{'travel m':>10}{'glitch':>8}{'PDS m':>8}")

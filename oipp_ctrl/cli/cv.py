@@ -29,17 +29,14 @@ from pathlib import Path
 
 import numpy as np
 
-from oipp_ctrl.evaluate_command import load_reporting_exclusions, name_list, parse_ks, positive_int
-from oipp_est.data.loaders import DEFAULT_PLANE_HEIGHT, FORMATS
+from oipp_ctrl.cli.common import load_reporting_exclusions, name_list, parse_ks, positive_int
+from oipp_ctrl.cli.common import names as name_tuple
+from oipp_est.data.formats import FORMATS, ekf_config, format_profile, plane_height
 
 # torch, casadi, sklearn, scipy and matplotlib are imported by run() only (``oipp --help`` stays fast)
 
 TABLE_KS = (60, 30, 10)
 """Steps to impact of the printed table."""
-
-
-def _names(text: str | None) -> tuple[str, ...]:
-    return tuple(s.strip() for s in (text or "").split(",") if s.strip())
 
 
 def register(subparsers) -> None:
@@ -179,13 +176,12 @@ def run(args: argparse.Namespace) -> int:
     from oipp_ctrl import registry
     from oipp_est.calibration import CalibratedPredictor
     from oipp_est.data.split import augment, subset
-    from oipp_est.ekf import EKFConfig
     from oipp_est.evaluation import DEFAULT_KS, EvalConfig, band_coverage, batch_errors, build_queries, predict_queries
     from oipp_learn import cv
     from oipp_learn.train import TrainConfig, default_observe, prepare_data, split_to_dict
 
     start = time.perf_counter()
-    names = _names(args.predictors)
+    names = name_tuple(args.predictors) or ()
     if not names:
         raise SystemExit("--predictors names no predictor")
     learned_names = set(registry.LEARNED_PREDICTORS)
@@ -198,7 +194,7 @@ def run(args: argparse.Namespace) -> int:
     ie_names = [n for n in names if n != "oracle"]
     if not ie_names:
         raise SystemExit("'oracle' is a catching reference only; name at least one predictor")
-    controllers = _names(args.controllers)
+    controllers = name_tuple(args.controllers) or ()
     protocol = robot = catch_cfg = None
     if args.catch:
         from oipp_ctrl.protocol import CONTROLLERS, catch_config, load_protocol, robot_config
@@ -207,7 +203,7 @@ def run(args: argparse.Namespace) -> int:
         if bad or not controllers:
             raise SystemExit(f"unknown controller(s) {bad or controllers}; choose from {CONTROLLERS}")
         protocol = load_protocol(args.catch)
-    h = DEFAULT_PLANE_HEIGHT[args.format] if args.plane_height is None else args.plane_height
+    h = plane_height(args.format, args.plane_height)
     cfg = dataclasses.replace(TrainConfig.named(args.config), plane_height=h)
     if args.catch:
         robot = robot_config(protocol)
@@ -217,8 +213,8 @@ def run(args: argparse.Namespace) -> int:
     folds = cv.make_folds(ds.objects, args.folds, args.seed)
     for f, objs in enumerate(folds):
         print(f"fold {f}: unseen {', '.join(objs)}")
-    preset = args.ekf_preset or ("sim" if args.format == "sim" else "real")
-    ekf = EKFConfig.preset(preset)
+    preset = args.ekf_preset or format_profile(args.format).ekf_preset
+    ekf = ekf_config(args.format, preset)
     eval_cfg = EvalConfig(plane_height=h, ks=tuple(args.ks or DEFAULT_KS), history=args.history)
     out_dir = Path(args.out_dir)
     cache = out_dir / "cache"
@@ -330,8 +326,8 @@ def run(args: argparse.Namespace) -> int:
 
     # phase 3: closed-loop catching of each fold's unseen objects
     if args.catch:
+        from oipp_ctrl.catch_table import NoCatchCasesError, catch_benchmark
         from oipp_ctrl.catching import bound_rates, success_rates
-        from oipp_ctrl.commands import NoCatchCasesError, catch_benchmark
 
         all_cases, all_starts, misses = [], [], {}
         per_fold, catch_names = {}, list(names)

@@ -1,0 +1,79 @@
+"""``oipp bench tick``: the online catcher's per-tick cost against a naive reference.
+
+Example::
+
+    oipp bench tick --predictors newton,ekf-physics,oipp-nae --controller mpc --protocol quadruped --json out/tick.json
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+
+from oipp_ctrl.cli.catcher_args import add_catcher_flags, load_data, svr_training
+from oipp_est.data.formats import ekf_config, plane_height
+
+
+def register(subparsers) -> None:
+    """Add the ``bench`` command group."""
+    p = subparsers.add_parser("bench", help="benchmarks of the online catcher")
+    sub = p.add_subparsers(dest="bench", required=True)
+    b = sub.add_parser("tick", help="per-tick cost of the online catcher against a naive reference")
+    add_catcher_flags(b)
+    b.add_argument("--predictors", default="newton,ekf-physics,oipp-nae", help="comma-separated predictor names")
+    b.add_argument("--throws", type=int, default=5, help="throws timed (default: %(default)s)")
+    b.add_argument("--naive-throws", type=int, default=1, help="throws of the naive reference (default: %(default)s)")
+    b.add_argument("--json", default=None, help="result file; its config goes beside it")
+    b.set_defaults(func=run_bench_tick)
+
+
+def run_bench_tick(args) -> int:
+    """The ``bench tick`` command."""
+    import torch
+
+    from oipp_ctrl.cli.common import parse_checkpoints
+    from oipp_ctrl.protocol import catch_config, load_protocol, make_controller, robot_config
+    from oipp_ctrl.registry import make_predictor
+    from oipp_ctrl.runtime.bench import bench_predictor, machine
+    from oipp_ctrl.runtime.catcher import CatcherConfig
+    from oipp_est.data.split import make_split, subset
+
+    torch.set_num_threads(1)
+    protocol = load_protocol(args.protocol)
+    robot = robot_config(protocol)
+    h = plane_height(args.format, args.plane_height)
+    catch, _ = catch_config(protocol, h, args.seed)
+    ekf = ekf_config(args.format)
+    ds = load_data(args, h)
+    split = make_split(ds, None, None, seed=args.seed)
+    test = [tr for tr in subset(ds, split, "test", "seen") if tr.copy_id == 0] or [tr for tr in ds if tr.copy_id == 0]
+    throws = [test[i] for i in np.linspace(0, len(test) - 1, min(args.throws, len(test))).round().astype(int)]
+    config = CatcherConfig(plane_height=h, history=catch.history, target_smoothing=catch.target_smoothing, ekf=ekf)
+    results = {}
+    for name in [s.strip() for s in args.predictors.split(",") if s.strip()]:
+        train = val = None
+        if name == "svr":
+            args.predictor = name
+            train, val = svr_training(args)
+        pred = make_predictor(name, train=train, val=val, checkpoints=parse_checkpoints(args.checkpoint),
+                              seed=args.seed, ekf=ekf)
+        stats = bench_predictor(name, pred, lambda: make_controller(args.controller, robot, protocol), robot, config,
+                                throws, args.naive_throws, args.seed)
+        results[name] = dataclasses.asdict(stats)
+        print(f"{name:12s} tick median {stats.median_ms:7.3f} ms  p99 {stats.p99_ms:7.3f} ms  "
+              f"(filter {stats.filter_ms:.3f}, predict {stats.predict_ms:.3f}, control {stats.control_ms:.3f})  "
+              f"naive {stats.reference_median_ms:8.2f} ms  x{stats.ratio:6.1f}  {'met' if stats.met else 'NOT met'}",
+              flush=True)
+    if args.json:
+        out = Path(args.json)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(results, indent=2))
+        run = {"machine": machine(), "protocol": args.protocol, "controller": args.controller, "format": args.format,
+               "data": args.data, "throws": [tr.label for tr in throws], "naive_throws": args.naive_throws,
+               "robot": dataclasses.asdict(robot), "catcher": dataclasses.asdict(config)}
+        out.with_suffix(".config.json").write_text(json.dumps(run, indent=2, default=str))
+    print(f"machine: {machine()}")
+    return 0

@@ -1,0 +1,97 @@
+"""The flags that describe a catcher and its transport, shared by ``oipp serve``, ``replay`` and ``bench``.
+
+Only argparse and the format profiles are imported up front (``oipp --help`` stays fast).
+"""
+
+from __future__ import annotations
+
+import argparse
+
+from oipp_est.data.formats import FORMATS, ekf_config, format_profile, plane_height
+
+DEFAULT_FORMAT = "sim"
+"""Dataset format whose filter preset and plane height a catcher uses unless told otherwise."""
+
+
+def add_catcher_flags(p: argparse.ArgumentParser) -> None:
+
+    p.add_argument("--protocol", default="quadruped", help="paper | quadruped | path to a TOML (default: %(default)s)")
+    p.add_argument("--predictor", default="ekf-physics", help="predictor name (default: %(default)s)")
+    p.add_argument("--checkpoint", action="append", default=[], metavar="NAME=PATH",
+                   help="checkpoint of a learned predictor (repeatable)")
+    p.add_argument("--controller", default="mpc", help="pid | pid-paper | p | mpc (default: %(default)s)")
+    p.add_argument("--format", default=DEFAULT_FORMAT, choices=FORMATS,
+                   help="data format: sets the filter preset and the plane (default: %(default)s)")
+    p.add_argument("--data", default=None,
+                   help="dataset folder: the throws replayed, the SVR's training throws (unused for --format sim)")
+    p.add_argument("--plane-height", type=float, default=None, help="catching plane, m (default: per format)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the split and the predictors (default: 0)")
+
+
+def add_transport_flags(p: argparse.ArgumentParser) -> None:
+    from oipp_ctrl.runtime.transport import TransportConfig
+
+    d = TransportConfig()
+    p.add_argument("--transport", choices=("udp", "ros2"), default=d.kind,
+                   help="UDP datagrams or ROS 2 (DDS through cyclonedds)")
+    p.add_argument("--host", default=d.host, help="UDP address (default: %(default)s)")
+    p.add_argument("--catcher-port", type=int, default=d.catcher_port,
+                   help="UDP port of the catcher (default: %(default)s)")
+    p.add_argument("--source-port", type=int, default=d.source_port,
+                   help="UDP port of the source (default: %(default)s)")
+    p.add_argument("--domain-id", type=int, default=d.domain_id, help="DDS domain (default: %(default)s)")
+    p.add_argument("--object-topic", default=d.object_topic, help="ROS 2 topic of the object samples")
+    p.add_argument("--object-type", choices=("point", "pose"), default=d.object_type,
+                   help="PointStamped or PoseStamped (default: %(default)s)")
+    p.add_argument("--base-topic", default=d.base_topic, help="nav_msgs/Odometry of the base (default: %(default)s)")
+    p.add_argument("--command-topic", default=d.command_topic, help="ROS 2 topic of the base velocity commands")
+    p.add_argument("--command-type", choices=("twist-stamped", "twist"), default=d.command_type,
+                   help="TwistStamped or Twist")
+    p.add_argument("--impact-topic", default=d.impact_topic, help="ROS 2 topic of the predicted impact point")
+    p.add_argument("--frame-id", default=d.frame_id, help="frame of the ROS 2 messages (z up)")
+    p.add_argument("--network", action="store_true",
+                   help="DDS on the machine's interfaces (default: loopback only, no multicast)")
+
+
+TRANSPORT_FLAGS = ("transport", "host", "catcher_port", "source_port", "domain_id", "object_topic", "object_type",
+                    "base_topic", "command_topic", "command_type", "impact_topic", "frame_id")
+CATCHER_FLAGS = ("protocol", "predictor", "controller", "format", "data", "plane_height", "seed")
+
+
+def transport_config(args):
+    from oipp_ctrl.runtime.transport import TransportConfig
+
+    values = {k: getattr(args, k) for k in TRANSPORT_FLAGS if k != "transport"}
+    return TransportConfig(kind=args.transport, loopback_only=not args.network, **values)
+
+
+def load_data(args, plane: float):
+    """The dataset of ``--data`` / ``--format`` (``--format sim`` needs no folder)."""
+    from oipp_est.data.loaders import load
+
+    if args.data is None and format_profile(args.format).needs_folder:
+        raise SystemExit(f"--format {args.format} needs --data DIR (only --format sim has built-in throws)")
+    return load(args.data, args.format, plane_height=plane).dataset
+
+
+def svr_training(args):
+    """Training and validation throws of the seen objects (the SVR's), as ``oipp catch`` takes them."""
+    from oipp_est.data.split import augment, make_split, subset
+
+    ds = load_data(args, plane_height(args.format, args.plane_height))
+    split = make_split(ds, None, None, seed=args.seed)
+    return augment(subset(ds, split, "train", "seen"), rng=args.seed), subset(ds, split, "val", "seen")
+
+
+def build_catcher(args):
+    """The catcher the flags describe."""
+    from oipp_ctrl.cli.common import parse_checkpoints
+    from oipp_ctrl.runtime.catcher import Catcher
+
+    train = val = None
+    if args.predictor == "svr":
+        train, val = svr_training(args)
+    return Catcher.from_names(args.predictor, args.controller, args.protocol,
+                              plane_height=plane_height(args.format, args.plane_height),
+                              checkpoints=parse_checkpoints(args.checkpoint), ekf=ekf_config(args.format),
+                              train=train, val=val, seed=args.seed)

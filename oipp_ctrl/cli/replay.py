@@ -1,0 +1,183 @@
+"""``oipp replay``: recorded throws streamed at their timing into a catcher, and the catches scored.
+
+Example::
+
+    oipp replay --data ../shared/data/oipp-real --format oipp-csv --throws 100 --transport udp \\
+        --protocol quadruped --predictor ekf-physics --controller mpc --json out/replay.json
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from oipp_ctrl.cli.catcher_args import (
+    CATCHER_FLAGS,
+    TRANSPORT_FLAGS,
+    add_catcher_flags,
+    add_transport_flags,
+    load_data,
+    svr_training,
+    transport_config,
+)
+from oipp_est.data.formats import ekf_config, plane_height
+
+
+def register(subparsers) -> None:
+    """Add the ``replay`` command."""
+    p = subparsers.add_parser("replay", help="stream recorded throws into a catcher and score the catches",
+                              description="Replay recorded throws at their timing into a catcher over a transport.")
+    add_catcher_flags(p)
+    add_transport_flags(p)
+    p.add_argument("--throws", type=int, default=20, help="throws replayed (one trial each) (default: %(default)s)")
+    p.add_argument("--objects", default=None, help="objects A,B (default: all)")
+    p.add_argument("--rate", type=float, default=1.0,
+                   help="speed-up of the recorded timing; 0: lock-step, as fast as the catcher answers "
+                        "(default: %(default)s)")
+    p.add_argument("--faults", default=None, help="dropout=P,outliers=P[,jitter=S,burst=N] (default: none)")
+    p.add_argument("--connect", action="store_true", help="use a catcher already serving instead of starting one")
+    p.add_argument("--serve-cpu", type=int, default=None,
+                   help="pin the catcher it starts to this CPU core (default: not pinned)")
+    p.add_argument("--json", default="out/replay.json", help="result file (default: %(default)s)")
+    p.set_defaults(func=run_replay)
+
+
+def _serve_argv(args, stats: Path) -> list[str]:
+    argv = [sys.executable, "-m", "oipp_ctrl", "serve", "--stats", str(stats), "--idle-exit", "30"]
+    for key in CATCHER_FLAGS + TRANSPORT_FLAGS:
+        value = getattr(args, key)
+        if value is not None:
+            argv += [f"--{key.replace('_', '-')}", str(value)]
+    for ck in args.checkpoint:
+        argv += ["--checkpoint", ck]
+    if args.network:
+        argv.append("--network")
+    if args.serve_cpu is not None:
+        argv += ["--cpu", str(args.serve_cpu)]
+    return argv
+
+
+def _pick_throws(args, config):
+    """Throws to replay (copy 0, crossing after the history) of the chosen objects, in a seeded order."""
+    from oipp_ctrl.catching import prepare_case
+
+    ds = load_data(args, config.plane_height)
+    names = [s.strip() for s in args.objects.split(",")] if args.objects else ds.objects
+    ds = ds.select(names)
+    trajs = []
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # unusable throws are skipped here, counted by the caller
+        for i in np.random.default_rng(args.seed).permutation(len(ds)):
+            tr = ds[int(i)]
+            if tr.copy_id == 0 and prepare_case(tr, "replay", config) is not None:
+                trajs.append(tr)
+            if len(trajs) == args.throws:
+                break
+    return trajs
+
+
+def _offline_misses(args, trajs, cases, starts, robot, protocol, config) -> np.ndarray:
+    """The offline closed loop on the same trials (batched predictions, the same controller)."""
+    from oipp_ctrl.catching import predict_cases, simulate_throw, smooth_predictions
+    from oipp_ctrl.cli.common import parse_checkpoints
+    from oipp_ctrl.protocol import make_controller
+    from oipp_ctrl.registry import make_predictor
+    from oipp_est.ekf import observe_many
+
+    ekf = ekf_config(args.format)
+    train = val = None
+    if args.predictor == "svr":
+        train, val = svr_training(args)
+    pred = make_predictor(args.predictor, train=train, val=val, checkpoints=parse_checkpoints(args.checkpoint),
+                          seed=args.seed, ekf=ekf)
+    preds = predict_cases(pred, cases, observe_many(trajs, ekf), config.plane_height)
+    misses = []
+    for case, p, st in zip(cases, preds, starts, strict=True):
+        p = smooth_predictions(case, p, config.target_smoothing)
+        ctrl = make_controller(args.controller, robot, protocol)
+        misses.append(simulate_throw(case, p, ctrl, robot, st[None]).miss[0])
+    return np.array(misses)
+
+
+def run_replay(args) -> int:
+    """The ``replay`` command."""
+    from oipp_ctrl.catching import prepare_case
+    from oipp_ctrl.protocol import catch_config, load_protocol, robot_config
+    from oipp_ctrl.runtime.replay import Faults, back_to_back, replay
+    from oipp_ctrl.runtime.transport import open_source
+
+    try:
+        faults = Faults.parse(args.faults)
+    except ValueError as exc:  # a malformed --faults value: a user error
+        raise SystemExit(str(exc)) from exc
+    protocol = load_protocol(args.protocol)
+    robot = robot_config(protocol)
+    config, _ = catch_config(protocol, plane_height(args.format, args.plane_height), args.seed)
+    wire = None
+    if args.transport == "ros2":
+        from oipp_ctrl.runtime.ros2 import wire_stamp as wire
+    trajs = back_to_back(_pick_throws(args, config), wire=wire)
+    cases = [prepare_case(tr, "replay", config) for tr in trajs]
+    if not cases:
+        raise SystemExit("replay: no usable throws (none crosses the plane after the history)")
+    rng = np.random.default_rng([args.seed, 1])
+    radius = config.start_radius * np.sqrt(rng.uniform(size=len(cases)))
+    angle = rng.uniform(0, 2 * np.pi, len(cases))
+    starts = [c.impact + r * np.array([np.cos(a), np.sin(a)]) for c, r, a in zip(cases, radius, angle, strict=True)]
+    server, stats_path = None, Path(tempfile.mkdtemp()) / "serve_stats.json"
+    if not args.connect:
+        server = subprocess.Popen(_serve_argv(args, stats_path), stdout=subprocess.PIPE, text=True)
+        line = server.stdout.readline()
+        if not line.startswith("ready"):
+            server.kill()
+            raise SystemExit(f"replay: the catcher did not start (said {line!r})")
+    try:
+        with open_source(transport_config(args)) as endpoint:
+            t0 = time.perf_counter()
+            runs = replay(endpoint, trajs, cases, starts, robot, rate=args.rate, faults=faults, seed=args.seed)
+            wall = time.perf_counter() - t0
+    finally:
+        serve_stats = None
+        if server is not None:
+            server.send_signal(signal.SIGTERM)
+            server.wait(timeout=30)
+            serve_stats = json.loads(stats_path.read_text()) if stats_path.is_file() else None
+    misses = np.array([r.miss for r in runs])
+    offline = _offline_misses(args, trajs, cases, starts, robot, protocol, config)
+    lat = np.concatenate([r.latency_ms for r in runs]) if runs else np.zeros(0)
+    deadline_ms = robot.dt * 1e3
+    result = {
+        "throws": len(runs), "trials": len(runs),
+        "success": {f"{r:.2f}": float(np.mean(misses <= r)) for r in config.radii},
+        "offline_success": {f"{r:.2f}": float(np.mean(offline <= r)) for r in config.radii},
+        "same_outcome_as_offline": float(np.mean([np.array_equal(misses <= r, offline <= r) for r in config.radii])),
+        "max_miss_difference_m": float(np.max(np.abs(misses - offline))),
+        "latency_ms": {"median": float(np.median(lat)), "p99": float(np.percentile(lat, 99)), "max": float(lat.max())}
+        if lat.size else None,
+        "deadline_misses": int((lat > deadline_ms).sum() + sum(r.unanswered for r in runs)),
+        "late_ticks": int(sum(r.late for r in runs)),
+        "dropped": int(sum(r.unanswered for r in runs)),
+        "faults": {k: int(sum(r.injected[k] for r in runs)) for k in ("dropped", "outliers", "jittered")},
+        "catcher": serve_stats,
+        "wall_seconds": wall,
+        "config": {"data": args.data, "format": args.format, "objects": args.objects, "rate": args.rate,
+                   "seed": args.seed, "faults": dataclasses.asdict(faults), "protocol": args.protocol,
+                   "predictor": args.predictor, "controller": args.controller, "checkpoints": args.checkpoint,
+                   "transport": dataclasses.asdict(transport_config(args)), "plane_height": config.plane_height,
+                   "robot": dataclasses.asdict(robot), "labels": [c.label for c in cases]},
+    }
+    out = Path(args.json)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2))
+    print(json.dumps({k: result[k] for k in ("throws", "success", "offline_success", "latency_ms",
+                                             "deadline_misses", "dropped")}, indent=2))
+    return 0

@@ -1,0 +1,52 @@
+"""``oipp serve``: a catcher as a process on a transport (ROS 2 or UDP).
+
+Example::
+
+    oipp serve --transport ros2 --protocol quadruped --predictor oipp-nae --controller mpc
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+from pathlib import Path
+
+from oipp_ctrl.cli.catcher_args import add_catcher_flags, add_transport_flags, build_catcher, transport_config
+
+
+def register(subparsers) -> None:
+    """Add the ``serve`` command."""
+    p = subparsers.add_parser("serve", help="run a catcher on a transport (ROS 2 or UDP)",
+                              description="Run a catcher: object samples and base states in, commands out.")
+    add_catcher_flags(p)
+    add_transport_flags(p)
+    p.add_argument("--sim-base", action="store_true", help="simulate the base instead of reading its state")
+    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    p.add_argument("--idle-exit", type=float, default=None, help="stop after this many seconds without a message")
+    p.add_argument("--stats", default=None, help="write the run's statistics (JSON) here on exit")
+    p.add_argument("--cpu", type=int, default=None, help="pin the catcher to this CPU core (default: not pinned)")
+    p.set_defaults(func=run_serve)
+
+
+def run_serve(args) -> int:
+    """The ``serve`` command."""
+    from oipp_ctrl.runtime.serve import serve
+    from oipp_ctrl.runtime.transport import open_catcher
+
+    if args.cpu is not None:
+        os.sched_setaffinity(0, {args.cpu})  # a core of its own: no migration, no sharing with the source
+    catcher = build_catcher(args)
+    catcher.warm_up()
+    stopping = []
+    signal.signal(signal.SIGTERM, lambda *_: stopping.append(True))
+    with open_catcher(transport_config(args)) as endpoint:
+        print(f"ready: {args.predictor} + {args.controller}, {args.protocol} protocol, {args.transport}", flush=True)
+        try:
+            stats = serve(catcher, endpoint, measured_base=not args.sim_base, duration=args.duration,
+                          idle_exit=args.idle_exit, stop=lambda: bool(stopping))
+        except KeyboardInterrupt:
+            stats = None
+    if stats is not None and args.stats:
+        Path(args.stats).write_text(json.dumps(stats.to_dict(catcher), indent=2))
+    return 0
