@@ -22,7 +22,7 @@ impact and is capped at the last node) and W the covariance weight:
 
 The stage term makes the base go early and wait (its weight is 100 times smaller with an
 acceleration limit: there a strong go-early term makes the optimum bang-bang on the polygons'
-vertices, a degenerate QP on which OSQP's ADMM needs hundreds of iterations); the terminal term asks to be at r at the
+vertices, a degenerate QP that is slow for OSQP's ADMM); the terminal term asks to be at r at the
 predicted impact time; the last term asks to arrive slowly (so a late correction of the
 prediction is still reachable), which with the acceleration limit makes the plan brake in
 time. ``W = s^2 (Sigma + s^2 I)^{-1}`` down-weights directions the predictor is unsure of
@@ -30,9 +30,8 @@ time. ``W = s^2 (Sigma + s^2 I)^{-1}`` down-weights directions the predictor is 
 
 A target farther than the base can travel by the impact node (straight line, accelerating
 at the limit from its current speed towards it, then at top speed) is moved onto that disc
-before the solve (``clip_target``): the terminal term then asks for a reachable point, which
-removed the failed solves (721 of 2240 unconverged without it in the oracle test of
-``tests/ctrl/test_catching.py``, 0 with it).
+before the solve (``clip_target``): the terminal term then asks for a reachable point, so the
+QP does not chase an unreachable one until the solver gives up.
 
 Constraints: speed norm as the inscribed regular polygon (:func:`polygon_halfplanes`) on
 every u_k; the acceleration limit as the same polygon on ``u_k - u_{k-1}`` scaled by the
@@ -44,21 +43,19 @@ at the (clipped) target, so a vertex of each polygon lies on the straight line t
 the full speed and acceleration, and coarse 8-gons lose at most ``1 - cos(pi/8)`` = 7.6 % only
 sideways. The constraint matrix stays constant (the frame turns the data, not the polygons);
 ``v0``, the target and W are turned in, the plan is turned back, and the warm start is turned
-into the new frame. Measured (``benchmarks/bench_mpc.py``, back to back against 32/16-gons in
-world axes): under the acceleration limit 45 instead of 80 ADMM iterations (median; p90 85
-instead of 255) and 3.4x faster solves, 2.1x on the paper robot, with the same oracle
-catches; the frame turns only while the target is farther than ``heading_min_distance``.
+into the new frame (fewer ADMM iterations than finer polygons in world axes, with the same
+catches: docs/control.md); the frame turns only while the target is farther than
+``heading_min_distance``.
 
 Everything is symbolic once (casadi SX): one casadi Function returns, from the weights, the
 Hessian (upper triangle, fixed sparsity) and the gain G of the linear term ``q = G [p0, v0, r]``
 (the cost is quadratic, so q is linear in the state); both are evaluated only when the impact
 node or W changes, and per tick q is one small matrix product; the constraint matrix is
-constant. The states are condensed out
-(decision = the 2S stage velocities): tried and measured worse, a sparse form with node
-positions (and velocity changes) as variables and the dynamics as equalities needed
-1000+ ADMM iterations on the accel-limited QP. OSQP settings: step-size adaptation every
+constant. The states are condensed out (decision = the 2S stage velocities): the sparse form
+with node positions as variables and the dynamics as equalities converges far more slowly
+under ADMM. OSQP settings: step-size adaptation every
 ``adaptive_rho_interval`` iterations (fixed, not time-based, so results are reproducible),
-no Ruiz scaling (measured: more iterations), tolerances 1e-3 on a cost scaled by 1/dt^2
+no Ruiz scaling (it costs iterations here), tolerances 1e-3 on a cost scaled by 1/dt^2
 (millimetre plans: 1 mm at the impact in the closed-loop tests). OSQP is set up once and per
 tick only updated (``Px`` when the impact node or the
 weight changes, ``q``, ``u``) and warm-started from each trial's previous solution; a trial's
@@ -141,7 +138,7 @@ class MPCConfig:
     """q_s: distance to the target at each node before the impact, per tick, 1/m^2 (no accel limit)."""
     stage_weight_accel: float = 0.01
     """q_s with an acceleration limit, 1/m^2: a large go-early term there makes the plan bang-bang
-    on the polygons' vertices and OSQP needs 200+ iterations (measured with world-axis 32/16-gons); 0.01 needs ~90."""
+    on the polygons' vertices, a degenerate QP that is slow for OSQP."""
     terminal_weight: float = 100.0
     """q_f: distance to the target at the predicted impact node, 1/m^2."""
     effort_weight: float = 1e-5
