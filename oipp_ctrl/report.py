@@ -12,7 +12,6 @@ JSON layout::
 
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -22,6 +21,8 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
+
+from oipp_est import outputs  # noqa: E402
 
 
 def _cell(rates: dict, r: str) -> str:
@@ -61,13 +62,9 @@ def radius_matrix(result: dict, radius: float) -> str:
 
 
 def write_json(path: str | Path, payload: dict, default=None) -> None:
-    """Write ``payload`` as indented JSON (parents created), atomically: a temporary file beside
-    it, renamed over it, so that a kill never leaves half a file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(payload, indent=2, sort_keys=False, default=default) + "\n")
-    tmp.replace(path)
+    """Write a result ``payload`` as indented JSON, atomically and stamped with its schema and the
+    package version (:func:`oipp_est.outputs.write_json`)."""
+    outputs.write_json(path, payload, default=default)
 
 
 _LINESTYLES = ("-", "--", ":", "-.")

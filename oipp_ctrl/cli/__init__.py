@@ -123,8 +123,8 @@ class _SubParsers(argparse._SubParsersAction):
         kwargs["description"] = one_line(kwargs.get("description") or help_line)
         parser = super().add_parser(name, **kwargs)
         parser.set_defaults(_command=parser.prog)
-        flags = ", ".join("--" + f for f in OUTPUT_FLAGS)
-        parser.add_argument("--force", action="store_true", help=f"overwrite the output files ({flags}) if they exist")
+        flags = ", ".join("--" + f.replace("_", "-") for f in OUTPUT_FLAGS + OUTPUT_DIR_FLAGS)
+        parser.add_argument("--force", action="store_true", help=f"overwrite the outputs ({flags}) if they exist")
         return parser
 
 
@@ -138,12 +138,9 @@ class Parser(argparse.ArgumentParser):
 
 def version() -> str:
     """The installed version of the ``oipp`` distribution."""
-    from importlib import metadata  # here: ~50 ms to import, needed by --version only
+    from oipp_est.outputs import package_version  # here: importlib.metadata, needed by --version only
 
-    try:
-        return metadata.version("oipp")
-    except metadata.PackageNotFoundError:
-        return "unknown (not installed)"
+    return package_version()
 
 
 class _VersionAction(argparse._VersionAction):
@@ -215,15 +212,24 @@ def _debugging(args: argparse.Namespace) -> bool:
 OUTPUT_FLAGS = ("json", "table", "plot")
 """Output-file flags that a command run never overwrites without ``--force``."""
 
+OUTPUT_DIR_FLAGS = ("plot_dir",)
+"""Output-folder flags: a folder that already holds files is not written into without ``--force``."""
+
 
 def refuse_clobbering(args: argparse.Namespace) -> None:
-    """Raise :class:`FileExistsError` before anything runs when an output file exists (no ``--force``)."""
+    """Raise :class:`FileExistsError` before anything runs when an output file exists, or an
+    output folder holds files (no ``--force``)."""
     if getattr(args, "force", False):
         return
     for flag in OUTPUT_FLAGS:
         value = getattr(args, flag, None)
         if isinstance(value, str | os.PathLike) and os.path.isfile(value):
             raise FileExistsError(f"{value} exists (--{flag}); pass --force to overwrite it, or choose another path")
+    for flag in OUTPUT_DIR_FLAGS:
+        value = getattr(args, flag, None)
+        if isinstance(value, str | os.PathLike) and os.path.isdir(value) and any(os.scandir(value)):
+            raise FileExistsError(f"{value} already holds files (--{flag.replace('_', '-')}); pass --force to write "
+                                  "over them, or choose another folder")
 
 
 def main(argv: list[str] | None = None) -> int:

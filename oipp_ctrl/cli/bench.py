@@ -8,13 +8,13 @@ Example::
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 
 import numpy as np
 
 from oipp_ctrl.cli.catcher_args import add_catcher_flags, load_data, svr_training
 from oipp_est.data.formats import ekf_config, plane_height
+from oipp_est.outputs import write_json
 
 
 def register(subparsers) -> None:
@@ -69,11 +69,10 @@ def run_bench_tick(args) -> int:
               flush=True)
     if args.json:
         out = Path(args.json)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(json.dumps(results, indent=2))
+        write_json(out, results, stamp=False)  # keyed by predictor: the version goes beside it
         run = {"machine": machine(), "protocol": args.protocol, "controller": args.controller, "format": args.format,
                "data": args.data, "throws": [tr.label for tr in throws], "naive_throws": args.naive_throws,
                "robot": dataclasses.asdict(robot), "catcher": dataclasses.asdict(config)}
-        out.with_suffix(".config.json").write_text(json.dumps(run, indent=2, default=str))
+        write_json(out.with_suffix(".config.json"), run, default=str)
     print(f"machine: {machine()}")
     return 0

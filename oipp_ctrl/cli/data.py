@@ -3,13 +3,13 @@
 from __future__ import annotations
 
 import argparse
-import json
 import warnings
 from pathlib import Path
 
 from oipp_est.data.analysis import object_stats
 from oipp_est.data.formats import FORMATS, plane_height
 from oipp_est.data.loaders import LoadResult, load
+from oipp_est.outputs import write_json
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -72,9 +72,8 @@ def run_summary(args: argparse.Namespace) -> int:
     for gap in result.gaps[:20]:
         print(f"gap in {gap.label} at index {gap.index}: step {gap.step:.4f} s")
     if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps({"objects": stats, "excluded": result.excluded,
-                                         "gaps": [g.__dict__ for g in result.gaps]}, indent=1))
+        write_json(args.json, {"objects": stats, "excluded": result.excluded,
+                               "gaps": [g.__dict__ for g in result.gaps]}, indent=1)
     return 0
 
 
@@ -112,8 +111,7 @@ def run_analyze(args: argparse.Namespace) -> int:
             objects[name] = {**s, "dataset": dataset, "format": fmt}
         groups.append((dataset, list(stats)))
     out = {"objects": objects, "config": {"dirs": args.dirs, "formats": formats, "plane_height": args.plane_height}}
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(out, indent=1))
+    write_json(args.json, out, indent=1)
     if args.plot:
         plot_pds(objects, groups, args.plot)
     for name, s in objects.items():

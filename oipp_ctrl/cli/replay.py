@@ -30,6 +30,7 @@ from oipp_ctrl.cli.catcher_args import (
     transport_config,
 )
 from oipp_est.data.formats import ekf_config, plane_height
+from oipp_est.outputs import write_json
 
 
 def register(subparsers) -> None:
@@ -175,9 +176,7 @@ def run_replay(args) -> int:
                    "transport": dataclasses.asdict(transport_config(args)), "plane_height": config.plane_height,
                    "robot": dataclasses.asdict(robot), "labels": [c.label for c in cases]},
     }
-    out = Path(args.json)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps(result, indent=2))
+    write_json(args.json, result)
     print(json.dumps({k: result[k] for k in ("throws", "success", "offline_success", "latency_ms",
                                              "deadline_misses", "dropped")}, indent=2))
     return 0

@@ -7,12 +7,11 @@ Example::
 
 from __future__ import annotations
 
-import json
 import os
 import signal
-from pathlib import Path
 
 from oipp_ctrl.cli.catcher_args import add_catcher_flags, add_transport_flags, build_catcher, transport_config
+from oipp_est.outputs import write_json
 
 
 def register(subparsers) -> None:
@@ -48,5 +47,5 @@ def run_serve(args) -> int:
         except KeyboardInterrupt:
             stats = None
     if stats is not None and args.stats:
-        Path(args.stats).write_text(json.dumps(stats.to_dict(catcher), indent=2))
+        write_json(args.stats, stats.to_dict(catcher))
     return 0

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 from oipp_ctrl.cli.common import positive_int
+from oipp_est.outputs import write_json
 
 DEFAULT_REAL = Path(__file__).resolve().parents[2].parent / "shared" / "data" / "oipp-real"
 """Default real recordings: ``../shared/data/oipp-real`` beside the project root."""
@@ -44,7 +44,7 @@ def run_generate(args: argparse.Namespace) -> int:
     ds = generate(args.throws_per_object, args.seed, config, progress=True)
     meta = dataset_meta(args.throws_per_object, args.seed, config)
     save_dataset(ds, args.out, meta)
-    (args.out / "world_config.json").write_text(json.dumps(meta, indent=1, sort_keys=True) + "\n")
+    write_json(args.out / "world_config.json", meta, indent=1, sort_keys=True, stamp=False)  # the cache key
     print(f"wrote {len(ds)} throws of {len(ds.objects)} objects to {args.out}")
     return 0
 
@@ -67,6 +67,5 @@ def run_calibrate(args: argparse.Namespace) -> int:
     print(format_table(table))
     if args.plot_dir:
         table["plots"] = [str(p) for p in overlay_plots(real, sim, args.plot_dir)]
-    args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps(table, indent=1) + "\n")
+    write_json(args.json, table, indent=1)
     return 0

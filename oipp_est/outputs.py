@@ -1,0 +1,63 @@
+"""Result files: written atomically, and JSON results stamped with their schema and the package version.
+
+Every file a command writes goes to a temporary file beside its target and is renamed over it,
+so that a kill leaves the old file or the new one, never half of one. A JSON result (a dict)
+carries :data:`SCHEMA_KEY` (the layout's version, :data:`SCHEMA_VERSION`, raised when a layout
+changes incompatibly) and :data:`VERSION_KEY` (the installed ``oipp`` version); the layouts are
+documented in ``docs/outputs.md``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+SCHEMA_VERSION = 1
+"""Version of the JSON result layouts of docs/outputs.md."""
+
+SCHEMA_KEY = "schema_version"
+"""Key of the layout version in a JSON result."""
+
+VERSION_KEY = "oipp_version"
+"""Key of the package version in a JSON result."""
+
+
+def package_version() -> str:
+    """The installed version of the ``oipp`` distribution (``"unknown"`` when not installed)."""
+    from importlib import metadata
+
+    try:
+        return metadata.version("oipp")
+    except metadata.PackageNotFoundError:
+        return "unknown"
+
+
+def write_text(path: str | Path, text: str) -> Path:
+    """Write ``text`` to ``path`` atomically (parents created); returns the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        tmp.write_text(text)
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
+
+
+def stamped(payload: dict) -> dict:
+    """``payload`` with the schema and package version first (a new dict; the input is unchanged)."""
+    return {SCHEMA_KEY: SCHEMA_VERSION, VERSION_KEY: package_version(),
+            **{k: v for k, v in payload.items() if k not in (SCHEMA_KEY, VERSION_KEY)}}
+
+
+def write_json(path: str | Path, payload: Any, *, default=None, indent: int = 2, stamp: bool = True,
+               allow_nan: bool = True, sort_keys: bool = False) -> Path:
+    """Write ``payload`` as JSON atomically; a dict is :func:`stamped` unless ``stamp`` is False
+    (a layout fixed by others, e.g. one keyed by predictor name). Returns the path."""
+    if stamp and isinstance(payload, dict):
+        payload = stamped(payload)
+    text = json.dumps(payload, indent=indent, default=default, allow_nan=allow_nan, sort_keys=sort_keys)
+    return write_text(path, text + "\n")
