@@ -5,20 +5,33 @@ Keys (format version :data:`FORMAT_VERSION`):
 - ``format_version`` (int), ``model`` (str, the model name), ``spec`` (ModelSpec as dict),
 - ``state_dict`` (weights, the normalisation buffers included), ``normalizer`` (dict, the same
   statistics in plain numbers), ``window`` (WindowConfig as dict),
+- ``filter_config`` (dict of the :class:`oipp_est.ekf.EKFConfig` fields the training states were
+  filtered with, or None when they came from another source: predictors then filter with the
+  default ``EKFConfig()``),
 - ``train_config`` (dict), ``split`` (dict: seen, unseen, train / val / test throw ids per
-  object), ``data`` (dict: path, format, EKF config), ``history`` (per-epoch losses and
-  validation errors), ``epoch`` (int), ``best_val_ie`` (float, m).
+  object), ``data`` (dict: path, format, a description of the filter), ``history`` (per-epoch
+  losses and validation errors), ``epoch`` (int), ``best_val_ie`` (float, m).
 
-Loading checks the version, the keys, the model name against the expectation and the weights
+Loading checks the version, the keys, the stored filter config (through the config loader,
+:func:`oipp_est.config.config_from_dict`), the model name against the expectation and the weights
 against the architecture, and raises :class:`oipp_est.types.CheckpointError` naming the file
 and the problem. Checkpoints are read with ``weights_only=True`` (no pickled code).
+
+Version 1 (:data:`READ_VERSIONS`) is still read: it had no ``filter_config`` and named the filter
+only in ``data["ekf"]``, as the text ``"... EKFConfig(name=value, ...)"``; :func:`filter_config_of`
+reads that text back (literals only, never evaluated as code) and, where a version-1 file holds
+none, gives the default ``EKFConfig()`` that version-1 training always used.
 """
 
 from __future__ import annotations
 
+import ast
+import dataclasses
+import re
+from collections.abc import Mapping
 from dataclasses import asdict
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 
@@ -26,19 +39,41 @@ from oipp_est.types import CheckpointError
 from oipp_learn.models import MODEL_SPECS, ImpactNet, ModelSpec
 from oipp_learn.windows import Normalizer, WindowConfig
 
-FORMAT_VERSION = 1
-"""Version of the checkpoint layout written by :func:`save_checkpoint`."""
+if TYPE_CHECKING:
+    from oipp_est.ekf import EKFConfig
+
+FORMAT_VERSION = 2
+"""Version of the checkpoint layout written by :func:`save_checkpoint` (2: ``filter_config`` added)."""
+
+READ_VERSIONS = (1, FORMAT_VERSION)
+"""Versions :func:`read_checkpoint` reads (see the module docstring for version 1)."""
 
 REQUIRED_KEYS = ("format_version", "model", "spec", "state_dict", "normalizer", "window", "train_config", "split")
-"""Keys every checkpoint must have."""
+"""Keys every checkpoint must have (version 2 also ``filter_config``)."""
+
+FILTER_KEY = "filter_config"
+"""Key of the stored filter config (version 2)."""
+
+
+def filter_config_dict(config: EKFConfig | Mapping | None) -> dict | None:
+    """The filter config as stored: a dict of its fields (a mapping is copied), or None."""
+    if config is None:
+        return None
+    if dataclasses.is_dataclass(config) and not isinstance(config, type):
+        return asdict(config)
+    if isinstance(config, Mapping):
+        return dict(config)
+    raise TypeError(f"filter_config must be an EKFConfig, a dict of its fields or None, got {type(config).__name__}")
 
 
 def save_checkpoint(path: str | Path, model: ImpactNet, window: WindowConfig, name: str | None = None,
-                    **meta: Any) -> Path:
+                    filter_config: EKFConfig | Mapping | None = None, **meta: Any) -> Path:
     """Write ``model`` with its window geometry and ``meta`` (train_config, split, data, history...).
 
     ``name`` is the stored model name (default the network's own; ``"oipp-fusion"`` stores a
-    network with its fusion table in ``meta["fusion"]``).
+    network with its fusion table in ``meta["fusion"]``). ``filter_config`` is the
+    :class:`oipp_est.ekf.EKFConfig` that made the training states (stored as a dict of its
+    fields; None: states from another source, predictors filter with the default).
     """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -57,6 +92,7 @@ def save_checkpoint(path: str | Path, model: ImpactNet, window: WindowConfig, na
         "state_dict": {k: v.detach().clone() for k, v in model.state_dict().items()},
         "normalizer": norm.to_dict(),
         "window": asdict(window),
+        FILTER_KEY: filter_config_dict(filter_config),
         **meta,
     }
     tmp = path.with_suffix(path.suffix + ".tmp")
@@ -79,11 +115,56 @@ def read_checkpoint(path: str | Path) -> dict:
     missing = [k for k in REQUIRED_KEYS if k not in payload]
     if missing:
         raise CheckpointError(f"{path}: checkpoint lacks key(s) {missing}")
-    if payload["format_version"] != FORMAT_VERSION:
+    if payload["format_version"] not in READ_VERSIONS:
         raise CheckpointError(
-            f"{path}: checkpoint format version {payload['format_version']!r}, this code reads {FORMAT_VERSION}"
+            f"{path}: checkpoint format version {payload['format_version']!r}, this code reads "
+            f"{', '.join(map(str, READ_VERSIONS))}"
         )
+    if payload["format_version"] >= 2 and FILTER_KEY not in payload:
+        raise CheckpointError(f"{path}: checkpoint lacks key(s) {[FILTER_KEY]}")
+    filter_config_of(payload, path)
     return payload
+
+
+_REPR = re.compile(r"EKFConfig\((?P<args>.*)\)", re.DOTALL)
+"""The ``EKFConfig(...)`` repr inside a version-1 ``data["ekf"]`` text (its arguments: literals only)."""
+
+
+def _legacy_filter_fields(payload: dict, path: str | Path) -> dict | None:
+    """The filter fields a version-1 checkpoint names in ``data["ekf"]`` (None: it names none)."""
+    text = (payload.get("data") or {}).get("ekf") if isinstance(payload.get("data"), dict) else None
+    match = _REPR.search(text) if isinstance(text, str) else None
+    if match is None:
+        return None
+    try:
+        call = ast.parse(f"f({match['args']})", mode="eval").body
+        if call.args or any(kw.arg is None for kw in call.keywords):
+            raise ValueError("only name=value arguments are read")
+        return {kw.arg: ast.literal_eval(kw.value) for kw in call.keywords}
+    except (SyntaxError, ValueError, TypeError) as exc:
+        raise CheckpointError(f"{path}: unreadable filter config in data['ekf'] {text!r} ({exc})") from exc
+
+
+def filter_config_of(payload: dict, path: str | Path) -> EKFConfig:
+    """The :class:`oipp_est.ekf.EKFConfig` a checkpoint's training states were filtered with.
+
+    Version 2: the stored ``filter_config`` (None: the default ``EKFConfig()``), checked by the
+    config loader, so that an unknown field or a bad value is a :class:`CheckpointError` naming
+    the file and the field. Version 1: read back from ``data["ekf"]`` (see the module docstring).
+    """
+    from oipp_est.config import ConfigError, config_from_dict
+    from oipp_est.ekf import EKFConfig
+
+    if payload.get("format_version") == 1:
+        stored = _legacy_filter_fields(payload, path)
+    else:
+        stored = payload.get(FILTER_KEY)
+    if stored is None:
+        return EKFConfig()
+    try:
+        return config_from_dict(EKFConfig, stored, str(path), FILTER_KEY)
+    except ConfigError as exc:
+        raise CheckpointError(f"stored filter config: {exc}") from exc
 
 
 def load_checkpoint(path: str | Path, expect_model: str | None = None) -> tuple[ImpactNet, WindowConfig, dict]:

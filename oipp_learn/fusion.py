@@ -21,7 +21,8 @@ Weights and covariances are fitted on *out-of-object* predictions, so that they 
 objects the network has not seen: the seen objects are dealt into ``fusion_groups`` groups,
 and for each group a network trained without it predicts every train and validation throw of
 that group (inner leave-objects-out). The shipped network is then trained on all seen objects
-as usual. Both members read the states of the default filter ``EKFConfig()``.
+as usual. Both members read the states of the filter the network was trained on (the
+checkpoint's stored ``filter_config``; the default ``EKFConfig()`` for the shipped model).
 
 A checkpoint of this model is a normal checkpoint of its network whose ``model`` is
 ``"oipp-fusion"`` and which carries the fitted table under ``"fusion"``.
@@ -205,16 +206,20 @@ class FusionPredictor:
     table : FusionTable
         Fitted blend weights and error covariance.
     physics : Predictor, optional
-        The late member (default: EKF-physics on the default filter; the physics-residual
+        The late member (default: EKF-physics on ``filter_config``; the physics-residual
         network where the fusion was trained with ``fusion_late = "residual"``).
+    filter_config : EKFConfig, optional
+        The filter both members read (default: the network's ``filter_config``, else ``EKFConfig()``).
     """
 
     name = FUSION_NAME
 
-    def __init__(self, net, table: FusionTable, physics=None) -> None:
+    def __init__(self, net, table: FusionTable, physics=None, filter_config: EKFConfig | None = None) -> None:
         self.net = net
         self.table = table
-        self.filter_config = EKFConfig()
+        if filter_config is None:
+            filter_config = getattr(net, "filter_config", None) or EKFConfig()
+        self.filter_config = filter_config
         self.physics = physics or PhysicsPredictor(PhysicsConfig(ekf=self.filter_config))
 
     def members(self, queries: Sequence[Query], plane_height: float) -> tuple[ImpactBatch, ImpactBatch]:
@@ -236,7 +241,7 @@ class FusionPredictor:
         """The online form: both members' online forms fed by the same filter."""
         from oipp_est.online import online_form
 
-        return FusionOnline(online_form(self.net), online_form(self.physics), self.table)
+        return FusionOnline(online_form(self.net), online_form(self.physics), self.table, self.filter_config)
 
 
 class FusionOnline:
@@ -244,9 +249,9 @@ class FusionOnline:
 
     name = FUSION_NAME
 
-    def __init__(self, net, physics, table: FusionTable) -> None:
+    def __init__(self, net, physics, table: FusionTable, filter_config: EKFConfig | None = None) -> None:
         self.net, self.physics, self.table = net, physics, table
-        self.filter_config = EKFConfig()
+        self.filter_config = EKFConfig() if filter_config is None else filter_config
 
     def reset(self) -> None:
         """Forget the throw."""
@@ -300,9 +305,9 @@ def inner_split(split: Split, held_out: Sequence[str]) -> Split:
 
 def load_fusion(path: str | Path, payload: dict, net, late=None) -> FusionPredictor:
     """The :class:`FusionPredictor` of a checkpoint already read (``net`` its LearnedPredictor,
-    ``late`` the late member when it is a network, else EKF-physics)."""
+    ``late`` the late member when it is a network, else EKF-physics on the network's filter)."""
     try:
         table = FusionTable.from_dict(payload["fusion"])
     except (KeyError, ValueError) as exc:
         raise CheckpointError(f"{path}: malformed fusion table ({exc})") from exc
-    return FusionPredictor(net, table, late)
+    return FusionPredictor(net, table, late, getattr(net, "filter_config", None))

@@ -13,11 +13,14 @@ another.
 
 Queries with fewer than ``history`` samples are left-padded by repeating their first sample.
 
-Every model is trained on states of the default ``EKFConfig()`` (``oipp_learn.train.default_observe``);
-queries whose observation was made with another filter configuration (``Observation.filter_config``,
-e.g. the ``sim`` preset that ``oipp evaluate --format sim`` uses for the classical predictors)
-are filtered again with the default first, once per observation, so that a model always reads
-the kind of states it was trained on.
+Every model reads the states of the filter its training states came from: the checkpoint's
+stored ``filter_config`` (``oipp_learn.checkpoint.filter_config_of``; the default ``EKFConfig()``
+of ``oipp_learn.train.default_observe`` for the shipped models), which :func:`load_predictor`
+hands to the predictor as its ``filter_config``. Queries whose observation was made with another
+filter configuration (``Observation.filter_config``, e.g. the ``sim`` preset that
+``oipp evaluate --format sim`` uses for the classical predictors) are filtered again with the
+predictor's own first, once per observation, so that a model always reads the kind of states it
+was trained on.
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ import torch
 
 from oipp_est.ekf import EKFConfig, refilter
 from oipp_est.types import DT, CheckpointError, ImpactBatch, ImpactEstimate, Observation, Query
-from oipp_learn.checkpoint import load_checkpoint, model_from_payload
+from oipp_learn.checkpoint import filter_config_of, load_checkpoint, model_from_payload
 from oipp_learn.losses import plane_crossing
 from oipp_learn.models import MODEL_SPECS, ImpactNet
 from oipp_learn.windows import WindowConfig, history_from_states
@@ -92,16 +95,19 @@ class LearnedPredictor:
     rollout_chunk : int
         Most windows per rollout call, count: smaller chunks of queries sorted by height stop
         their rollouts earlier (measured on the simulator's catching queries: see docs/performance.md).
+    filter_config : EKFConfig, optional
+        The filter of the training states (a checkpoint's stored one; default ``EKFConfig()``):
+        observations of another filter are filtered again with it.
     """
 
     def __init__(self, model: ImpactNet, window: WindowConfig, name: str | None = None, chunk: int = 8192,
-                 rollout_chunk: int = 1024) -> None:
+                 rollout_chunk: int = 1024, filter_config: EKFConfig | None = None) -> None:
         self.model = model.eval()
         self.window = window
         self.name = name or model.spec.name
         self.chunk = int(chunk)
         self.rollout_chunk = int(rollout_chunk)
-        self.filter_config = EKFConfig()
+        self.filter_config = EKFConfig() if filter_config is None else filter_config
 
     def _own_states(self, queries: Sequence[Query]) -> list[Query]:
         """Queries whose observations come from another filter, re-filtered with the training one."""
@@ -193,7 +199,8 @@ def load_predictor(name_or_path: str, expect_model: str | None = None):
     trained with the ``cpu`` config on the built-in simulated dataset, loaded without network).
     Anything else is read as a path; with ``expect_model`` the file must hold that model
     (``"recommended"`` expects ``"oipp-fusion"``). A fusion checkpoint gives a
-    :class:`oipp_learn.fusion.FusionPredictor`, any other a :class:`LearnedPredictor`.
+    :class:`oipp_learn.fusion.FusionPredictor`, any other a :class:`LearnedPredictor`; either
+    filters with the checkpoint's stored filter config (its ``filter_config``).
     """
     from oipp_learn.fusion import FUSION_NAME, RECOMMENDED, load_fusion
 
@@ -208,9 +215,10 @@ def load_predictor(name_or_path: str, expect_model: str | None = None):
             known = sorted([*MODEL_SPECS, FUSION_NAME, RECOMMENDED])
             raise CheckpointError(f"{name_or_path!r} is neither a known model {known} nor a file")
     model, window, payload = load_checkpoint(path, expect_model=expect_model)
-    net = LearnedPredictor(model, window)
+    config = filter_config_of(payload, path)
+    net = LearnedPredictor(model, window, filter_config=config)
     if payload["model"] == FUSION_NAME:
         late = payload.get("fusion_late")
-        late = None if late is None else LearnedPredictor(*model_from_payload(late, path))
+        late = None if late is None else LearnedPredictor(*model_from_payload(late, path), filter_config=config)
         return load_fusion(path, payload, net, late)
     return net

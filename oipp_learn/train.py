@@ -1,9 +1,11 @@
 """Training: data preparation (split, augmentation, causal EKF), the loop, early stopping, resume.
 
 Data: the seen objects' *train* throws, augmented (``augment_copies`` rigid copies each),
-run through the causal EKF (``oipp_est.ekf.observe_many`` with the default
-``EKFConfig()``, the one ``oipp evaluate`` uses); validation on the seen objects' *val* throws (not augmented).
-The split (objects and throw ids) is stored in the checkpoint.
+run through the causal EKF (``oipp_est.ekf.observe_many``; :func:`default_observe` runs the
+default ``EKFConfig()``, the one ``oipp evaluate`` uses, or a given config); validation on the
+seen objects' *val* throws (not augmented). The split (objects and throw ids) and the filter
+config (as a dict of its fields, :class:`FilterObserve`) are stored in the checkpoint, and the
+checkpoint's predictor filters with that config.
 
 Loop: Adam; each epoch draws ``windows_per_epoch`` random training windows (all of them when
 0) and cuts them into batches of ``batch_size``. With ``bucket_by_k`` the drawn windows are
@@ -29,18 +31,19 @@ import copy
 import hashlib
 import json
 import time
-import tomllib
 import warnings
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 from tqdm import tqdm
 
+from oipp_est.data.formats import PAPER_PLANE_HEIGHT
+from oipp_est.ekf import EKFConfig, observe_many
 from oipp_est.types import DataError, Dataset, ImpactBatch, Observation, Split, Trajectory
-from oipp_learn.checkpoint import load_checkpoint, save_checkpoint
+from oipp_learn.checkpoint import filter_config_dict, filter_config_of, load_checkpoint, save_checkpoint
 from oipp_learn.fusion import FUSION_NAME, RECOMMENDED, fit_queries, fit_table, inner_groups, inner_split
 from oipp_learn.losses import LossConfig, TorchBatch, compute_loss
 from oipp_learn.models import ImpactNet, build_model
@@ -59,7 +62,7 @@ class TrainConfig:
 
     history: int = 15
     """History window length L, samples."""
-    plane_height: float = 0.63
+    plane_height: float = PAPER_PLANE_HEIGHT
     """Catching plane height h, m."""
     max_future: int = 200
     """Longest stored future and longest rollout, steps."""
@@ -113,14 +116,11 @@ class TrainConfig:
 
     @classmethod
     def from_toml(cls, path: str | Path) -> TrainConfig:
-        """Read a TOML file of field names; unknown keys raise ValueError naming them."""
-        with Path(path).open("rb") as fh:
-            data = tomllib.load(fh)
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(data) - known)
-        if unknown:
-            raise ValueError(f"{path}: unknown training parameter(s) {unknown}; known: {sorted(known)}")
-        return cls(**data)
+        """Read a TOML file of field names (:func:`oipp_est.config.load_config`): an unknown key or a
+        value of the wrong type raises :class:`oipp_est.config.ConfigError` naming file and key."""
+        from oipp_est.config import load_config
+
+        return load_config(cls, path)
 
     @classmethod
     def named(cls, name_or_path: str) -> TrainConfig:
@@ -152,6 +152,8 @@ class PreparedData:
     """The filter that made the states."""
     observe_key: str = ""
     cache_dir: Path | None = None
+    filter_config: EKFConfig | None = None
+    """The EKF config of ``observe`` (stored in the checkpoint); None: states from another source."""
 
 
 def split_to_dict(split: Split) -> dict:
@@ -163,17 +165,31 @@ def split_to_dict(split: Split) -> dict:
     }
 
 
-def default_observe(fmt: str) -> tuple[ObserveFn, str]:
-    """The causal EKF of ``oipp_est.ekf`` with its default configuration, for every format.
+@dataclass(frozen=True)
+class FilterObserve:
+    """The causal EKF of ``oipp_est.ekf`` with one configuration, as an observe function.
+
+    :func:`prepare_data` reads ``config`` from it, so the checkpoint stores the filter.
+    """
+
+    config: EKFConfig = field(default_factory=EKFConfig)
+
+    def __call__(self, trajs: Sequence[Trajectory]) -> list[Observation]:
+        return observe_many(trajs, self.config)
+
+
+def default_observe(fmt: str, config: EKFConfig | None = None) -> tuple[FilterObserve, str]:
+    """The causal EKF of ``oipp_est.ekf`` (default configuration unless ``config``), for every
+    format, and the text that names it (cache key, ``data["ekf"]`` of the checkpoint).
 
     The default is what ``oipp evaluate`` and the catching simulation run, so the learned
     models see at prediction time the same kind of states they were trained on (``fmt`` is
-    recorded with the run but does not change the filter).
+    recorded with the run but does not change the filter). With another ``config`` the
+    checkpoint stores it and its predictor filters with it.
     """
-    from oipp_est.ekf import EKFConfig, observe_many
-
-    config = EKFConfig()
-    return (lambda trajs: observe_many(trajs, config)), f"default ({fmt} data): {config!r}"
+    config = EKFConfig() if config is None else config
+    label = "default" if config == EKFConfig() else "custom"
+    return FilterObserve(config), f"{label} ({fmt} data): {config!r}"
 
 
 def cached_observe(trajs: Sequence[Trajectory], observe: ObserveFn, key: str, cache_dir: Path | None) -> list:
@@ -200,9 +216,17 @@ def prepare_data(
     observe: ObserveFn,
     observe_key: str = "",
     cache_dir: Path | None = None,
+    filter_config: EKFConfig | None = None,
 ) -> PreparedData:
-    """Windows of the augmented seen-train throws and of the seen-val throws."""
+    """Windows of the augmented seen-train throws and of the seen-val throws.
+
+    ``filter_config`` is the EKF config that ``observe`` runs, stored in the checkpoint (default:
+    ``observe.config`` for a :class:`FilterObserve`, as :func:`default_observe` returns, else None).
+    """
     from oipp_est.data.split import augment, subset
+
+    if filter_config is None and isinstance(observe, FilterObserve):
+        filter_config = observe.config
 
     train_ds = augment(subset(ds, split, "train", "seen"), cfg.augment_copies, np.random.default_rng(seed))
     val_ds = subset(ds, split, "val", "seen")
@@ -213,7 +237,7 @@ def prepare_data(
     train = ThrowBank(cached_observe(train_ds.trajectories, observe, key, cache_dir), train_ds.trajectories, window)
     val = ThrowBank(cached_observe(val_ds.trajectories, observe, key, cache_dir), val_ds.trajectories, window)
     source = {"dataset": ds.name, "ekf": observe_key, "excluded": train.excluded + val.excluded}
-    return PreparedData(train, val, split, source, ds, observe, observe_key, cache_dir)
+    return PreparedData(train, val, split, source, ds, observe, observe_key, cache_dir, filter_config)
 
 
 def epoch_batches(ids: np.ndarray, k: np.ndarray, batch_size: int, bucket: bool, rng: np.random.Generator) -> list:
@@ -281,7 +305,9 @@ def train_model(
     if not resume and not overwrite and (side.exists() or out.exists()):
         raise FileExistsError(f"{out}: a training run exists here; pass --resume to continue it "
                               "or --overwrite to start again")
-    identity = {"run_model": model_name, "run_seed": seed, "run_split": split_to_dict(data.split)}
+    stored_filter = filter_config_dict(data.filter_config)
+    identity = {"run_model": model_name, "run_seed": seed, "run_split": split_to_dict(data.split),
+                "run_filter_config": stored_filter}
     if cfg.threads > 0:
         torch.set_num_threads(cfg.threads)
     rng = np.random.default_rng(seed)
@@ -369,6 +395,7 @@ def train_model(
         "model": model_name,
         "seed": seed,
         "train_config": asdict(cfg),
+        "filter_config": stored_filter,
         "source": data.source,
         "n_train_throws": train.n_throws,
         "n_train_windows": n_train,
@@ -378,8 +405,9 @@ def train_model(
         "minutes": (time.monotonic() - t0) / 60,
         "best_val_ie": best,
     }
-    save_checkpoint(out, model, cfg.window(), train_config=asdict(cfg), split=split_to_dict(data.split),
-                    data=data.source, history=history, epoch=len(history), best_val_ie=best, seed=seed)
+    save_checkpoint(out, model, cfg.window(), filter_config=data.filter_config, train_config=asdict(cfg),
+                    split=split_to_dict(data.split), data=data.source, history=history, epoch=len(history),
+                    best_val_ie=best, seed=seed)
     if history:
         plot_history(history, out.with_suffix(".png"), f"{model_name} ({stop_reason})")
     out.with_suffix(".json").write_text(json.dumps(summary, indent=2, default=str))
@@ -398,7 +426,6 @@ def train_fusion(data: PreparedData, cfg: TrainConfig, out: str | Path, seed: in
     """
     from oipp_est.baselines.physics import PhysicsConfig, PhysicsPredictor
     from oipp_est.data.split import subset
-    from oipp_est.ekf import EKFConfig
 
     if data.dataset is None or data.observe is None:
         raise ValueError("oipp-fusion needs the dataset and the filter: prepare the data with prepare_data")
@@ -416,14 +443,14 @@ def train_fusion(data: PreparedData, cfg: TrainConfig, out: str | Path, seed: in
         run = train_model(part, name, cfg, path, seed=seed, resume=resume and started, progress=progress,
                           overwrite=overwrite)
         model, window, payload = load_checkpoint(path)
-        return LearnedPredictor(model, window), payload | {"run": run}
+        return LearnedPredictor(model, window, filter_config=filter_config_of(payload, path)), payload | {"run": run}
 
-    physics = PhysicsPredictor(PhysicsConfig(ekf=EKFConfig()))
+    physics = PhysicsPredictor(PhysicsConfig(ekf=data.filter_config or EKFConfig()))
     groups = inner_groups(data.split.seen, cfg.fusion_groups, seed)
     nets, lates, truths, ttis, inner = [], [], [], [], []
     for g, held in enumerate(groups):
         part = prepare_data(data.dataset, inner_split(data.split, held), cfg, seed, data.observe, data.observe_key,
-                            data.cache_dir)
+                            data.cache_dir, data.filter_config)
         net, info = member(part, cfg.fusion_net, f"inner{g}.pt")
         late = member(part, cfg.fusion_late, f"late_inner{g}.pt")[0] if learned_late else physics
         inner.append({"held_out": list(held), "epochs": info["run"]["epochs"],
@@ -444,14 +471,16 @@ def train_fusion(data: PreparedData, cfg: TrainConfig, out: str | Path, seed: in
     if learned_late:
         late_payload = {k: v for k, v in member(data, cfg.fusion_late, "late.pt")[1].items()
                         if k in ("model", "spec", "state_dict", "normalizer", "window")}
-    meta = {k: payload[k] for k in ("train_config", "split", "data", "history", "epoch", "best_val_ie", "seed")}
+    meta = {k: payload[k] for k in ("filter_config", "train_config", "split", "data", "history", "epoch",
+                                    "best_val_ie", "seed")}
     n_fit = int(sum(len(t) for t in ttis))
     save_checkpoint(out, net.model, net.window, name=FUSION_NAME, fusion=table.as_dict(), fusion_late=late_payload,
                     fusion_fit={"groups": inner, "queries": n_fit, "net": cfg.fusion_net, "late": cfg.fusion_late},
                     **meta)
     summary = {
         "model": FUSION_NAME, "net": cfg.fusion_net, "late": cfg.fusion_late, "seed": seed,
-        "train_config": asdict(cfg), "source": data.source, "inner": inner, "fit_queries": n_fit,
+        "train_config": asdict(cfg), "filter_config": filter_config_dict(data.filter_config),
+        "source": data.source, "inner": inner, "fit_queries": n_fit,
         "table": table.as_dict(), "epochs": payload["run"]["epochs"], "stop_reason": payload["run"]["stop_reason"],
         "best_val_ie": payload["run"]["best_val_ie"], "minutes": (time.monotonic() - t0) / 60,
     }

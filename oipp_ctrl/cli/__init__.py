@@ -53,7 +53,7 @@ PATH_ERRORS = (FileNotFoundError, IsADirectoryError, NotADirectoryError, Permiss
 DATA_ERRORS = (
     "oipp_est.types.DataError",
     "oipp_est.types.CheckpointError",
-    "oipp_est.world.settings.WorldConfigError",
+    "oipp_est.config.ConfigError",
 )
 """The project's own exceptions for bad input data, by ``module.Class``: exit :data:`EXIT_DATA_ERROR`."""
 

@@ -27,7 +27,7 @@ def run_tsne(args: argparse.Namespace) -> int:
     from oipp_est.data.loaders import load
     from oipp_est.data.split import subset
     from oipp_est.types import Split
-    from oipp_learn.checkpoint import load_checkpoint
+    from oipp_learn.checkpoint import filter_config_of, load_checkpoint
     from oipp_learn.embedding import TSNEConfig, plot_tsne
     from oipp_learn.train import default_observe
 
@@ -37,7 +37,7 @@ def run_tsne(args: argparse.Namespace) -> int:
                   *({o: tuple(v) for o, v in sp[part].items()} for part in ("train", "val", "test")))
     ds = load(args.data, args.format, plane_height=window.plane_height).dataset
     test = subset(ds, split, "test", "all")
-    observe, _ = default_observe(args.format)
+    observe, _ = default_observe(args.format, filter_config_of(payload, args.checkpoint))
     obs = observe(test.trajectories)
     plot_tsne(model, obs, test.trajectories, split.unseen, window.history, args.out, TSNEConfig(seed=args.seed))
     print(f"t-SNE of {len(test)} throws -> {args.out}")

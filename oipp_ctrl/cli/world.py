@@ -21,7 +21,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     gen.add_argument("--out", type=Path, required=True, help="output dataset folder")
     gen.add_argument("--throws-per-object", type=positive_int, default=100, help="throws of each of the 20 objects")
     gen.add_argument("--seed", type=int, default=0, help="simulation seed")
-    gen.add_argument("--config", type=Path, help="world TOML (default: the built-in defaults, configs/world.toml)")
+    gen.add_argument("--config", type=Path, help="world TOML (default: the packaged oipp_est/configs/world.toml)")
     gen.set_defaults(func=run_generate)
 
     cal = wsub.add_parser("calibrate", help="side-by-side table of real vs simulated objects")
@@ -38,9 +38,8 @@ def run_generate(args: argparse.Namespace) -> int:
     from oipp_est.data.store import save_dataset
     from oipp_est.world.builtin import dataset_meta, generate
     from oipp_est.world.settings import load_world_config
-    from oipp_est.world.simulation import WorldConfig
 
-    config = load_world_config(args.config) if args.config else WorldConfig()
+    config = load_world_config(args.config)
     ds = generate(args.throws_per_object, args.seed, config, progress=True)
     meta = dataset_meta(args.throws_per_object, args.seed, config)
     save_dataset(ds, args.out, meta)

@@ -17,7 +17,7 @@ from oipp_est.world.sensor import SensorConfig, hermite_positions, measure
 from oipp_est.world.settings import WorldConfigError, config_from_dict, load_world_config
 from oipp_est.world.simulation import WorldConfig, measure_truth, simulate, simulate_truth
 
-CONFIG_FILE = Path(__file__).resolve().parents[2] / "configs" / "world.toml"
+CONFIG_FILE = Path(__file__).resolve().parents[2] / "oipp_est" / "configs" / "world.toml"
 CLEAN = replace(WorldConfig(), sensor=SensorConfig.clean())
 
 
@@ -130,6 +130,7 @@ def test_load_builtin_is_deterministic_and_cached(tmp_path, monkeypatch):
 
 def test_shipped_toml_equals_the_defaults_and_bad_keys_are_named():
     assert load_world_config(CONFIG_FILE) == WorldConfig()
+    assert load_world_config() == WorldConfig()  # the packaged file is the default
     with pytest.raises(WorldConfigError, match="noise"):
         config_from_dict({"sensor": {"noise": 0.1}})
     with pytest.raises(WorldConfigError, match="wind"):

@@ -98,3 +98,87 @@ def test_not_a_dict_and_unknown_name(tmp_path):
         load_checkpoint(path)
     with pytest.raises(CheckpointError, match="neither a known model"):
         load_predictor("no-such-model")
+
+
+# -- the stored filter config ------------------------------------------------------------------------
+def test_the_filter_config_is_stored_as_data_and_given_to_the_predictor(tmp_path):
+    from dataclasses import asdict
+
+    from oipp_est.ekf import EKFConfig
+    from oipp_learn.fusion import FUSION_NAME, FusionPredictor
+
+    sim = EKFConfig.preset("sim")
+    model = build_model("dpe", norm())
+    path = save_checkpoint(tmp_path / "sim.pt", model, WINDOW, filter_config=sim, train_config={}, split={})
+    assert torch.load(path, weights_only=True)["filter_config"] == asdict(sim)
+    assert load_predictor(str(path)).filter_config == sim
+    plain = save_checkpoint(tmp_path / "plain.pt", model, WINDOW, train_config={}, split={})
+    assert torch.load(plain, weights_only=True)["filter_config"] is None  # states of another source
+    assert load_predictor(str(plain)).filter_config == EKFConfig()
+    edges = (0.0, 0.5, float("inf"))
+    table = {"edges": list(edges), "point_weight": [0.5, 0.0], "tti_weight": [0.5, 0.0],
+             "error": {"edges": list(edges), "cov": [np.eye(2).tolist()] * 2, "counts": [5, 5]}, "counts": [5, 5]}
+    fused = save_checkpoint(tmp_path / "fusion.pt", model, WINDOW, name=FUSION_NAME, fusion=table, fusion_late=None,
+                            filter_config=sim, train_config={}, split={})
+    pred = load_predictor(str(fused))
+    assert isinstance(pred, FusionPredictor) and pred.filter_config == sim and pred.net.filter_config == sim
+    assert pred.physics.config.ekf == sim and pred.online().filter_config == sim
+
+
+def test_a_stored_filter_config_with_an_unknown_field_or_bad_value_raises(saved):
+    from dataclasses import asdict
+
+    from oipp_est.ekf import EKFConfig
+
+    good = asdict(EKFConfig())
+    _rewrite(saved, filter_config=good | {"pos_sdt": 0.01})
+    with pytest.raises(CheckpointError, match=r"m.pt \[filter_config\]: unknown key\(s\) \['pos_sdt'\]"):
+        load_predictor(str(saved))
+    with pytest.raises(CheckpointError, match="pos_sdt"):
+        load_checkpoint(saved)
+    _rewrite(saved, filter_config=good | {"accel_std": -1.0})
+    with pytest.raises(CheckpointError, match=r"m.pt \[filter_config\]: EKFConfig.accel_std"):
+        load_predictor(str(saved))
+    _rewrite(saved, filter_config=good | {"max_rejects": "3"})
+    with pytest.raises(CheckpointError, match=r"max_rejects: expected an integer"):
+        load_predictor(str(saved))
+    _rewrite(saved, filter_config=repr(EKFConfig()))
+    with pytest.raises(CheckpointError, match="expected a table"):
+        load_predictor(str(saved))
+    payload = torch.load(saved, weights_only=True)
+    del payload["filter_config"]
+    torch.save(payload, saved)
+    with pytest.raises(CheckpointError, match="lacks key.*filter_config"):
+        load_checkpoint(saved)
+
+
+def test_version_1_checkpoints_read_their_filter_back_from_the_text(saved):
+    from oipp_est.ekf import EKFConfig
+    from oipp_learn.checkpoint import filter_config_of
+
+    sim = EKFConfig.preset("sim")
+    payload = torch.load(saved, weights_only=True)
+    del payload["filter_config"]
+    payload |= {"format_version": 1, "data": {"ekf": f"default (sim data): {sim!r}"}}
+    torch.save(payload, saved)
+    assert load_predictor(str(saved)).filter_config == sim
+    assert filter_config_of(payload | {"data": {"ekf": "truth"}}, saved) == EKFConfig()  # v1 always ran the default
+    assert filter_config_of(payload | {"data": {}}, saved) == EKFConfig()
+    for text in ("EKFConfig(pos_std=__import__('os').getpid())", "EKFConfig(0.1)", "EKFConfig(pos_std=0.1, bogus=1)"):
+        with pytest.raises(CheckpointError, match="m.pt"):
+            filter_config_of(payload | {"data": {"ekf": text}}, saved)
+
+
+def test_shipped_checkpoints_store_their_filter_config():
+    from dataclasses import asdict
+
+    from oipp_est.ekf import EKFConfig
+    from oipp_learn.checkpoint import read_checkpoint
+    from oipp_learn.predictor import shipped_checkpoint
+
+    for name in [*sorted(MODEL_SPECS), "oipp-fusion"]:
+        payload = read_checkpoint(shipped_checkpoint(name))
+        assert payload["format_version"] == FORMAT_VERSION
+        assert payload["filter_config"] == asdict(EKFConfig())  # what they were trained with
+        assert repr(EKFConfig()) in payload["data"]["ekf"]
+        assert load_predictor(name).filter_config == EKFConfig()

@@ -151,3 +151,37 @@ def test_named_configs_load(tmp_path):
         TrainConfig.from_toml(bad)
     with pytest.raises(ValueError, match="batch_size"):
         TrainConfig(batch_size=0)
+
+
+def test_a_checkpoint_trained_with_another_filter_config_filters_with_it(flights, tmp_path):
+    from dataclasses import asdict
+
+    from oipp_est.ekf import EKFConfig, observe_many
+    from oipp_learn.checkpoint import read_checkpoint
+    from oipp_learn.train import default_observe
+
+    sim = EKFConfig.preset("sim")
+    assert sim != EKFConfig()
+    split = make_split(flights, ("ball", "box"), ("leaf",), seed=0)
+    observe, key = default_observe("sim", sim)
+    data = prepare_data(flights, split, TINY, seed=0, observe=observe, observe_key=key)
+    assert data.filter_config == sim
+    out = tmp_path / "sim.pt"
+    summary = train_model(data, "dpe", TINY, out, seed=0, progress=False)
+    assert summary["filter_config"] == asdict(sim)
+    payload = read_checkpoint(out)
+    assert payload["filter_config"] == asdict(sim) and payload["data"]["ekf"].startswith("custom")
+    pred = load_predictor(str(out))
+    assert pred.filter_config == sim  # the stored config, not the default
+    trajs = flights.trajectories[:2]
+    ends = (20, 40)
+    default_states = [(o, e) for o in observe_many(trajs) for e in ends]  # made by the default filter
+    sim_states = [(o, e) for o in observe_many(trajs, sim) for e in ends]
+    refiltered = pred.predict_many(default_states, 0.63)
+    np.testing.assert_allclose(refiltered.points, pred.predict_many(sim_states, 0.63).points, atol=1e-9)
+    model, window, _ = load_checkpoint(out)
+    as_default = LearnedPredictor(model, window).predict_many(default_states, 0.63)  # the old, hard-coded filter
+    assert not np.allclose(as_default.points, refiltered.points)
+    with pytest.raises(ValueError, match="filter_config"):  # resuming with another filter is refused
+        plain = prepare_data(flights, split, TINY, seed=0, observe=default_observe("sim")[0], observe_key="x")
+        train_model(plain, "dpe", replace(TINY, max_epochs=3), out, seed=0, resume=True, progress=False)

@@ -10,12 +10,12 @@ import pytest
 from learn_synth import TINY, drag_flight, toml_of
 
 from oipp_ctrl.cli import main
+from oipp_ctrl.cli.train import TRAINABLE
 from oipp_ctrl.registry import make_predictor
 from oipp_ctrl.runtime.catcher import Catcher
 from oipp_est.data.store import save_dataset
 from oipp_est.ekf import EKFConfig
 from oipp_est.types import CheckpointError, Dataset
-from oipp_ctrl.cli.train import TRAINABLE
 from oipp_learn.fusion import FusionPredictor
 from oipp_learn.models import MODEL_SPECS
 
