@@ -1,10 +1,13 @@
 """Drag-plus-lift extended Kalman filter on filterpy: causal states s_t = [p, v, a] of a throw.
 
 The filter tracks the augmented state ``x = [p, v, k_d, c]`` of :mod:`oipp_est.dynamics`
-from position measurements. It is built on :class:`filterpy.kalman.ExtendedKalmanFilter`
-with its linear ``predict`` overridden by the RK4 model (``F`` set to the exact RK4
-Jacobian each step) and filterpy's own ``update`` (Joseph form); filterpy's
-``predict_update`` is never used.
+from position measurements. Its model and equations are written once, in
+:mod:`oipp_est.ekf_core`; this module is the reference driver of them, built on
+:class:`filterpy.kalman.ExtendedKalmanFilter`: its linear ``predict`` is overridden by the
+core's RK4 predict (``F`` set to the exact RK4 Jacobian of the gap), the gate and re-lock
+decision is the core's, and the update is filterpy's own (Joseph form); filterpy's
+``predict_update`` is never used. The batched (:mod:`oipp_est.ekf_batch`) and online
+(:mod:`oipp_est.ekf_online`) filters drive the same core and are held equal to this one.
 
 .. math::
 
@@ -33,25 +36,55 @@ Choices the paper leaves open (all fields of :class:`EKFConfig`):
 
 The output acceleration is the model's at the posterior state, and the covariance of
 ``s = [p, v, a]`` is ``J P J^T`` with ``J = ds/dx`` (:func:`oipp_est.dynamics.output_state`).
-:func:`observe_many` runs an equivalent filter vectorised over throws in numpy
-(:mod:`oipp_est.ekf_batch`), equal to the online one to round-off.
+:func:`observe_many` and :func:`refilter` run the core vectorised over throws
+(:func:`oipp_est.ekf_core.run_batch`), equal to this filter to round-off.
+
+The model functions (:func:`process_noise`, :func:`measurement_noise`, :func:`initial_prior`,
+:func:`relock_prior`, :func:`substeps`) and :class:`FilterRun` live in
+:mod:`oipp_est.ekf_core` and are re-exported here.
 """
 
 from __future__ import annotations
 
-import tomllib
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
 from importlib import resources
 from pathlib import Path
 
 import numpy as np
-from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import ExtendedKalmanFilter
 from scipy.stats import chi2
 
 from oipp_est import dynamics as dyn
-from oipp_est.types import DT, DataError, Observation, Trajectory
+from oipp_est.ekf_core import (
+    EKFCore,
+    FilterRun,
+    H,
+    check_inputs,
+    initial_prior,
+    measurement_noise,
+    process_noise,
+    relock_prior,
+    run_batch,
+    substeps,
+)
+from oipp_est.types import DT, Observation, Trajectory
+
+__all__ = [
+    "PRESET_FILE",
+    "EKFConfig",
+    "FilterRun",
+    "ObjectEKF",
+    "initial_prior",
+    "measurement_noise",
+    "observe",
+    "observe_many",
+    "process_noise",
+    "refilter",
+    "relock_prior",
+    "run_filter",
+    "substeps",
+]
 
 PRESET_FILE = "ekf.toml"
 """Packaged TOML (``oipp_est/configs/``) holding the named presets, one table each."""
@@ -115,16 +148,11 @@ class EKFConfig:
 
     @classmethod
     def from_toml(cls, path: str | Path, preset: str | None = None) -> EKFConfig:
-        """Read a TOML file: its top-level keys, or the table ``[preset]`` when given."""
-        path = Path(path)
-        with path.open("rb") as fh:
-            data = tomllib.load(fh)
-        if preset is not None:
-            if preset not in data or not isinstance(data[preset], dict):
-                tables = sorted(k for k, v in data.items() if isinstance(v, dict))
-                raise ValueError(f"{path}: no preset table [{preset}]; tables: {tables}")
-            data = data[preset]
-        return cls.from_dict(data, where=str(path))
+        """Read a TOML file: its top-level keys, or the table ``[preset]`` when given
+        (:func:`oipp_est.config.load_config`: bad content raises ``ConfigError`` naming file and key)."""
+        from oipp_est.config import load_config
+
+        return load_config(cls, path, section=preset, what="preset table")
 
     @classmethod
     def preset(cls, name: str) -> EKFConfig:
@@ -139,60 +167,12 @@ class EKFConfig:
         return float(np.inf if self.gate_prob >= 1.0 else chi2.ppf(self.gate_prob, 3))
 
 
-def process_noise(config: EKFConfig, h: float) -> np.ndarray:
-    """Process noise covariance Q (10, 10) of one step of length ``h`` seconds."""
-    Q = np.zeros((dyn.AUG_DIM, dyn.AUG_DIM))
-    Q[:6, :6] = Q_discrete_white_noise(2, dt=h, var=config.accel_std**2, block_size=3, order_by_dim=False)
-    Q[dyn.DRAG, dyn.DRAG] = config.drag_rw_std**2 * h
-    Q[dyn.LIFT, dyn.LIFT] = config.lift_rw_std**2 * h
-    return Q
-
-
-def measurement_noise(config: EKFConfig, v: np.ndarray) -> np.ndarray:
-    """Measurement noise ``R = pos_std^2 I + timing_std^2 v v^T``, (..., 3, 3), for velocity v (..., 3)."""
-    outer = v[..., :, None] * v[..., None, :]
-    return config.pos_std**2 * np.eye(3) + config.timing_std**2 * outer
-
-
-def initial_prior(z0: np.ndarray, config: EKFConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Prior mean (10,) and covariance (10, 10) at the first sample ``z0`` (3,)."""
-    x0 = np.zeros(dyn.AUG_DIM)
-    x0[dyn.POS] = z0
-    x0[dyn.DRAG] = config.init_drag
-    std = np.concatenate(
-        [
-            np.full(3, config.init_pos_std),
-            np.full(3, config.init_vel_std),
-            [config.init_drag_std],
-            np.full(3, config.init_lift_std),
-        ]
-    )
-    return x0, np.diag(std**2)
-
-
-def relock_prior(x: np.ndarray, z: np.ndarray, config: EKFConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Prior that re-locks a lost track at measurement ``z``: :func:`initial_prior` at z with
-    the current velocity estimate kept as the mean (its covariance diffuse again)."""
-    x0, P0 = initial_prior(z, config)
-    x0[dyn.VEL] = x[dyn.VEL]
-    return x0, P0
-
-
-def substeps(gap: float, config: EKFConfig) -> tuple[int, float]:
-    """Number of RK4 substeps and their length for a time gap (s)."""
-    n = max(1, int(np.ceil(gap / config.dt - 1e-6)))
-    return n, gap / n
-
-
 def _hx(x: np.ndarray) -> np.ndarray:
     return x[dyn.POS]
 
 
-_H = np.hstack([np.eye(3), np.zeros((3, dyn.AUG_DIM - 3))])
-
-
 def _hjac(x: np.ndarray) -> np.ndarray:
-    return _H
+    return H
 
 
 class ObjectEKF(ExtendedKalmanFilter):
@@ -211,20 +191,16 @@ class ObjectEKF(ExtendedKalmanFilter):
     def __init__(self, config: EKFConfig, x0: np.ndarray, P0: np.ndarray) -> None:
         super().__init__(dim_x=dyn.AUG_DIM, dim_z=3)
         self.config = config
+        self.core = EKFCore(config)
+        """The filter's equations (:class:`oipp_est.ekf_core.EKFCore`) for ``config``."""
         self.x = np.array(x0, dtype=float)
         self.P = np.array(P0, dtype=float)
         self.rejects = 0
+        """Gated updates in a row."""
 
     def predict(self, u: float = DT) -> None:
-        """Propagate over ``u`` seconds (RK4 substeps); sets ``F`` to the step's Jacobian."""
-        n, h = substeps(float(u), self.config)
-        F_total = np.eye(dyn.AUG_DIM)
-        Q = process_noise(self.config, h)
-        for _ in range(n):
-            self.x, F = dyn.rk4_step_jacobian(self.x, h)
-            self.P = F @ self.P @ F.T + Q
-            F_total = F @ F_total
-        self.F = F_total
+        """Propagate over ``u`` seconds (the core's RK4 substeps); sets ``F`` to the gap's Jacobian."""
+        self.x, self.P, self.F = self.core.predict(self.x, self.P, float(u))
         self.x_prior = self.x.copy()
         self.P_prior = self.P.copy()
 
@@ -242,73 +218,17 @@ class ObjectEKF(ExtendedKalmanFilter):
         accepted : bool
             Whether the update was applied.
         """
-        R = measurement_noise(self.config, self.x[dyn.VEL])
-        S = self.P[dyn.POS, dyn.POS] + R
-        if not np.isfinite(z).all():
-            self.update(None, _hjac, _hx)
-            return np.full(3, np.nan), S, float("nan"), False
-        y = z - self.x[dyn.POS]
-        nis = float(y @ np.linalg.solve(S, y))
-        if nis > self.config.gate and self.rejects < self.config.max_rejects:
-            self.rejects += 1
-            self.update(None, _hjac, _hx)
-            return y, S, nis, False
-        if nis > self.config.gate:
+        z = np.asarray(z, dtype=float)
+        inn = self.core.innovate(self.x, self.P, z)
+        accept, relock, rejects = self.core.decide(inn.nis, inn.present, self.rejects)
+        self.rejects = int(rejects)
+        if relock:
             self.x, self.P = relock_prior(self.x, z, self.config)
-        self.rejects = 0
-        self.update(z, _hjac, _hx, R=R)
-        return y, S, nis, True
-
-
-@dataclass(frozen=True)
-class FilterRun:
-    """Everything the filter produced on one throw of N samples.
-
-    Attributes
-    ----------
-    x, P : (N, 10), (N, 10, 10) float
-        Posterior augmented state and covariance after each sample.
-    x_prior, P_prior : (N, 10), (N, 10, 10) float
-        Prior before each sample's update (row 0: the initial prior).
-    F : (N, 10, 10) float
-        Jacobian of the transition into each sample (row 0: identity).
-    innovation : (N, 3) float
-        Prior innovations, m (NaN on missing frames).
-    S : (N, 3, 3) float
-        Innovation covariances, m^2.
-    nis : (N,) float
-        Normalised innovation squared (NaN on missing frames).
-    accepted : (N,) bool
-        Whether each update was applied.
-    """
-
-    x: np.ndarray
-    P: np.ndarray
-    x_prior: np.ndarray
-    P_prior: np.ndarray
-    F: np.ndarray
-    innovation: np.ndarray
-    S: np.ndarray
-    nis: np.ndarray
-    accepted: np.ndarray
-
-    def outputs(self) -> tuple[np.ndarray, np.ndarray]:
-        """States s = [p, v, a] (N, 9) and their covariances (N, 9, 9)."""
-        s, J = dyn.output_state(self.x)
-        return s, J @ self.P @ np.swapaxes(J, -1, -2)
-
-
-def _check_inputs(t: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    t = np.asarray(t, dtype=float)
-    z = np.asarray(z, dtype=float)
-    if t.ndim != 1 or z.shape != (t.size, 3):
-        raise DataError(f"filter input: t (N,) and z (N, 3) expected, got {t.shape} and {z.shape}")
-    if t.size == 0 or not np.isfinite(z[0]).all():
-        raise DataError("filter input: the first measurement must be present (finite)")
-    bad = np.flatnonzero(np.diff(t) <= 0)
-    if bad.size:
-        raise DataError(f"filter input: time not strictly increasing at index {bad[0] + 1}")
-    return t, z
+        if accept:
+            self.update(z, _hjac, _hx, R=inn.R)
+        else:
+            self.update(None, _hjac, _hx)
+        return inn.y, inn.S, float(inn.nis), bool(accept)
 
 
 def run_filter(
@@ -331,7 +251,7 @@ def run_filter(
         Prior at the first sample; defaults to :func:`initial_prior`.
     """
     config = config or EKFConfig()
-    t, z = _check_inputs(t, z)
+    t, z = check_inputs(t, z)
     x0, P0 = prior if prior is not None else initial_prior(z[0], config)
     kf = ObjectEKF(config, x0, P0)
     n = t.size
@@ -378,8 +298,6 @@ def observe_many(trajs: Sequence[Trajectory], config: EKFConfig | None = None) -
 
 def refilter(observations: Sequence[Observation], config: EKFConfig | None = None) -> list[Observation]:
     """The same measurements ``t, p`` filtered again with ``config``, vectorised over throws."""
-    from oipp_est.ekf_batch import run_filter_batch
-
     config = config or EKFConfig()
-    runs = run_filter_batch([o.t for o in observations], [o.p for o in observations], config)
+    runs = run_batch([o.t for o in observations], [o.p for o in observations], config)
     return [_to_observation(o.t, o.p, o.object_name, run, config) for o, run in zip(observations, runs, strict=True)]

@@ -1,24 +1,18 @@
 """Lean online drag-plus-lift EKF: one throw, one sample at a time, for the 120 Hz loop.
 
-:class:`OnlineEKF` is the filter of :mod:`oipp_est.ekf` (same model, process and
-measurement noise, NIS gate, re-lock after ``max_rejects`` gated updates, missing frames
-skipped, time gaps bridged by RK4 substeps of at most ``dt``) without filterpy's per-call
+:class:`OnlineEKF` is a thin driver of :class:`oipp_est.ekf_core.EKFCore` on one state
+x (10,), P (10, 10): the same model, process and measurement noise, NIS gate, re-lock after
+``max_rejects`` gated updates, missing frames skipped and time gaps bridged by RK4 substeps
+of at most ``dt`` as :func:`oipp_est.ekf.run_filter`, without filterpy's per-call
 bookkeeping. Each :meth:`OnlineEKF.step` is one predict + update and returns the posterior
-s = [p, v, a] with its covariance. Tests hold it equal to :func:`oipp_est.ekf.run_filter`
-to 1e-9 on throws with gaps, missing frames and outliers.
+s = [p (m), v (m/s), a (m/s^2)] (9,) with its covariance (9, 9). Tests hold it equal to
+:func:`oipp_est.ekf.run_filter` to 1e-9 on throws with gaps, missing frames and outliers.
 
-What makes it lean (implementation only, the equations are unchanged):
-
-- the RK4 step, its exact Jacobian and the output map use the single-state fast paths
-  :func:`oipp_est.dynamics.rk4_step_jacobian_single` and
-  :func:`oipp_est.dynamics.output_state_single`;
-- the process noise Q is built once per substep length and the NIS threshold once per
-  filter (the filterpy filter recomputes both every sample);
-- filterpy's Joseph-form update is written out for ``H = [I_3 0]``, where ``P H^T`` is
-  ``P[:, :3]`` and ``I - K H`` differs from I only in its first three columns (both exact);
-- one 3x3 inverse of ``S`` serves the gate and the gain. The NIS is therefore
-  ``y^T S^{-1} y`` rather than filterpy's ``solve``: equal to round-off, so a gate decision
-  could differ only for an NIS within ~1e-15 of the threshold.
+What makes it lean (implementation only, the equations are the core's): the RK4 step, its
+exact Jacobian and the output map use the single-state fast paths
+:func:`oipp_est.dynamics.rk4_step_jacobian_single` and
+:func:`oipp_est.dynamics.output_state_single` (equal to the vectorised ones to round-off),
+and the core caches the NIS threshold and the process noise per substep length.
 """
 
 from __future__ import annotations
@@ -28,16 +22,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from oipp_est import dynamics as dyn
-from oipp_est.ekf import (
-    EKFConfig,
-    FilterRun,
-    _check_inputs,
-    initial_prior,
-    measurement_noise,
-    process_noise,
-    relock_prior,
-    substeps,
-)
+from oipp_est.ekf import EKFConfig
+from oipp_est.ekf_core import EKFCore, FilterRun, check_inputs, initial_prior
 from oipp_est.types import DataError
 
 _EYE = np.eye(dyn.AUG_DIM)
@@ -93,9 +79,9 @@ class OnlineEKF:
 
     def __init__(self, config: EKFConfig | None = None, prior: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         self.config = config or EKFConfig()
+        self.core = EKFCore(self.config)
+        """The filter's equations (:class:`oipp_est.ekf_core.EKFCore`) for ``config``."""
         self._prior = prior
-        self._gate = self.config.gate
-        self._q_cache: dict[float, np.ndarray] = {}
         self.reset()
 
     def reset(self) -> None:
@@ -115,45 +101,6 @@ class OnlineEKF:
         self.steps = 0
         """Samples seen since the last reset."""
         self._t = 0.0
-
-    def _process_noise(self, h: float) -> np.ndarray:
-        Q = self._q_cache.get(h)
-        if Q is None:
-            Q = self._q_cache[h] = process_noise(self.config, h)
-        return Q
-
-    def _predict(self, gap: float) -> None:
-        n, h = substeps(gap, self.config)
-        Q = self._process_noise(h)
-        x, P, F_total = self.x, self.P, None
-        for _ in range(n):
-            x, F = dyn.rk4_step_jacobian_single(x, h)
-            P = F @ P @ F.T + Q
-            F_total = F if F_total is None else F @ F_total
-        self.x, self.P, self.F = x, P, F_total
-
-    def _update(self, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, bool]:
-        cfg, x, P = self.config, self.x, self.P
-        R = measurement_noise(cfg, x[dyn.VEL])
-        S = P[:3, :3] + R
-        if not np.isfinite(z).all():
-            return np.full(3, np.nan), S, float("nan"), False
-        y = z - x[:3]
-        SI = np.linalg.inv(S)
-        nis = float(y @ SI @ y)
-        if nis > self._gate:
-            if self.rejects < cfg.max_rejects:
-                self.rejects += 1
-                return y, S, nis, False
-            x, P = relock_prior(x, z, cfg)
-            SI = np.linalg.inv(P[:3, :3] + R)
-        self.rejects = 0
-        K = P[:, :3] @ SI
-        I_KH = _EYE.copy()
-        I_KH[:, :3] -= K
-        self.x = x + K @ (z - x[:3])
-        self.P = I_KH @ P @ I_KH.T + K @ R @ K.T
-        return y, S, nis, True
 
     def step(self, t: float, z: np.ndarray) -> Posterior:
         """Predict to time ``t`` and update with the measured position ``z``.
@@ -181,13 +128,14 @@ class OnlineEKF:
         else:
             if not t > self._t:
                 raise DataError(f"online EKF step {self.steps}: time {t} s is not after the previous {self._t} s")
-            self._predict(t - self._t)
+            self.x, self.P, self.F = self.core.predict(self.x, self.P, t - self._t, dyn.rk4_step_jacobian_single)
         self.x_prior, self.P_prior = self.x, self.P
-        y, S, nis, accepted = self._update(z)
+        upd = self.core.update(self.x, self.P, z, self.rejects)
+        self.x, self.P, self.rejects = upd.x, upd.P, int(upd.rejects)
         self._t = t
         self.steps += 1
         s, J = dyn.output_state_single(self.x)
-        return Posterior(t, s, J @ self.P @ J.T, self.x, self.P, y, S, nis, accepted)
+        return Posterior(t, s, J @ self.P @ J.T, self.x, self.P, upd.y, upd.S, float(upd.nis), bool(upd.accepted))
 
 
 def run_online(
@@ -209,7 +157,7 @@ def run_online(
     prior : (x0 (10,), P0 (10, 10)), optional
         Prior at the first sample.
     """
-    t, z = _check_inputs(t, z)
+    t, z = check_inputs(t, z)
     kf = OnlineEKF(config, prior)
     rows = []
     for tk, zk in zip(t, z, strict=True):
