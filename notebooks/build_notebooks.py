@@ -108,8 +108,8 @@ purpose: three objects, their test throws, 8 trials per object."""),
     new_code_cell("""\
 from oipp_ctrl.catching import (CatchConfig, bound_rates, oracle_predictions, predict_cases, prepare_case,
                                 run_controller, success_rates, trial_starts)
-from oipp_ctrl.protocol import load_protocol, make_controller
-from oipp_ctrl.registry import make_predictor
+from oipp_ctrl.protocol import load_protocol
+from oipp_ctrl.registry import make_controller, make_predictor
 from oipp_ctrl.robot import RobotConfig
 from oipp_est.data.loaders import load
 from oipp_est.data.split import make_split, subset

@@ -9,9 +9,11 @@ from oipp_est.lazy import lazy_exports
 
 _NAMES = {
     "make_predictor": "registry", "CLASSICAL_PREDICTORS": "registry", "LEARNED_PREDICTORS": "registry",
-    "UnknownPredictorError": "registry",
-    "make_controller": "protocol", "load_protocol": "protocol", "robot_config": "protocol",
-    "catch_config": "protocol", "CONTROLLERS": "protocol",
+    "UnknownPredictorError": "registry", "UnknownControllerError": "registry",
+    "make_controller": "registry", "register_predictor": "registry", "register_controller": "registry",
+    "predictor_names": "registry", "controller_names": "registry",
+    "load_protocol": "protocol", "robot_config": "protocol", "catch_config": "protocol",
+    "controller_config": "protocol",
     "Robot": "robot", "RobotConfig": "robot",
     "PIDConfig": "pid", "PIDController": "pid", "paper_pid": "pid", "p_controller": "pid",
     "MPCConfig": "mpc", "MPCController": "mpc",

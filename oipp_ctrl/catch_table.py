@@ -44,7 +44,7 @@ if TYPE_CHECKING:
 
 def _catch_job(key: str, ctrl_name: str, cases, preds, starts, robot: RobotConfig, protocol: dict):
     """One predictor/controller pair over every trial (module level so a worker can run it)."""
-    from oipp_ctrl.protocol import make_controller
+    from oipp_ctrl.registry import make_controller
 
     t0 = time.perf_counter()
     out = run_controller(cases, preds, starts, lambda: make_controller(ctrl_name, robot, protocol), robot)
@@ -187,7 +187,7 @@ def catch_benchmark(ds: Dataset, split: Split, groups: Mapping[str, Sequence[str
     names : sequence of str
         Predictors: ``"oracle"``, registry names, or keys of ``predictors``.
     controllers : sequence of str
-        Controller names of :data:`oipp_ctrl.protocol.CONTROLLERS`.
+        Controller names of :mod:`oipp_ctrl.registry`.
     protocol, robot, config :
         Protocol tables, robot limits and catching protocol.
     ekf : EKFConfig
@@ -204,16 +204,14 @@ def catch_benchmark(ds: Dataset, split: Split, groups: Mapping[str, Sequence[str
 
     Raises
     ------
-    ValueError
+    oipp_ctrl.registry.UnknownControllerError
         For an unknown controller; :class:`NoCatchCasesError` when no test throw is usable.
     """
-    from oipp_ctrl.protocol import CONTROLLERS
+    from oipp_ctrl.registry import check_controllers
     from oipp_est.data.split import augment, subset
     from oipp_est.ekf import observe_many
 
-    bad = [c for c in controllers if c not in CONTROLLERS]
-    if bad:
-        raise ValueError(f"unknown controller(s) {bad}; choose from {CONTROLLERS}")
+    check_controllers(controllers)
     cases, trajs, starts = catch_cases(ds, split, groups, config)
     if not cases:
         raise NoCatchCasesError("no usable test throws for catching")

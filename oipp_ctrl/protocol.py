@@ -5,8 +5,9 @@ A protocol is a packaged TOML file (``oipp_ctrl/configs/catch_<name>.toml``: ``p
 ``[robot]`` (the base's limits) and one per controller (``[pid]``, ``[p]``, ``[mpc]``,
 ``[mpc-hedge]``: the hedging MPC starts from ``[mpc]`` and its own section overrides it).
 :func:`load_protocol` reads it, :func:`robot_config` and :func:`catch_config` turn it into
-the library's frozen configs exactly as the command line does, and :func:`make_controller`
-builds a controller by name with the protocol's gains and weights.
+the library's frozen configs exactly as the command line does, and :func:`controller_config`
+gives a controller's config with the protocol's gains and weights (the controllers themselves are
+built by name in :mod:`oipp_ctrl.registry`).
 
 Files are read by the project's config loader (:mod:`oipp_est.config`): :func:`load_protocol`
 checks the whole file (every section against its config class, :data:`SECTIONS`, and every
@@ -22,17 +23,16 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from oipp_ctrl.catching import CatchConfig
-from oipp_ctrl.hedge import HedgeConfig, HedgeController
-from oipp_ctrl.interface import Controller
-from oipp_ctrl.mpc import MPCConfig, MPCController
-from oipp_ctrl.pid import PIDConfig, PIDController, p_controller, paper_pid
+from oipp_ctrl.hedge import HedgeConfig
+from oipp_ctrl.mpc import MPCConfig
+from oipp_ctrl.pid import PIDConfig, p_controller, paper_pid
 from oipp_ctrl.robot import RobotConfig
 from oipp_est.config import ConfigError, build, check_sections, check_values, read_toml
 
 CONFIG_DIR = Path(__file__).resolve().parent / "configs"
 """Folder of the packaged protocol TOML files."""
 
-CONTROLLERS = ("pid", "pid-paper", "p", "mpc", "mpc-hedge")
+PROTOCOL_CONTROLLERS = ("pid", "pid-paper", "p", "mpc", "mpc-hedge")
 """Controller names: the PID with the protocol's tuned gains (TOML ``[pid]``), the PID with the
 authors' public gains, a plain P (tuned gain from the TOML ``[p]``), the OSQP MPC, and the MPC
 that plans over scenarios of the predicted impact (:mod:`oipp_ctrl.hedge`)."""
@@ -78,7 +78,7 @@ def check_protocol(protocol: dict, file: str = IN_MEMORY) -> None:
     check_sections(protocol, SECTIONS, file, EXTRA_KEYS)
     _robot(protocol, file, {})
     _catch(protocol, CatchConfig().plane_height, 0, file, {})
-    for name in CONTROLLERS:
+    for name in PROTOCOL_CONTROLLERS:
         controller_config(name, protocol, file)
 
 
@@ -119,7 +119,7 @@ def catch_config(protocol: dict, plane_height: float, seed: int = 0, **overrides
 
 
 def controller_config(name: str, protocol: dict, file: str = IN_MEMORY) -> PIDConfig | MPCConfig:
-    """The config of controller ``name`` (:data:`CONTROLLERS`) with the protocol's gains and weights."""
+    """The config of controller ``name`` (:data:`PROTOCOL_CONTROLLERS`) with the protocol's gains and weights."""
     if name == "pid":
         return build(PIDConfig, _section(protocol, "pid", file), file, "pid")
     if name == "pid-paper":
@@ -135,14 +135,4 @@ def controller_config(name: str, protocol: dict, file: str = IN_MEMORY) -> PIDCo
     if name == "mpc-hedge":
         settings = {**_section(protocol, "mpc", file), **_section(protocol, "mpc-hedge", file)}
         return build(HedgeConfig, settings, file, "mpc-hedge")
-    raise ValueError(f"unknown controller {name!r}; choose from {', '.join(CONTROLLERS)}")
-
-
-def make_controller(name: str, robot: RobotConfig, protocol: dict) -> Controller:
-    """A fresh controller by name (module level so worker processes can build it)."""
-    config = controller_config(name, protocol)
-    if name in ("pid", "pid-paper", "p"):
-        return PIDController(config, robot, name)
-    if name == "mpc":
-        return MPCController(config, robot, "mpc")
-    return HedgeController(config, robot, "mpc-hedge")
+    raise ValueError(f"no protocol section for controller {name!r}; known: {', '.join(PROTOCOL_CONTROLLERS)}")

@@ -59,6 +59,7 @@ DATA_ERRORS = (
 
 USAGE_ERRORS = (
     "oipp_ctrl.registry.UnknownPredictorError",
+    "oipp_ctrl.registry.UnknownControllerError",
     "oipp_ctrl.runtime.transport.TransportError",
 )
 """The project's own exceptions for a bad flag value, by ``module.Class``: exit :data:`EXIT_USAGE_ERROR`

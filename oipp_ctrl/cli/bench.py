@@ -35,8 +35,8 @@ def run_bench_tick(args) -> int:
     import torch
 
     from oipp_ctrl.cli.common import parse_checkpoints
-    from oipp_ctrl.protocol import catch_config, load_protocol, make_controller, robot_config
-    from oipp_ctrl.registry import make_predictor
+    from oipp_ctrl.protocol import catch_config, load_protocol, robot_config
+    from oipp_ctrl.registry import make_controller, make_predictor
     from oipp_ctrl.runtime.bench import bench_predictor, machine
     from oipp_ctrl.runtime.catcher import CatcherConfig
     from oipp_est.data.split import make_split, subset

@@ -67,7 +67,8 @@ def run_catch(args) -> int:
     """The ``catch`` command."""
     from oipp_ctrl import report
     from oipp_ctrl.catch_table import NoCatchCasesError, catch_benchmark
-    from oipp_ctrl.protocol import CONTROLLERS, load_protocol
+    from oipp_ctrl.protocol import load_protocol
+    from oipp_ctrl.registry import check_controllers
     from oipp_est.data.formats import ekf_config, plane_height
     from oipp_est.data.loaders import load
     from oipp_est.data.split import describe_split, make_split, similar_seen_first
@@ -76,9 +77,7 @@ def run_catch(args) -> int:
     h = plane_height(args.format, args.plane_height)
     robot, config, per_group = _robot_and_config(args, protocol, h)
     controllers = names(args.controllers)
-    bad = [c for c in controllers if c not in CONTROLLERS]
-    if bad:
-        raise SystemExit(f"unknown controller(s) {bad}; choose from {CONTROLLERS}")
+    check_controllers(controllers)
     ds = load(args.data, args.format, plane_height=h).dataset
     split = make_split(ds, names(args.seen), names(args.unseen), seed=args.seed)
     print(describe_split(ds, split, names(args.seen), names(args.unseen)))
@@ -122,7 +121,7 @@ def _plot_catch(plot_dir: Path, result, cases, starts, predictions, outputs, cho
     """Success against radius, and one throw's paths per group, as PNGs in ``plot_dir``."""
     from oipp_ctrl import report
     from oipp_ctrl.catching import run_controller
-    from oipp_ctrl.protocol import make_controller
+    from oipp_ctrl.registry import make_controller
 
     plot_dir.mkdir(parents=True, exist_ok=True)
     report.plot_success(result, plot_dir / "success_vs_radius.png")

@@ -185,23 +185,24 @@ def run(args: argparse.Namespace) -> int:
     if not names:
         raise SystemExit("--predictors names no predictor")
     learned_names = set(registry.LEARNED_PREDICTORS)
-    aliases = getattr(registry, "ALIASES", {})
-    unknown = [n for n in names if n not in registry.CLASSICAL_PREDICTORS and n not in learned_names
-               and n != "oracle"]
+    aliases = registry.ALIASES
+    unknown = [n for n in names if n not in registry.PREDICTORS and n not in learned_names and n != "oracle"]
     if unknown:
-        raise SystemExit(f"unknown predictor(s) {unknown}; classical {registry.CLASSICAL_PREDICTORS}, "
-                         f"learned {registry.LEARNED_PREDICTORS} (trained per fold), 'oracle' (catching only)")
+        raise SystemExit(f"unknown predictor(s) {unknown}; built without training data or fitted here "
+                         f"{tuple(registry.PREDICTORS)}, learned {registry.LEARNED_PREDICTORS} (trained per fold), "
+                         "'oracle' (catching only)")
     ie_names = [n for n in names if n != "oracle"]
     if not ie_names:
         raise SystemExit("'oracle' is a catching reference only; name at least one predictor")
     controllers = name_tuple(args.controllers) or ()
     protocol = robot = catch_cfg = None
     if args.catch:
-        from oipp_ctrl.protocol import CONTROLLERS, catch_config, load_protocol, robot_config
+        from oipp_ctrl.protocol import catch_config, load_protocol, robot_config
+        from oipp_ctrl.registry import check_controllers
 
-        bad = [c for c in controllers if c not in CONTROLLERS]
-        if bad or not controllers:
-            raise SystemExit(f"unknown controller(s) {bad or controllers}; choose from {CONTROLLERS}")
+        if not controllers:
+            raise SystemExit("--catch needs at least one controller (--controllers)")
+        check_controllers(controllers)
         protocol = load_protocol(args.catch)
     h = plane_height(args.format, args.plane_height)
     cfg = dataclasses.replace(TrainConfig.named(args.config), plane_height=h)

@@ -90,8 +90,7 @@ def _offline_misses(args, trajs, cases, starts, robot, protocol, config) -> np.n
     """The offline closed loop on the same trials (batched predictions, the same controller)."""
     from oipp_ctrl.catching import predict_cases, simulate_throw, smooth_predictions
     from oipp_ctrl.cli.common import parse_checkpoints
-    from oipp_ctrl.protocol import make_controller
-    from oipp_ctrl.registry import make_predictor
+    from oipp_ctrl.registry import make_controller, make_predictor
     from oipp_est.ekf import observe_many
 
     ekf = ekf_config(args.format)

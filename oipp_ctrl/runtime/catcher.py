@@ -181,8 +181,8 @@ class Catcher:
         are the training throws the SVR is fitted on; ``config`` overrides
         :class:`CatcherConfig` fields.
         """
-        from oipp_ctrl.protocol import catch_config, load_protocol, make_controller, robot_config
-        from oipp_ctrl.registry import make_predictor
+        from oipp_ctrl.protocol import catch_config, load_protocol, robot_config
+        from oipp_ctrl.registry import make_controller, make_predictor
 
         spec = load_protocol(protocol) if isinstance(protocol, str) else protocol
         robot = robot_config(spec)

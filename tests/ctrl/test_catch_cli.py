@@ -67,7 +67,9 @@ def test_json_layout_is_the_issues(run):
     assert res["prediction_errors"]["oracle"] == {"point": 0.0, "time": 0.0}
     assert 0.0 < res["prediction_errors"]["ekf-physics"]["point"] < 0.5
     assert res["details"]["oracle/mpc"]["solves"] > 0 and res["details"]["oracle/pid"]["solves"] == 0
+    assert res["schema_version"] == 1 and res["oipp_version"]
     config = json.loads((out / "c.config.json").read_text())
+    assert config.pop("schema_version") == 1 and config.pop("oipp_version") == res["oipp_version"]
     assert config == res["config"]
     assert config["seen"] == ["ball"] and config["unseen"] == ["box"]
     assert config["catch"]["trials_per_object"] == 3 and config["throws_with_trials"] == {"seen": 1, "unseen": 2}

@@ -12,7 +12,8 @@ import pytest
 from oipp_ctrl.hedge import HedgeConfig, HedgeController, fill_slots, sigma_points
 from oipp_ctrl.interface import ControlInput
 from oipp_ctrl.mpc import MPCConfig, MPCController
-from oipp_ctrl.protocol import CONTROLLERS, load_protocol, make_controller
+from oipp_ctrl.protocol import load_protocol
+from oipp_ctrl.registry import CONTROLLERS, make_controller
 from oipp_ctrl.robot import Robot, RobotConfig
 from tests.ctrl.solver_proxy import SolverProxy
 

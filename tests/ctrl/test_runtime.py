@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from oipp_ctrl.catching import CatchConfig, predict_cases, prepare_case, simulate_throw, smooth_predictions
-from oipp_ctrl.protocol import load_protocol, make_controller, robot_config
-from oipp_ctrl.registry import make_predictor
+from oipp_ctrl.protocol import load_protocol, robot_config
+from oipp_ctrl.registry import make_controller, make_predictor
 from oipp_ctrl.robot import Robot
 from oipp_ctrl.runtime.catcher import CATCHING, DONE, TRACKING, Catcher, CatcherConfig
 from oipp_est.data.loaders import load
@@ -81,8 +81,11 @@ LEARNED = ["nae", "dpe", "oipp-nae", "oipp-dpe", "oipp-nae-fc", "oipp-nae-tr", "
 @pytest.mark.parametrize("ctrl_name", ["pid", "pid-paper", "p", "mpc"])
 @pytest.mark.parametrize("protocol_name", ["paper", "quadruped"])
 def test_catcher_commands_equal_offline_loop_ekf_physics(sim_throws, ctrl_name, protocol_name):
-    """EKF-physics with every controller under both protocols: the same predictions and commands to 1e-9."""
-    check_equal("ekf-physics", ctrl_name, protocol_name, sim_throws, EKFConfig.preset("sim"), tol=1e-9,
+    """EKF-physics with every controller under both protocols: the same predictions to 1e-9, the same
+    commands to 1e-9 (1e-8 with the MPC, whose closed loop of warm-started QP solves carries the
+    predictions' 1e-16 round-off into the commands at up to ~1e-9)."""
+    tol = 1e-8 if ctrl_name == "mpc" else 1e-9
+    check_equal("ekf-physics", ctrl_name, protocol_name, sim_throws, EKFConfig.preset("sim"), tol=tol,
                 point_tol=1e-9)
 
 

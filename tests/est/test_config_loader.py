@@ -162,7 +162,8 @@ def test_a_file_of_independent_sections(tmp_path):
 
 # -- the catching protocol -------------------------------------------------------------------------
 def test_protocol_typos_are_the_typed_error_not_a_type_error(tmp_path):
-    from oipp_ctrl.protocol import load_protocol, make_controller, robot_config
+    from oipp_ctrl.protocol import load_protocol, robot_config
+    from oipp_ctrl.registry import make_controller
 
     good = load_protocol("quadruped")
     robot = robot_config(good)
