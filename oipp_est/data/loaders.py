@@ -29,6 +29,7 @@ import re
 import warnings
 import zipfile
 import zlib
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -223,14 +224,40 @@ def read_nae_npz(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return t, p
 
 
+@dataclass(frozen=True)
+class RecordingLayout:
+    """How a folder of recordings is laid out: one folder per object, one file per throw."""
+
+    folders: str
+    """Glob of the object folders below the dataset folder."""
+    suffix: str
+    """Suffix of the recording files in an object folder."""
+    object_name: Callable[[str], str]
+    """Object name from the folder name."""
+    read: Callable[[Path], tuple[np.ndarray, np.ndarray]]
+    """Reader of one file: times (N,) s and positions (N, 3) m in the file's axes, checked."""
+
+
+def _nae_object(folder: str) -> str:
+    return re.sub(r"^trimmed_(.+?)(_\d+)?$", r"\1", folder)
+
+
+LAYOUTS = {
+    "oipp-csv": RecordingLayout("*", ".csv", str, read_oipp_csv),
+    "nae-npz": RecordingLayout("trimmed_*", ".npz", _nae_object, read_nae_npz),
+}
+"""The formats that are folders of recordings, by name (the others: ``oipp`` and ``sim``)."""
+
+
 def _files(root: Path, fmt: str) -> list[tuple[str, Path]]:
     """(object name, file) pairs of a recordings folder, sorted by object then throw."""
     if not root.is_dir():
         raise DataError(f"{root}: not a folder")
-    pattern, suffix = ("*", ".csv") if fmt == "oipp-csv" else ("trimmed_*", ".npz")
+    layout = LAYOUTS[fmt]
+    suffix = layout.suffix
     out = []
-    for folder in sorted(p for p in root.glob(pattern) if p.is_dir()):
-        name = folder.name if fmt == "oipp-csv" else re.sub(r"^trimmed_(.+?)(_\d+)?$", r"\1", folder.name)
+    for folder in sorted(p for p in root.glob(layout.folders) if p.is_dir()):
+        name = layout.object_name(folder.name)
         files = sorted(folder.glob(f"*{suffix}"), key=lambda f: (_throw_id(f.stem, 10**9), f.name))
         for f in files:
             if not f.is_file():
@@ -272,10 +299,9 @@ def load(path: str | Path | None, fmt: str, up_axis: str | None = None, plane_he
 
         trajs = list(load_dataset(path))
     else:
-        reader = read_oipp_csv if fmt == "oipp-csv" else read_nae_npz
         trajs = []
         for i, (name, file) in enumerate(_files(Path(path), fmt)):
-            t, p = reader(file)
+            t, p = LAYOUTS[fmt].read(file)
             if t.size < min_samples:
                 raise DataError(f"{file}: {t.size} samples, fewer than one history of {min_samples}")
             p = y_up_to_z_up(p) if up == "y" else p
