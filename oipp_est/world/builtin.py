@@ -12,6 +12,7 @@ on stderr.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -38,8 +39,10 @@ def cache_root() -> Path:
 
 
 def dataset_meta(throws_per_object: int, seed: int, config: WorldConfig) -> dict:
-    """Everything that defines a simulated dataset, as a JSON-ready dict."""
+    """Everything that defines a simulated dataset, as a JSON-ready dict: a change to any object's
+    parameters changes the cache key, so the cached dataset is rebuilt."""
     return {"generator": "oipp_est.world", "cache_version": CACHE_VERSION, "objects": list(CATALOGUE),
+            "specs": {name: dataclasses.asdict(spec) for name, spec in CATALOGUE.items()},
             "throws_per_object": int(throws_per_object), "seed": int(seed), "config": config.to_dict()}
 
 
