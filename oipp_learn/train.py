@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import copy
 import hashlib
-import json
 import time
 import warnings
 from collections.abc import Callable, Sequence
@@ -42,6 +41,7 @@ from tqdm import tqdm
 
 from oipp_est.data.formats import PAPER_PLANE_HEIGHT
 from oipp_est.ekf import EKFConfig, observe_many
+from oipp_est.outputs import write_json
 from oipp_est.types import DataError, Dataset, ImpactBatch, Observation, Split, Trajectory
 from oipp_learn.checkpoint import filter_config_dict, filter_config_of, load_checkpoint, save_checkpoint
 from oipp_learn.fusion import FUSION_NAME, RECOMMENDED, fit_queries, fit_table, inner_groups, inner_split
@@ -410,7 +410,7 @@ def train_model(
                     best_val_ie=best, seed=seed)
     if history:
         plot_history(history, out.with_suffix(".png"), f"{model_name} ({stop_reason})")
-    out.with_suffix(".json").write_text(json.dumps(summary, indent=2, default=str))
+    write_json(out.with_suffix(".json"), summary, default=str)
     return summary
 
 
@@ -484,5 +484,5 @@ def train_fusion(data: PreparedData, cfg: TrainConfig, out: str | Path, seed: in
         "table": table.as_dict(), "epochs": payload["run"]["epochs"], "stop_reason": payload["run"]["stop_reason"],
         "best_val_ie": payload["run"]["best_val_ie"], "minutes": (time.monotonic() - t0) / 60,
     }
-    out.with_suffix(".json").write_text(json.dumps(summary, indent=2, default=str))
+    write_json(out.with_suffix(".json"), summary, default=str)
     return summary
