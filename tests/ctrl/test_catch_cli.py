@@ -10,27 +10,19 @@ import pytest
 from oipp_ctrl import report
 from oipp_ctrl.cli import main
 from oipp_est.data.store import save_dataset
-from oipp_est.types import DT, GRAVITY, Dataset, Trajectory
+from oipp_est.types import Dataset
+from tests.synth import parabola
 
 RADII = ["0.05", "0.10", "0.15", "0.20"]
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
 
 
-def _throw(name: str, throw_id: int, rng: np.random.Generator) -> Trajectory:
-    v0 = np.array([2.4, 0.3, 2.0]) + rng.normal(0.0, 0.2, 3)
-    t = np.arange(0.0, 1.5, DT)
-    p = np.array([0.0, 0.0, 1.6]) + np.outer(t, v0) + 0.5 * np.outer(t**2, GRAVITY)
-    keep = p[:, 2] > 0.3
-    v = v0 + np.outer(t, GRAVITY)
-    noisy = p[keep] + rng.normal(0.0, 0.002, (keep.sum(), 3))
-    return Trajectory(t[keep], noisy, name, throw_id, source="synthetic", p_true=p[keep], v_true=v[keep],
-                      a_true=np.tile(GRAVITY, (keep.sum(), 1)))
-
-
 @pytest.fixture(scope="module")
 def tiny_data(tmp_path_factory):
-    rng = np.random.default_rng(3)
-    trajs = [_throw("ball", i, rng) for i in range(10)] + [_throw("box", i, rng) for i in range(2)]
+    rng = np.random.default_rng(3)  # per throw: its release velocity, then 2 mm noise on the 1.5 s above 0.3 m
+    trajs = [parabola(180, p0=(0.0, 0.0, 1.6), v0=np.array([2.4, 0.3, 2.0]) + rng.normal(0.0, 0.2, 3)).above(0.3)
+             .trajectory(name, i, noise=0.002, rng=rng, truth=True, source="synthetic")
+             for name, count in (("ball", 10), ("box", 2)) for i in range(count)]
     out = tmp_path_factory.mktemp("tiny")
     save_dataset(Dataset(trajs, "tiny"), out)
     return out
@@ -112,14 +104,21 @@ def test_plots_are_png_files(run):
         assert (out / "plots" / name).read_bytes()[:8] == PNG_MAGIC
 
 
-def test_same_seed_same_json_regardless_of_jobs(run, tiny_data, tmp_path):
+def _untimed(res: dict) -> dict:
+    return {key: value for key, value in res.items() if key != "timing"}
+
+
+def test_same_seed_same_json_another_seed_other_trials(run, tiny_data, tmp_path):
     _, first = run
-    again = _catch(tiny_data, tmp_path, "--jobs", "2")
-    for res in (first, again):
-        res.pop("timing")
-    assert again == first
+    assert _untimed(_catch(tiny_data, tmp_path)) == _untimed(first)
     other = _catch(tiny_data, tmp_path, "--seed", "5", "--force")
     assert other["details"]["ekf-physics/mpc"] != first["details"]["ekf-physics/mpc"]
+
+
+@pytest.mark.slow
+def test_same_seed_same_json_regardless_of_jobs(run, tiny_data, tmp_path):
+    _, first = run
+    assert _untimed(_catch(tiny_data, tmp_path, "--jobs", "2")) == _untimed(first)
 
 
 def test_unknown_controller_is_refused(tiny_data, tmp_path, capsys):

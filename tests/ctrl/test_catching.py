@@ -21,16 +21,11 @@ from oipp_ctrl.catching import (
 from oipp_ctrl.mpc import MPCConfig, MPCController
 from oipp_ctrl.pid import PIDController, paper_pid
 from oipp_est.impact import path_impact
-from oipp_est.types import DT, GRAVITY, ImpactBatch, Trajectory
+from oipp_est.types import ImpactBatch
+from tests.synth import parabola
 
-
-def parabola(v0, name="ball", throw_id=0, p0=(0.0, 0.0, 1.6)) -> Trajectory:
-    t = np.arange(0.0, 1.6, DT)
-    p = np.asarray(p0) + np.outer(t, v0) + 0.5 * np.outer(t**2, GRAVITY)
-    v = np.asarray(v0) + np.outer(t, GRAVITY)
-    keep = p[:, 2] > 0.2
-    return Trajectory(t[keep], p[keep], name, throw_id, p_true=p[keep], v_true=v[keep],
-                      a_true=np.tile(GRAVITY, (keep.sum(), 1)))
+SAMPLES = 192
+"""1.6 s of flight at 120 Hz, of which each throw keeps the samples above 0.2 m."""
 
 
 class StandIn:
@@ -59,7 +54,8 @@ class Obs:
 
 
 def _cases(config, n=3):
-    trajs = [parabola((2.5 + 0.3 * i, 0.4 * i, 2.0), "ball" if i % 2 == 0 else "box", i) for i in range(n)]
+    flights = [parabola(SAMPLES, p0=(0.0, 0.0, 1.6), v0=(2.5 + 0.3 * i, 0.4 * i, 2.0)).above(0.2) for i in range(n)]
+    trajs = [fl.trajectory("ball" if i % 2 == 0 else "box", i, truth=True) for i, fl in enumerate(flights)]
     groups = ["seen" if i % 2 == 0 else "unseen" for i in range(n)]
     return trajs, [prepare_case(tr, g, config) for tr, g in zip(trajs, groups, strict=True)]
 
@@ -136,7 +132,7 @@ def test_biased_prediction_misses_more_than_oracle():
 
 
 def test_short_throw_is_skipped_with_warning():
-    tr = parabola((1.0, 0.0, -3.0), p0=(0.0, 0.0, 0.7))
+    tr = parabola(SAMPLES, p0=(0.0, 0.0, 0.7), v0=(1.0, 0.0, -3.0)).above(0.2).trajectory("ball", truth=True)
     with pytest.warns(UserWarning, match="skipped"):
         assert prepare_case(tr, "seen", CatchConfig()) is None
 

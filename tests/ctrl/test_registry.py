@@ -13,7 +13,7 @@ from oipp_ctrl.protocol import load_protocol, robot_config
 from oipp_ctrl.runtime.catcher import Catcher
 from oipp_est.data.store import save_dataset
 from oipp_est.types import Dataset, ImpactBatch, ImpactEstimate
-from tests.est.helpers import parabola, parabola_impact, trajectory
+from tests.synth import parabola, parabola_impact
 
 
 class AlwaysOrigin:
@@ -68,7 +68,7 @@ def test_names_and_typed_errors():
 def test_toys_are_built_by_name_in_the_runtime(toys):
     protocol = load_protocol("paper")
     catcher = Catcher.from_names("always-origin", "stand-still", "paper")
-    t, p = parabola()
+    t, p, *_ = parabola()
     catcher.reset(base_position=np.array([0.3, 0.0]))
     for ti, xyz in zip(t, p, strict=True):
         cmd = catcher.step(ti, xyz)
@@ -78,8 +78,8 @@ def test_toys_are_built_by_name_in_the_runtime(toys):
 
 
 def test_toys_in_the_catching_table(toys, tmp_path):
-    trajs = [trajectory(*parabola(v0=np.array([3.0, 0.5, 3.5]) + 0.05 * i), "ball", i) for i in range(6)]
-    trajs += [trajectory(*parabola(v0=np.array([2.8, 0.4, 3.4]) + 0.05 * i), "box", i) for i in range(2)]
+    trajs = [parabola(v0=np.array([3.0, 0.5, 3.5]) + 0.05 * i).trajectory("ball", i) for i in range(6)]
+    trajs += [parabola(v0=np.array([2.8, 0.4, 3.4]) + 0.05 * i).trajectory("box", i) for i in range(2)]
     save_dataset(Dataset(trajs, "toy"), tmp_path / "data")
     out = tmp_path / "c.json"
     assert main(["catch", "--data", str(tmp_path / "data"), "--format", "oipp", "--predictors",

@@ -89,7 +89,11 @@ def test_catcher_commands_equal_offline_loop_ekf_physics(sim_throws, ctrl_name, 
                 point_tol=1e-9)
 
 
-@pytest.mark.parametrize("name", ["newton", "svr"] + LEARNED)
+SVR = pytest.param("svr", marks=pytest.mark.slow)
+"""The SVR through the catcher takes the longest; the other predictors run the same checks quickly."""
+
+
+@pytest.mark.parametrize("name", ["newton", SVR] + LEARNED)
 def test_catcher_commands_equal_offline_loop_every_predictor(sim_throws, name, svr_train):
     """Every predictor through the quadruped PID: its online predictions and the commands equal the offline ones.
 
@@ -101,7 +105,7 @@ def test_catcher_commands_equal_offline_loop_every_predictor(sim_throws, name, s
                 point_tol=1e-9 if name in ("newton", "svr") else 1e-4)
 
 
-@pytest.mark.parametrize("name", ["svr", "oipp-nae", "oipp-dpe"])
+@pytest.mark.parametrize("name", [SVR, "oipp-nae", "oipp-dpe"])
 def test_catcher_catches_as_the_offline_loop_with_mpc(sim_throws, name, svr_train):
     """With the MPC, predictions equal only to round-off (SVR's 1e-14, the networks' float32) can flip
     the solver's discrete choices (iteration count, impact node), so the commands are compared by
@@ -149,6 +153,7 @@ def test_catcher_equal_offline_with_target_smoothing(sim_throws):
     check_equal("newton", "mpc", "quadruped", sim_throws, EKFConfig.preset("sim"), tol=1e-9, smoothing=0.05)
 
 
+@pytest.mark.slow  # the same check on simulated throws is in the quick run above
 @pytest.mark.filterwarnings("ignore:excluded")
 def test_catcher_equal_offline_on_real_recordings(oipp_real):
     """Real-format throws (y-up CSV, timing glitches): same commands as the offline loop."""

@@ -13,19 +13,16 @@ from oipp_est.data.loaders import load, y_up_to_z_up
 from oipp_est.data.split import augment, describe_split, make_split, rigid_copy, subset
 from oipp_est.data.store import load_dataset, save_dataset
 from oipp_est.impact import path_impact, steps_to_impact
-from oipp_est.types import DT, GRAVITY, DataError, Dataset, Trajectory
+from oipp_est.types import DT, DataError, Dataset, Trajectory
+from tests.synth import parabola
+
+V_RELEASE = (3.0, 0.5, 3.0)
+"""Release velocity of this file's parabolas (from 1.5 m): the closed forms below use it."""
 
 
-def parabola(n=120, p0=(0.0, 0.0, 1.5), v0=(3.0, 0.5, 3.0), dt=DT):
-    t = np.arange(n) * dt
-    p = np.asarray(p0) + np.outer(t, v0) + 0.5 * np.outer(t**2, GRAVITY)
-    v = np.asarray(v0) + np.outer(t, GRAVITY)
-    return t, p, v
-
-
-def make_traj(obj="ball", throw=0, **kw) -> Trajectory:
-    t, p, v = parabola(**kw)
-    return Trajectory(t, p, obj, throw, 0, "test", p_true=p, v_true=v, a_true=np.tile(GRAVITY, (t.size, 1)))
+def make_traj(obj="ball", throw=0, n=120) -> Trajectory:
+    """This file's trajectory: the parabola of ``n`` samples with its truth."""
+    return parabola(n, v0=V_RELEASE).trajectory(obj, throw, truth=True, source="test")
 
 
 def write_csv(path, t, p_yup, header=False):
@@ -42,7 +39,7 @@ def yup(p):
 # --- impact -------------------------------------------------------------------------------
 
 def test_impact_interpolation_matches_closed_form_parabola():
-    t, p, _ = parabola(n=200)
+    t, p, *_ = parabola(200, v0=V_RELEASE)
     h = 0.63
     imp = path_impact(t, p, h)
     # closed form: 1.5 + 3 t - 4.905 t^2 = h, descending root
@@ -56,7 +53,7 @@ def test_impact_interpolation_matches_closed_form_parabola():
 
 
 def test_impact_ignores_ascending_crossing_and_reports_none():
-    t, p, _ = parabola(n=200, p0=(0, 0, 0.3))
+    t, p, *_ = parabola(200, p0=(0, 0, 0.3), v0=V_RELEASE)
     imp = path_impact(t, p, 0.63)
     assert p[imp.index - 1, 2] > p[imp.index, 2]  # the descending one, not the rise at the start
     assert path_impact(t[:30], p[:30], 0.63) is None
@@ -65,7 +62,7 @@ def test_impact_ignores_ascending_crossing_and_reports_none():
 # --- types --------------------------------------------------------------------------------
 
 def test_trajectory_rejects_bad_shapes_and_times():
-    t, p, _ = parabola()
+    t, p, *_ = parabola(120, v0=V_RELEASE)
     with pytest.raises(DataError, match="shape"):
         Trajectory(t, p[:, :2], "ball", 0)
     t2 = t.copy()
@@ -81,7 +78,7 @@ def test_trajectory_rejects_bad_shapes_and_times():
 # --- OIPP CSV loader ----------------------------------------------------------------------
 
 def test_csv_loader_converts_y_up_and_accepts_header(tmp_path):
-    t, p, _ = parabola()
+    t, p, *_ = parabola(120, v0=V_RELEASE)
     write_csv(tmp_path / "ball" / "ball_0.csv", t, yup(p))
     write_csv(tmp_path / "ball" / "ball_1.csv", t, yup(p), header=True)
     res = load(tmp_path, "oipp-csv", plane_height=0.63)
@@ -108,7 +105,7 @@ def test_y_up_conversion_is_right_handed():
     ("0.0166666666666667,1.0,2.0,2.0", "row 3: duplicated"),
 ])
 def test_csv_loader_names_file_and_row(tmp_path, row, match):
-    t, p, _ = parabola()
+    t, p, *_ = parabola(120, v0=V_RELEASE)
     write_csv(tmp_path / "ball" / "ball_0.csv", t, yup(p))
     f = tmp_path / "ball" / "ball_0.csv"
     lines = f.read_text().splitlines()
@@ -121,7 +118,7 @@ def test_csv_loader_names_file_and_row(tmp_path, row, match):
 
 
 def test_csv_loader_rejects_short_file_and_reports_gaps_and_exclusions(tmp_path):
-    t, p, _ = parabola()
+    t, p, *_ = parabola(120, v0=V_RELEASE)
     write_csv(tmp_path / "can" / "can_0.csv", t[:10], yup(p[:10]))
     with pytest.raises(DataError, match="fewer than one history"):
         load(tmp_path, "oipp-csv")
@@ -139,7 +136,7 @@ def test_csv_loader_rejects_short_file_and_reports_gaps_and_exclusions(tmp_path)
 # --- NAE npz loader -----------------------------------------------------------------------
 
 def test_nae_loader_and_its_errors(tmp_path):
-    t, p, _ = parabola()
+    t, p, *_ = parabola(120, v0=V_RELEASE)
     folder = tmp_path / "trimmed_Bottle_2"
     folder.mkdir()
     np.savez(folder / "trimmed_Bottle_0.npz", time_step=(t + 5.0).astype(np.float32),
@@ -271,7 +268,7 @@ def test_pds_zero_for_exact_parabola_and_hand_value_for_perturbed():
     assert pds(tr) == pytest.approx(0.0, abs=1e-12)
     # three samples, exact parabola plus a bump of d on the middle sample's x
     t = np.array([0.0, 0.1, 0.2])
-    _, p, _ = parabola(n=3, dt=0.1)
+    _, p, *_ = parabola(3, v0=V_RELEASE, dt=0.1)
     d = 0.01
     p[1, 0] += d
     # least squares v0x shifts by t1 d / (t1^2 + t2^2) = 0.1 d / 0.05 = 2 d
@@ -282,7 +279,7 @@ def test_pds_zero_for_exact_parabola_and_hand_value_for_perturbed():
 
 
 def test_glitch_rate_counts_off_stamp_samples():
-    _, p, _ = parabola(n=121, v0=(4.0, 0.0, 0.0), p0=(0, 0, 10))
+    _, p, *_ = parabola(121, p0=(0, 0, 10), v0=(4.0, 0.0, 0.0))
     assert glitch_rate(p) == pytest.approx(0.0)
     g = p.copy()
     g[50] = 0.5 * (p[49] + p[50])  # sample taken half a step early: steps 1, 0.5, 1.5, 1
@@ -338,7 +335,7 @@ def test_similar_seen_objects_come_first():
 # --- loaders: bad files are named, never silently accepted ----------------------------------
 
 def _one_csv(tmp_path, n=120):
-    t, p, _ = parabola(n=n)
+    t, p, *_ = parabola(n, v0=V_RELEASE)
     f = tmp_path / "ball" / "ball_0.csv"
     write_csv(f, t, yup(p))
     return f, t, p
@@ -392,7 +389,7 @@ def test_csv_loader_rejects_bad_rows_naming_file_and_row(tmp_path, row, line, ma
 
 
 def test_csv_loader_rejects_times_in_milliseconds_and_implausible_durations(tmp_path):
-    t, p, _ = parabola()
+    t, p, *_ = parabola(120, v0=V_RELEASE)
     f = tmp_path / "ball" / "ball_0.csv"
     write_csv(f, t * 1000.0, yup(p))
     with pytest.raises(DataError, match=r"ball_0\.csv: median time step 8\.33333, outside 0\.001-0\.1 s"):
@@ -423,7 +420,7 @@ def _nae_folder(tmp_path):
     (lambda f, t, p: np.savez(f, time_step=t, position=p * 1000), "row 0: coordinate beyond 100 m"),
 ])
 def test_nae_loader_names_file_and_field_of_bad_archives(tmp_path, write, match):
-    t, p, _ = parabola()
+    t, p, *_ = parabola(120, v0=V_RELEASE)
     f = _nae_folder(tmp_path)
     write(f, t, yup(p))
     with pytest.raises(DataError, match=match) as info:

@@ -12,25 +12,13 @@ from filterpy.kalman import KalmanFilter
 from oipp_est.ekf import EKFConfig, observe, observe_many, run_filter
 from oipp_est.ekf_batch import run_filter_batch
 from oipp_est.types import DT, GRAVITY, DataError, Trajectory
-
-
-def _throw(rng, n=90, noise=0.002, v0=(3.0, 0.5, 3.5), kd=0.0, velocities=False):
-    t = np.arange(n) * DT
-    p, v = np.array([0.0, 0.0, 1.5]), np.array(v0, dtype=float)
-    ps, vs = [], []
-    for _ in range(n):
-        ps.append(p.copy())
-        vs.append(v.copy())
-        a = GRAVITY - kd * np.linalg.norm(v) * v
-        p, v = p + v * DT + 0.5 * a * DT**2, v + a * DT
-    z = np.array(ps) + noise * rng.standard_normal((n, 3))
-    return (t, z, np.array(vs)) if velocities else (t, z)
+from tests.synth import drag_throw
 
 
 def test_zero_drag_and_lift_equals_linear_kalman_filter(rng):
     cfg = EKFConfig(timing_std=0.0, init_drag=0.0, init_drag_std=0.0, init_lift_std=0.0, drag_rw_std=0.0,
                     lift_rw_std=0.0, gate_prob=1.0, pos_std=0.003, accel_std=1.5)
-    t, z = _throw(rng)
+    t, z = drag_throw(0.0, 90, scheme="taylor").noisy(0.002, rng)
     run = run_filter(t, z, cfg)
     kf = KalmanFilter(dim_x=6, dim_z=3)
     kf.F = np.block([[np.eye(3), DT * np.eye(3)], [np.zeros((3, 3)), np.eye(3)]])
@@ -52,7 +40,7 @@ def test_zero_drag_and_lift_equals_linear_kalman_filter(rng):
 def test_batch_equals_online_with_gaps_missing_frames_and_outliers(rng):
     ts, zs = [], []
     for b in range(4):
-        t, z = _throw(rng, n=60 + 7 * b, kd=0.2)
+        t, z = drag_throw(0.2, 60 + 7 * b, scheme="taylor").noisy(0.002, rng)
         if b == 1:
             z[12] = np.nan
         if b == 2:
@@ -71,7 +59,7 @@ def test_batch_equals_online_with_gaps_missing_frames_and_outliers(rng):
 
 
 def test_outlier_is_gated_and_missing_frame_skipped(rng):
-    t, z = _throw(rng)
+    t, z = drag_throw(0.0, 90, scheme="taylor").noisy(0.002, rng)
     z[40] += np.array([0.0, 0.5, 0.0])
     z[50] = np.nan
     run = run_filter(t, z)
@@ -83,7 +71,7 @@ def test_outlier_is_gated_and_missing_frame_skipped(rng):
 
 
 def test_lost_track_relocks_after_max_rejects(rng):
-    t, z = _throw(rng)
+    t, z = drag_throw(0.0, 90, scheme="taylor").noisy(0.002, rng)
     z[40:] += np.array([0.0, 1.0, 0.0])  # a jump that persists
     run = run_filter(t, z)
     cfg = EKFConfig()
@@ -91,8 +79,8 @@ def test_lost_track_relocks_after_max_rejects(rng):
     assert run.accepted[40 + cfg.max_rejects]
 
 
-def test_time_gap_uses_substeps(rng):
-    t, z = _throw(rng, noise=0.0)
+def test_time_gap_uses_substeps():
+    t, z, *_ = drag_throw(0.0, 90, scheme="taylor")  # noiseless
     keep = np.r_[0:30, 36:t.size]
     run = run_filter(t[keep], z[keep])
     assert abs(run.x[30, 2] - z[36, 2]) < 0.01
@@ -100,7 +88,7 @@ def test_time_gap_uses_substeps(rng):
 
 
 def test_observe_is_causal_and_shapes(rng):
-    t, z = _throw(rng, kd=0.2)
+    t, z = drag_throw(0.2, 90, scheme="taylor").noisy(0.002, rng)
     full = observe(Trajectory(t, z, "obj", 0))
     part = observe(Trajectory(t[:40], z[:40], "obj", 0))
     assert full.states.shape == (t.size, 9) and full.state_cov.shape == (t.size, 9, 9)
@@ -113,12 +101,13 @@ def test_observe_is_causal_and_shapes(rng):
 
 
 def test_estimates_converge_on_a_drag_throw(rng):
-    t, z, v = _throw(rng, n=100, kd=0.3, noise=0.001, velocities=True)
+    flight = drag_throw(0.3, 100, scheme="taylor")
+    t, z = flight.noisy(0.001, rng)
     cfg = EKFConfig(init_drag_std=0.3, accel_std=0.5, timing_std=0.0)
     s = observe(Trajectory(t, z, "obj", 0), cfg).states
     run = run_filter(t, z, cfg)
     assert abs(run.x[-1, 6] - 0.3) < 0.05
-    assert np.linalg.norm(s[-1, 3:6] - v[-1]) < 0.1
+    assert np.linalg.norm(s[-1, 3:6] - flight.v[-1]) < 0.1
     assert s[-1, 8] > GRAVITY[2] + 1.0  # drag shows up as less than free-fall deceleration
 
 

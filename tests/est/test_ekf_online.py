@@ -9,7 +9,7 @@ from oipp_est import dynamics as dyn
 from oipp_est.ekf import EKFConfig, initial_prior, run_filter
 from oipp_est.ekf_online import OnlineEKF, run_online
 from oipp_est.types import DT, DataError
-from tests.est.helpers import drag_throw
+from tests.synth import drag_throw
 
 FIELDS = ("x", "P", "x_prior", "P_prior", "F", "innovation", "S")
 
@@ -22,8 +22,7 @@ def _throws(rng):
     """Throws of the filter's own model with noise, and each kind of glitch."""
     out = {}
     for name, kd, lift in (("plain", 0.2, (0.0, 0.0, 0.0)), ("lift", 0.1, (0.05, -0.1, 0.02))):
-        p, _ = drag_throw(kd, n=110, lift=lift)
-        out[name] = (np.arange(p.shape[0]) * DT, p + 0.002 * rng.standard_normal(p.shape))
+        out[name] = drag_throw(kd, n=110, lift=lift).noisy(0.002, rng)
     t, z = out["plain"]
     z_missing = z.copy()
     z_missing[[5, 12, 13, 60]] = np.nan

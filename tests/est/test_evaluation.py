@@ -12,18 +12,13 @@ from oipp_ctrl.cli import main
 from oipp_ctrl.registry import CLASSICAL_PREDICTORS, UnknownPredictorError, make_predictor
 from oipp_est.data.store import save_dataset
 from oipp_est.evaluation import EvalConfig, build_queries, evaluate, impact_errors, summarise, table
-from oipp_est.types import DT, Dataset
-from tests.est.helpers import PLANE, drag_throw, trajectory
+from oipp_est.types import Dataset
+from tests.synth import PLANE, drag_throw, random_velocity
 
 
 def _dataset(rng, objects=(("heavy", 0.02), ("light", 0.4)), n=10):
-    trajs = []
-    for name, kd in objects:
-        for i in range(n):
-            v0 = np.array([rng.uniform(2.5, 3.5), rng.uniform(-0.5, 0.5), rng.uniform(3.0, 4.0)])
-            p, _ = drag_throw(kd, v0=v0, n=160)
-            z = p + 0.002 * rng.standard_normal(p.shape)
-            trajs.append(trajectory(np.arange(p.shape[0]) * DT, z, name, i))
+    trajs = [drag_throw(kd, n=160, v0=random_velocity(rng)).trajectory(name, i, noise=0.002, rng=rng)
+             for name, kd in objects for i in range(n)]
     return Dataset(tuple(trajs), "synthetic")
 
 

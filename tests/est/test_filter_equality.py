@@ -23,7 +23,7 @@ from oipp_est.ekf import EKFConfig, initial_prior, run_filter
 from oipp_est.ekf_batch import run_filter_batch
 from oipp_est.ekf_online import OnlineEKF, run_online
 from oipp_est.types import DT
-from tests.est.helpers import drag_throw, parabola
+from tests.synth import drag_throw, parabola
 
 ATOL = 1e-9
 NIS_RTOL = 1e-12
@@ -36,14 +36,11 @@ OUTLIERS = [30, 45]
 def _throws() -> dict[str, tuple[np.ndarray, np.ndarray, tuple[np.ndarray, np.ndarray] | None]]:
     """name -> (t (N,) s, z (N, 3) m, explicit prior or None); each exercises one branch."""
     rng = np.random.default_rng(20)
-    p, _ = drag_throw(0.2, n=110)
-    t = np.arange(p.shape[0]) * DT
-    z = p + 0.002 * rng.standard_normal(p.shape)
+    t, z = drag_throw(0.2, n=110).noisy(0.002, rng)
     out = {"clean": (t, z, None)}
-    t_par, p_par = parabola(n=90)
+    t_par, p_par, *_ = parabola(n=90)
     out["noiseless parabola"] = (t_par, p_par, None)
-    p_lift, _ = drag_throw(0.1, n=100, lift=(0.05, -0.1, 0.02))
-    out["lift"] = (t[:100], p_lift + 0.002 * rng.standard_normal(p_lift.shape), None)
+    out["lift"] = (*drag_throw(0.1, n=100, lift=(0.05, -0.1, 0.02)).noisy(0.002, rng), None)
     z_missing = z.copy()
     z_missing[MISSING] = np.nan
     out["missing frames"] = (t, z_missing, None)

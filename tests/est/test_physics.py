@@ -8,8 +8,7 @@ import pytest
 from oipp_est.baselines.physics import PhysicsConfig, PhysicsPredictor, rollout_single, rollout_to_plane
 from oipp_est.ekf import EKFConfig, observe, run_filter
 from oipp_est.impact import path_impact
-from oipp_est.types import DT
-from tests.est.helpers import P0, PLANE, V0, drag_throw, parabola, parabola_impact, trajectory
+from tests.synth import P0, PLANE, V0, drag_throw, parabola, parabola_impact
 
 
 def test_rollout_of_exact_ballistic_state_within_1mm():
@@ -22,17 +21,16 @@ def test_rollout_of_exact_ballistic_state_within_1mm():
 
 def test_rollout_matches_sampled_drag_path():
     kd, lift = 0.4, (0.0, 0.0, 0.1)
-    p, _ = drag_throw(kd, n=200, lift=lift)
-    truth = path_impact(np.arange(200) * DT, p, PLANE)
+    t, p, *_ = drag_throw(kd, n=200, lift=lift)
+    truth = path_impact(t, p, PLANE)
     x = np.concatenate([P0, V0, [kd], lift])[None]
     batch = rollout_to_plane(x, None, PLANE, PhysicsConfig())
     assert np.linalg.norm(batch.points[0] - truth.point) < 1e-9
 
 
 def test_pure_parabola_through_the_filter_within_1mm():
-    t, p = parabola()
     cfg = EKFConfig(init_drag=0.0)
-    obs = observe(trajectory(t, p), cfg)
+    obs = observe(parabola().trajectory(), cfg)
     truth, _ = parabola_impact()
     pred = PhysicsPredictor(PhysicsConfig(ekf=cfg))
     for end in (60, 90):
@@ -40,12 +38,11 @@ def test_pure_parabola_through_the_filter_within_1mm():
 
 
 def test_drag_throw_beats_a_parabola(rng):
-    p, _ = drag_throw(0.3)
-    t = np.arange(p.shape[0]) * DT
-    z = p + 0.001 * rng.standard_normal(p.shape)
-    truth = path_impact(t, p, PLANE)
+    flight = drag_throw(0.3)
+    noisy = flight.trajectory(noise=0.001, rng=rng)
+    truth = path_impact(flight.t, flight.p, PLANE)
     cfg = EKFConfig(init_drag_std=0.3, accel_std=0.5, timing_std=0.0)  # a prior wide enough for k_d = 0.3
-    obs = observe(trajectory(t, z), cfg)
+    obs = observe(noisy, cfg)
     end = truth.index - 30
     est = PhysicsPredictor(PhysicsConfig(ekf=cfg)).predict(obs, end, PLANE)
     ballistic = rollout_to_plane(np.concatenate([obs.states[end, :6], np.zeros(4)])[None], None, PLANE,
@@ -56,10 +53,9 @@ def test_drag_throw_beats_a_parabola(rng):
 
 
 def test_covariance_is_psd_and_shrinks_towards_impact(rng):
-    p, _ = drag_throw(0.2)
-    t = np.arange(p.shape[0]) * DT
-    obs = observe(trajectory(t, p + 0.002 * rng.standard_normal(p.shape)))
-    truth = path_impact(t, p, PLANE)
+    flight = drag_throw(0.2)
+    obs = observe(flight.trajectory(noise=0.002, rng=rng))
+    truth = path_impact(flight.t, flight.p, PLANE)
     batch = PhysicsPredictor().predict_many([(obs, truth.index - k) for k in (60, 30, 5)], PLANE)
     assert batch.cov.shape == (3, 2, 2)
     for c in batch.cov:
@@ -69,9 +65,7 @@ def test_covariance_is_psd_and_shrinks_towards_impact(rng):
 
 
 def test_many_equals_single_and_state_below_plane(rng):
-    p, _ = drag_throw(0.2)
-    t = np.arange(p.shape[0]) * DT
-    obs = observe(trajectory(t, p + 0.002 * rng.standard_normal(p.shape)))
+    obs = observe(drag_throw(0.2).trajectory(noise=0.002, rng=rng))
     pred = PhysicsPredictor()
     batch = pred.predict_many([(obs, 40), (obs, 70)], PLANE)
     assert np.allclose(batch.points[1], pred.predict(obs, 70, PLANE).point, atol=1e-9)
@@ -79,7 +73,7 @@ def test_many_equals_single_and_state_below_plane(rng):
                            PhysicsConfig())
     assert np.allclose(low.points[0], [1.0, 2.0, PLANE]) and low.time_to_impact[0] == 0.0
     with pytest.raises(IndexError):
-        pred.predict(obs, t.size + 3, PLANE)
+        pred.predict(obs, obs.t.size + 3, PLANE)
 
 
 def _assert_single_equals_batched(x, P, config, plane=PLANE):
@@ -102,12 +96,11 @@ def _filtered_throws(rng, n_throws=3):
     runs = []
     for kd, lift in zip((0.1, 0.3, 0.0), ((0.0, 0.05, 0.1), (0.05, -0.05, 0.0), (0.0, 0.0, 0.0)), strict=True):
         v0 = V0 + rng.uniform(-0.5, 0.5, 3)
-        p, _ = drag_throw(kd, n=130, v0=v0, lift=lift)
-        t = np.arange(p.shape[0]) * DT
-        runs.append(run_filter(t, p + 0.002 * rng.standard_normal(p.shape), cfg))
+        runs.append(run_filter(*drag_throw(kd, n=130, v0=v0, lift=lift).noisy(0.002, rng), cfg))
     return PhysicsConfig(ekf=cfg), runs[:n_throws]
 
 
+@pytest.mark.slow  # the quick run checks chosen ticks: the clipping and plane cases below
 def test_single_rollout_equals_batched_over_every_tick(rng):
     config, runs = _filtered_throws(rng)
     n_below = 0
@@ -151,9 +144,7 @@ def test_single_rollout_clipping_horizon_and_plane_cases(rng):
 
 
 def test_predict_state_equals_predict(rng):
-    p, _ = drag_throw(0.2)
-    t = np.arange(p.shape[0]) * DT
-    obs = observe(trajectory(t, p + 0.002 * rng.standard_normal(p.shape)))
+    obs = observe(drag_throw(0.2).trajectory(noise=0.002, rng=rng))
     pred = PhysicsPredictor()
     for end in (10, 50, 90):
         ref = pred.predict(obs, end, PLANE)

@@ -9,13 +9,13 @@ from filterpy.kalman import KalmanFilter
 from oipp_est.ekf import EKFConfig, run_filter
 from oipp_est.smoother import rts_smooth, smoothed_outputs
 from oipp_est.types import DT, GRAVITY
-from tests.est.helpers import drag_throw, parabola
+from tests.synth import drag_throw, parabola
 
 
 def test_ballistic_limit_equals_filterpy_rts(rng):
     cfg = EKFConfig(timing_std=0.0, init_drag=0.0, init_drag_std=0.0, init_lift_std=0.0, drag_rw_std=0.0,
                     lift_rw_std=0.0, gate_prob=1.0, pos_std=0.003, accel_std=1.5)
-    t, p = parabola(n=80)
+    t, p, *_ = parabola(n=80)
     z = p + 0.003 * rng.standard_normal(p.shape)
     xs, Ps = rts_smooth(run_filter(t, z, cfg))
     kf = KalmanFilter(dim_x=6, dim_z=3)
@@ -34,9 +34,9 @@ def test_ballistic_limit_equals_filterpy_rts(rng):
 
 
 def test_smoothing_reduces_error_on_a_drag_throw(rng):
-    p, v = drag_throw(0.3, n=120)
-    t = np.arange(p.shape[0]) * DT
-    run = run_filter(t, p + 0.001 * rng.standard_normal(p.shape))
+    flight = drag_throw(0.3, n=120)
+    v = flight.v
+    run = run_filter(*flight.noisy(0.001, rng))
     assert run.accepted.all()  # a re-lock would break the recursion's assumptions
     s, cov = smoothed_outputs(run)
     filt_err = np.linalg.norm(run.x[10:-10, 3:6] - v[10:-10], axis=1).mean()

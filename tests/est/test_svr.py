@@ -11,19 +11,15 @@ from oipp_est.baselines.newton import parabola_impact as ballistic_impact
 from oipp_est.baselines.svr import AxisModel, SVRConfig, SVRPredictor
 from oipp_est.ekf import EKFConfig, observe
 from oipp_est.impact import path_impact
-from oipp_est.types import DT, GRAVITY, Dataset
-from tests.est.helpers import PLANE, drag_throw, parabola, parabola_impact, trajectory
+from oipp_est.types import GRAVITY, Dataset
+from tests.synth import PLANE, drag_throw, parabola, parabola_impact, random_velocity
 
 SMALL = SVRConfig(c_exponents=(9, 11), gamma_exponents=(11, 13), max_samples=600, max_val_samples=300)
 
 
 def _throws(kd, rng, n_throws=12):
-    out = []
-    for i in range(n_throws):
-        v0 = np.array([rng.uniform(2.5, 3.5), rng.uniform(-0.5, 0.5), rng.uniform(3.0, 4.0)])
-        p, v = drag_throw(kd, v0=v0)
-        out.append((trajectory(np.arange(p.shape[0]) * DT, p, throw_id=i), v))
-    return out
+    flights = [drag_throw(kd, v0=random_velocity(rng)) for _ in range(n_throws)]
+    return [(flight.trajectory(throw_id=i), flight.v) for i, flight in enumerate(flights)]
 
 
 def test_svr_learns_a_drag_law(rng):
@@ -47,13 +43,13 @@ def test_svr_learns_a_drag_law(rng):
 def test_svr_on_pure_parabolas_hits_impact_within_1mm(rng):
     data = _throws(0.0, rng)
     model = SVRPredictor.fit(Dataset(tuple(tr for tr, _ in data)), None, SMALL)
-    t, p = parabola()
-    obs = observe(trajectory(t, p), EKFConfig(init_drag=0.0))
+    flight = parabola()
+    obs = observe(flight.trajectory(), EKFConfig(init_drag=0.0))
     truth, t_hit = parabola_impact()
     for end in (90, 100):
         est = model.predict(obs, end, PLANE)
         assert np.linalg.norm(est.point - truth) < 1e-3
-        assert abs(est.time_to_impact - (t_hit - t[end])) < 0.01
+        assert abs(est.time_to_impact - (t_hit - flight.t[end])) < 0.01
 
 
 def _reference_acceleration(model, state):

@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from learn_synth import drag_flight
 
 from oipp_est.types import Dataset
+from tests.synth import drag_flight
 
 
 @pytest.fixture

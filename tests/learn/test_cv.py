@@ -7,7 +7,6 @@ import json
 import numpy as np
 import pytest
 import torch
-from learn_synth import TINY, toml_of, truth_observe
 
 from oipp_ctrl.cli import main
 from oipp_est.calibration import fit_error_model
@@ -25,6 +24,7 @@ from oipp_learn.cv import (
     train_fold_model,
 )
 from oipp_learn.train import TrainConfig, prepare_data
+from tests.synth import TINY, drag_flight, toml_of, truth_observe
 
 TINY_TOML = toml_of(TINY)
 OBJECTS = [f"obj{i:02d}" for i in range(12)]
@@ -157,8 +157,6 @@ def test_an_interrupted_fold_run_is_continued(flights, tmp_path):
 
 @pytest.fixture(scope="module")
 def cv_run(tmp_path_factory):
-    from learn_synth import drag_flight
-
     from oipp_est.types import Dataset
 
     root = tmp_path_factory.mktemp("cv")

@@ -6,14 +6,14 @@ import numpy as np
 import pytest
 import torch
 
-from oipp_est.data.loaders import load
-from oipp_est.ekf import EKFConfig, observe, refilter
-from oipp_est.types import DT, GRAVITY, Observation
+from oipp_est.ekf import EKFConfig, refilter
+from oipp_est.types import DT, Observation
 from oipp_learn.fast_models import FastDirect, FastNAE, FastResidual, fast_engine
 from oipp_learn.fast_rollout import FastPredictor, fast_predictor
 from oipp_learn.models import MODEL_SPECS, ModelSpec, build_model
 from oipp_learn.predictor import LearnedPredictor, load_predictor
 from oipp_learn.windows import Normalizer, WindowConfig, history_from_states
+from tests.synth import parabola, sim_observations
 
 TOL = 1e-4
 """Largest difference allowed between float32 torch and float32 numpy, m (or m/s, m/s^2, s)."""
@@ -41,8 +41,7 @@ def shipped() -> dict[str, LearnedPredictor]:
 @pytest.fixture(scope="module")
 def throws() -> list[Observation]:
     """Two simulated throws as the default filter sees them."""
-    trajs = load(None, "sim", plane_height=PLANE).dataset.trajectories
-    return [observe(trajs[i]) for i in (0, 777)]
+    return sim_observations((0, 777), PLANE)
 
 
 def _ticks(obs: Observation, stride: int = 6) -> list[int]:
@@ -174,12 +173,8 @@ def _model(name: str, seed: int = 0, spec: ModelSpec | None = None):
     return model
 
 
-def _flight(n: int = 60) -> Observation:
-    t = np.arange(n) * DT
-    v0 = np.array([3.0, 0.5, 3.0])
-    p = np.array([0.0, 0.0, 1.6]) + t[:, None] * v0 + 0.5 * t[:, None] ** 2 * GRAVITY
-    v = v0 + t[:, None] * GRAVITY
-    return Observation(t, p, np.hstack([p, v, np.tile(GRAVITY, (n, 1))]))
+FLIGHT = parabola(60, p0=(0.0, 0.0, 1.6), v0=(3.0, 0.5, 3.0)).observation()
+"""A ballistic flight seen with its true states, for the random-weight models."""
 
 
 def _torch_rollout(model, hist, steps, plane=None):
@@ -198,7 +193,7 @@ def _descending_plane(path_z: np.ndarray, k: int = 30) -> float:
 def test_rollout_equals_the_torch_model(name):
     model = _model(name)
     fast = fast_engine(model)
-    hist = history_from_states(_flight().states, 30, 15)
+    hist = history_from_states(FLIGHT.states, 30, 15)
     free_ref, free = _torch_rollout(model, hist, 80), fast.rollout(hist, 80)
     assert free.shape == free_ref.shape == (80, 9)
     assert np.allclose(free, free_ref, atol=TOL, rtol=0)
@@ -207,7 +202,7 @@ def test_rollout_equals_the_torch_model(name):
     assert out.shape == ref.shape and out.shape[0] < 80  # stopped at the plane, where torch stops
     assert np.allclose(out, ref, atol=TOL, rtol=0)
     assert out[-1, 2] <= plane < out[-2, 2]
-    short = history_from_states(_flight().states, 4, 7)  # another history length: its own buffers
+    short = history_from_states(FLIGHT.states, 4, 7)  # another history length: its own buffers
     assert np.allclose(fast.rollout(short, 5), _torch_rollout(model, short, 5), atol=TOL, rtol=0)
     assert np.allclose(fast.rollout(hist, 80), free, atol=0, rtol=0)  # no state left from the last call
 
@@ -217,7 +212,7 @@ def test_predict_equals_the_learned_predictor(name):
     model = _model(name, seed=1)
     learned = LearnedPredictor(model, WindowConfig(history=15, max_future=120))
     fast = FastPredictor(learned)
-    obs = _flight()
+    obs = FLIGHT
     for end in (3, 20, 40):  # 3: a short history, left-padded
         origin_z = obs.states[end, 2]
         hist = history_from_states(obs.states, end, 15)
@@ -236,7 +231,7 @@ def test_direct_equals_the_torch_model(name):
     fast = fast_engine(model)
     assert isinstance(fast, FastDirect)
     for end in (3, 20, 40):
-        hist = history_from_states(_flight().states, end, 15)
+        hist = history_from_states(FLIGHT.states, end, 15)
         with torch.inference_mode():
             ref_point, ref_tti = model.direct(torch.as_tensor(hist)[None])
         point, tti = fast.direct(hist)
@@ -247,7 +242,7 @@ def test_direct_equals_the_torch_model(name):
 def test_transformer_with_two_layers_and_other_widths():
     spec = ModelSpec("oipp-nae-tr", "transformer", "oipp-nae", hidden=32, tf_layers=2, tf_heads=2, tf_ff=48)
     model = _model("oipp-nae-tr", spec=spec)
-    hist = history_from_states(_flight().states, 30, 15)
+    hist = history_from_states(FLIGHT.states, 30, 15)
     assert np.allclose(fast_engine(model).rollout(hist, 40), _torch_rollout(model, hist, 40), atol=TOL, rtol=0)
 
 

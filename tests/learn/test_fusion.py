@@ -6,8 +6,6 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from learn_synth import TINY as TINY_BASE
-from learn_synth import truth_observe
 
 from oipp_est.calibration import ErrorModel
 from oipp_est.data.split import make_split
@@ -27,6 +25,8 @@ from oipp_learn.fusion import (
 )
 from oipp_learn.predictor import load_predictor
 from oipp_learn.train import prepare_data, train_model
+from tests.synth import TINY as TINY_BASE
+from tests.synth import truth_observe
 
 TINY = replace(TINY_BASE, fusion_groups=2)
 

@@ -5,13 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from learn_synth import drag_flight, truth_observation
 
 from oipp_est.types import CheckpointError
 from oipp_learn.checkpoint import FORMAT_VERSION, load_checkpoint, save_checkpoint
 from oipp_learn.models import MODEL_SPECS, build_model
 from oipp_learn.predictor import LearnedPredictor, load_predictor
 from oipp_learn.windows import Normalizer, WindowConfig
+from tests.synth import drag_flight, truth_observation
 
 WINDOW = WindowConfig(history=15, plane_height=0.63, max_future=150)
 

@@ -5,11 +5,11 @@ from __future__ import annotations
 import json
 
 import pytest
-from learn_synth import TINY, toml_of
 
 from oipp_ctrl.cli import main
 from oipp_est.data.store import save_dataset
 from oipp_learn.checkpoint import load_checkpoint
+from tests.synth import TINY, toml_of
 
 TINY_TOML = toml_of(TINY)
 

@@ -5,7 +5,6 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from learn_synth import drag_flight, truth_observe
 
 from oipp_learn.losses import (
     LossConfig,
@@ -19,6 +18,7 @@ from oipp_learn.losses import (
 )
 from oipp_learn.models import build_model
 from oipp_learn.windows import Normalizer, ThrowBank, WindowConfig
+from tests.synth import drag_flight, truth_observe
 
 
 def test_sequence_loss_by_hand():

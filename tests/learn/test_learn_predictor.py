@@ -5,13 +5,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from learn_synth import drag_flight, truth_observation
 
 from oipp_est.impact import path_impact
 from oipp_est.types import DT, GRAVITY, ImpactBatch, Observation, Predictor
 from oipp_learn.models import build_model
 from oipp_learn.predictor import LearnedPredictor
 from oipp_learn.windows import Normalizer, WindowConfig
+from tests.synth import drag_flight, truth_observation
 
 WINDOW = WindowConfig(history=15, plane_height=0.63, max_future=150)
 SHORT = WindowConfig(history=15, plane_height=0.63, max_future=25)

@@ -6,12 +6,12 @@ from dataclasses import asdict
 
 import numpy as np
 import pytest
-from learn_synth import drag_flight, truth_observation
 
 from oipp_est.impact import trajectory_impact
 from oipp_learn.checkpoint import read_checkpoint
 from oipp_learn.models import MODEL_SPECS
 from oipp_learn.predictor import load_predictor, shipped_checkpoint
+from tests.synth import drag_flight, truth_observation
 
 MAX_BYTES = 2 * 1024 * 1024
 """Size limit of a shipped checkpoint."""

@@ -8,7 +8,6 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
-from learn_synth import TINY, truth_observe
 
 from oipp_est.data.split import make_split
 from oipp_learn.checkpoint import load_checkpoint
@@ -18,6 +17,7 @@ from oipp_learn.physics import AeroConfig, AeroModel
 from oipp_learn.predictor import LearnedPredictor, load_predictor
 from oipp_learn.train import CONFIG_DIR, TrainConfig, epoch_batches, prepare_data, train_model
 from oipp_learn.windows import Normalizer, ThrowBank, WindowConfig
+from tests.synth import TINY, truth_observe
 
 
 @pytest.mark.parametrize("name", ["oipp-dpe", "oipp-nae", "residual"])

@@ -7,7 +7,6 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from learn_synth import TINY, drag_flight, toml_of
 
 from oipp_ctrl.cli import main
 from oipp_ctrl.cli.train import TRAINABLE
@@ -18,6 +17,7 @@ from oipp_est.ekf import EKFConfig
 from oipp_est.types import CheckpointError, Dataset
 from oipp_learn.fusion import FusionPredictor
 from oipp_learn.models import MODEL_SPECS
+from tests.synth import TINY, drag_flight, toml_of
 
 TINY_TOML = toml_of(replace(TINY, max_epochs=1, windows_per_epoch=16, val_windows=8, fusion_groups=2))
 
