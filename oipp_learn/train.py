@@ -37,11 +37,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
 from oipp_est.data.formats import PAPER_PLANE_HEIGHT
 from oipp_est.ekf import EKFConfig, observe_many
 from oipp_est.outputs import write_json
+from oipp_est.progress import progress as progress_bar
 from oipp_est.types import DataError, Dataset, ImpactBatch, Observation, Split, Trajectory
 from oipp_learn.checkpoint import filter_config_dict, filter_config_of, load_checkpoint, save_checkpoint
 from oipp_learn.fusion import FUSION_NAME, RECOMMENDED, fit_queries, fit_table, inner_groups, inner_split
@@ -173,9 +173,17 @@ class FilterObserve:
     """
 
     config: EKFConfig = field(default_factory=EKFConfig)
+    chunk: int = 1024
+    """Throws filtered per batched call (progress is shown per chunk; each throw is filtered on its own)."""
 
     def __call__(self, trajs: Sequence[Trajectory]) -> list[Observation]:
-        return observe_many(trajs, self.config)
+        trajs = list(trajs)
+        out: list[Observation] = []
+        with progress_bar(total=len(trajs), desc="filter training throws", unit="throw") as bar:
+            for lo in range(0, len(trajs), self.chunk):
+                out += observe_many(trajs[lo : lo + self.chunk], self.config)
+                bar.update(len(trajs[lo : lo + self.chunk]))
+        return out
 
 
 def default_observe(fmt: str, config: EKFConfig | None = None) -> tuple[FilterObserve, str]:
@@ -345,7 +353,7 @@ def train_model(
     k_all = train.steps_to_impact()
     loss_cfg = cfg.losses()
     t0 = time.monotonic()
-    bar = tqdm(range(start_epoch, cfg.max_epochs), desc=model_name, disable=not progress)
+    bar = progress_bar(range(start_epoch, cfg.max_epochs), desc=model_name, enabled=progress)
     stop_reason = "max_epochs"
     if resume and start_epoch >= cfg.max_epochs:
         stop_reason = state.get("stop_reason") or "max_epochs"

@@ -39,6 +39,8 @@ def run_tsne(args: argparse.Namespace) -> int:
     test = subset(ds, split, "test", "all")
     observe, _ = default_observe(args.format, filter_config_of(payload, args.checkpoint))
     obs = observe(test.trajectories)
+    print(f"t-SNE of the early embeddings of {len(test)} throws (one scikit-learn fit, no progress to show) ...",
+          flush=True)
     plot_tsne(model, obs, test.trajectories, split.unseen, window.history, args.out, TSNEConfig(seed=args.seed))
     print(f"t-SNE of {len(test)} throws -> {args.out}")
     return 0

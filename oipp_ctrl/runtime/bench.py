@@ -17,12 +17,12 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-from tqdm import tqdm
 
 from oipp_ctrl.interface import ControlInput
 from oipp_ctrl.runtime.catcher import CATCHING, DONE, Catcher, CatcherConfig
 from oipp_est import dynamics as dyn
 from oipp_est.ekf import EKFConfig, ObjectEKF, initial_prior
+from oipp_est.progress import progress
 from oipp_est.types import Observation, Trajectory
 
 TICK_MEDIAN_MS = 2.5
@@ -108,7 +108,7 @@ def bench_predictor(name: str, predictor, make_controller, robot, config: Catche
         return Catcher(predictor, make_controller(), robot, config)
 
     ticks = []
-    for tr, st in tqdm(list(zip(throws, starts, strict=True)), desc=f"tick {name}", unit="throw", leave=False):
+    for tr, st in progress(list(zip(throws, starts, strict=True)), desc=f"tick {name}", unit="throw", leave=False):
         ticks += _catcher_ticks(make, tr, st)
     naive = []
     for tr, st in zip(throws[:naive_throws], starts, strict=False):

@@ -24,11 +24,11 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
-from tqdm import tqdm
 
 from oipp_ctrl.catching import ThrowCase
 from oipp_ctrl.robot import Robot, RobotConfig
 from oipp_ctrl.runtime.transport import CommandMsg, SourceEndpoint
+from oipp_est.progress import progress
 from oipp_est.types import Trajectory
 
 SPIN = 0.0015
@@ -196,7 +196,7 @@ def replay(endpoint: SourceEndpoint, trajs: list[Trajectory], cases: list[ThrowC
     out, seq = [], 0
     gc_was_enabled = gc.isenabled()
     try:
-        for traj, case, start in tqdm(list(zip(trajs, cases, starts, strict=True)), desc="replay", unit="throw"):
+        for traj, case, start in progress(list(zip(trajs, cases, starts, strict=True)), desc="replay", unit="throw"):
             gc.disable()  # no collection pauses inside a throw: the replay's clock is the robot's
             out.append(replay_throw(endpoint, traj, case, start, robot, rate=rate, seq0=seq, faults=faults, rng=rng))
             seq += traj.n

@@ -34,6 +34,7 @@ from sklearn.svm import SVR
 
 from oipp_est.baselines.newton import parabola_impact
 from oipp_est.ekf import EKFConfig, observe_many
+from oipp_est.progress import progress
 from oipp_est.types import DT, DataError, Dataset, ImpactBatch, ImpactEstimate, Observation, Query
 
 
@@ -215,18 +216,21 @@ class SVRPredictor:
         xs, ys = StandardScaler().fit(x), StandardScaler().fit(y)
         X, Y, XV, YV = xs.transform(x), ys.transform(y), xs.transform(xv), ys.transform(yv)
         axes = []
+        grid = [(i, j) for i in config.c_exponents for j in config.gamma_exponents]
+        bar = progress(total=3 * len(grid), desc="svr grid search", unit="fit")
         for axis in range(3):
             best = None
-            for i in config.c_exponents:
-                for j in config.gamma_exponents:
-                    C, gamma = 2.0 ** (i - 5), 2.0 ** (j - 15)
-                    model = SVR(kernel="rbf", C=C, gamma=gamma, epsilon=config.epsilon).fit(X, Y[:, axis])
-                    mse = float(np.mean((model.predict(XV) - YV[:, axis]) ** 2))
-                    if best is None or mse < best[0]:
-                        best = (mse, model, C, gamma)
+            for i, j in grid:
+                C, gamma = 2.0 ** (i - 5), 2.0 ** (j - 15)
+                model = SVR(kernel="rbf", C=C, gamma=gamma, epsilon=config.epsilon).fit(X, Y[:, axis])
+                mse = float(np.mean((model.predict(XV) - YV[:, axis]) ** 2))
+                if best is None or mse < best[0]:
+                    best = (mse, model, C, gamma)
+                bar.update(1)
             _, model, C, gamma = best
             axes.append(AxisModel(model.support_vectors_.copy(), model.dual_coef_[0].copy(),
                                   float(model.intercept_[0]), gamma, C))
+        bar.close()
         return cls(xs, ys, axes, config, ekf)
 
     def acceleration(self, state: np.ndarray) -> np.ndarray:

@@ -17,8 +17,8 @@ from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 
 import numpy as np
-from tqdm import tqdm
 
+from oipp_est.progress import progress as bar_of
 from oipp_est.types import Trajectory
 from oipp_est.world.aero import ForceParams
 from oipp_est.world.catalogue import get_spec
@@ -126,7 +126,7 @@ def simulate_truth(names: Sequence[str], n_throws: int, seed: int | np.random.Ge
     wind_all = None if gusts[0] is None else np.concatenate(gusts)
     batches = []
     total = y0_all.shape[0]
-    with tqdm(total=total, desc="simulate", unit="throw", disable=not progress) as bar:
+    with bar_of(total=total, desc="simulate", unit="throw", enabled=progress) as bar:
         for lo in range(0, total, config.batch_size):
             sl = slice(lo, min(lo + config.batch_size, total))
             sub = ForceParams(**{f: getattr(par_all, f)[sl] for f in ForceParams.__dataclass_fields__})
