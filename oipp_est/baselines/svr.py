@@ -66,18 +66,43 @@ class SVRConfig:
     """Seed of the subsampling."""
 
 
-def training_samples(ds: Dataset, config: SVRConfig, ekf: EKFConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Inputs [p, v] (M, 6) from the causal EKF and SG acceleration targets (M, 3), m/s^2."""
-    xs, ys = [], []
+def _usable(ds: Dataset, config: SVRConfig) -> list:
     trajs = [tr for tr in ds if tr.n >= config.savgol_window]
     if not trajs:
         raise DataError(f"dataset {ds.name!r}: no throw has {config.savgol_window} samples for SVR targets")
+    return trajs
+
+
+def _samples_of(trajs, config: SVRConfig, ekf: EKFConfig | None) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    xs, ys = [], []
     for tr, obs in zip(trajs, observe_many(trajs, ekf), strict=True):
         dt = float(np.median(np.diff(tr.t)))
-        acc = savgol_filter(tr.p, config.savgol_window, config.savgol_order, deriv=2, delta=dt, axis=0)
         xs.append(obs.states[:, :6])
-        ys.append(acc)
+        ys.append(savgol_filter(tr.p, config.savgol_window, config.savgol_order, deriv=2, delta=dt, axis=0))
+    return xs, ys
+
+
+def training_samples(ds: Dataset, config: SVRConfig, ekf: EKFConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Inputs [p, v] (M, 6) from the causal EKF and SG acceleration targets (M, 3), m/s^2."""
+    xs, ys = _samples_of(_usable(ds, config), config, ekf)
     return np.concatenate(xs), np.concatenate(ys)
+
+
+def subsampled_training_samples(ds: Dataset, n: int, rng: np.random.Generator, config: SVRConfig,
+                                ekf: EKFConfig | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """``_subsample(*training_samples(ds, config, ekf), n, rng)``, equal to the last bit, filtering only
+    the throws that hold a drawn sample (each throw's states do not depend on the others')."""
+    trajs = _usable(ds, config)
+    offsets = np.concatenate([[0], np.cumsum([tr.n for tr in trajs])])
+    total = int(offsets[-1])
+    idx = rng.choice(total, n, replace=False) if total > n else np.arange(total)
+    owner = np.searchsorted(offsets, idx, side="right") - 1
+    needed = np.unique(owner)
+    xs, ys = _samples_of([trajs[i] for i in needed], config, ekf)
+    x_all, y_all = np.concatenate(xs), np.concatenate(ys)
+    start = np.concatenate([[0], np.cumsum([trajs[i].n for i in needed])])
+    rows = start[np.searchsorted(needed, owner)] + idx - offsets[owner]
+    return x_all[rows], y_all[rows]
 
 
 def _subsample(x: np.ndarray, y: np.ndarray, n: int, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -204,15 +229,16 @@ class SVRPredictor:
         """
         config = config or SVRConfig()
         rng = np.random.default_rng(config.seed)
-        x, y = training_samples(train, config, ekf)
         if val is not None and len(val):
-            xv, yv = training_samples(val, config, ekf)
+            x, y = subsampled_training_samples(train, config.max_samples, rng, config, ekf)
+            xv, yv = subsampled_training_samples(val, config.max_val_samples, rng, config, ekf)
         else:
+            x, y = training_samples(train, config, ekf)
             perm = rng.permutation(x.shape[0])
             cut = x.shape[0] // 4
             xv, yv, x, y = x[perm[:cut]], y[perm[:cut]], x[perm[cut:]], y[perm[cut:]]
-        x, y = _subsample(x, y, config.max_samples, rng)
-        xv, yv = _subsample(xv, yv, config.max_val_samples, rng)
+            x, y = _subsample(x, y, config.max_samples, rng)
+            xv, yv = _subsample(xv, yv, config.max_val_samples, rng)
         xs, ys = StandardScaler().fit(x), StandardScaler().fit(y)
         X, Y, XV, YV = xs.transform(x), ys.transform(y), xs.transform(xv), ys.transform(yv)
         axes = []

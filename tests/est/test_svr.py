@@ -122,3 +122,18 @@ def test_single_rollout_past_the_horizon(drag_model):
                              replace(model.config, horizon=(steps + extra) * model.config.step))
         point, _ = _assert_single_equals_batched(short, s)
         np.testing.assert_allclose(point, expected, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("n", [40, 10**6])
+def test_subsampled_samples_equal_subsampling_all_samples(rng, n):
+    """Filtering only the throws that hold a drawn sample gives the same rows and leaves the
+    generator in the same state as filtering every throw and then drawing."""
+    from oipp_est.baselines.svr import _subsample, subsampled_training_samples, training_samples
+
+    ds = Dataset([tr for tr, _ in _throws(0.02, rng, n_throws=6)], "drag")
+    cfg, ekf = SVRConfig(), EKFConfig()
+    r1, r2 = np.random.default_rng(5), np.random.default_rng(5)
+    full = _subsample(*training_samples(ds, cfg, ekf), n, r1)
+    lazy = subsampled_training_samples(ds, n, r2, cfg, ekf)
+    assert np.array_equal(full[0], lazy[0]) and np.array_equal(full[1], lazy[1])
+    assert r1.bit_generator.state == r2.bit_generator.state
