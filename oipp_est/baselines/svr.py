@@ -263,8 +263,16 @@ class SVRPredictor:
         """Learned acceleration (B, 3), m/s^2, at states [p, v] (B, 6)."""
         f = self.field
         X = (np.asarray(state, dtype=float) - f.x_mean) / f.x_scale
-        d2 = (X**2).sum(1)[:, None] - 2.0 * X @ f.support.T + f.sq_norm[None, :]
-        out = np.exp(f.neg_gamma * np.maximum(d2, 0.0)) @ f.alpha + f.intercept
+        # |X|^2 - 2 X s_i + |s_i|^2, clipped at 0, times -gamma, exponentiated: in place in one
+        # (B, M) buffer (the same operations as the plain expression, so the same bits)
+        k = X @ f.support.T
+        k *= -2.0
+        k += (X**2).sum(1)[:, None]
+        k += f.sq_norm
+        np.maximum(k, 0.0, out=k)
+        k *= f.neg_gamma
+        np.exp(k, out=k)
+        out = k @ f.alpha + f.intercept
         return out * f.y_scale + f.y_mean
 
     def _acceleration_single(self, x: list[float], work: np.ndarray) -> list[float]:
