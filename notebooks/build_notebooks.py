@@ -101,7 +101,7 @@ The closed loop of `oipp_ctrl.catching`: EKF -> predictor -> controller -> plana
 *paper* protocol (start within 0.3 m of the impact, speed norm 2.5 m/s, nothing else) and the
 *quadruped* protocol (start within 1.0 m, acceleration limit 4 m/s^2, 30 ms latency). The
 controllers: the authors' PID gains (`pid-paper`), the PID tuned per protocol (`pid`,
-`benchmarks/tune_pid.py`), a tuned plain P (`p`) and the OSQP MPC (`mpc`). The predictions of
+`oipp sweep --config tune_pid`), a tuned plain P (`p`) and the OSQP MPC (`mpc`). The predictions of
 every tick are computed once per throw and reused by every controller and trial. Small on
 purpose: three objects, their test throws, 8 trials per object."""),
     new_code_cell(SETUP),

@@ -1,25 +1,24 @@
 """The catching table: closed-loop catching of a dataset's test throws by every predictor/controller pair.
 
 :func:`catch_benchmark` takes a dataset, its split and the objects to catch, computes every
-tick's predictions once per predictor (one batched call for every tick of every throw that was
-dealt a trial), reuses them for every controller and trial, and returns the success rates, the
-physical bound, the prediction errors and the raw outcomes. With ``jobs > 1`` predictions and
-closed loops share one pool of worker processes; the results do not depend on it. ``oipp catch``
+tick's predictions once per predictor (one batched call per chunk of :data:`THROWS_PER_TASK`
+throws that were dealt a trial), reuses them for every controller and trial, and returns the
+success rates, the physical bound, the prediction errors and the raw outcomes. The tasks
+(predictor builds, predictions per predictor and chunk, closed loops per pair and chunk) run
+on an executor of :mod:`oipp_ctrl.parallel`: this process, a pool of ``jobs`` processes, or
+Ray; the results are reduced over the chunks in order and do not depend on it. ``oipp catch``
 and ``oipp cv --catch`` are its callers.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
-import os
-import sys
 import time
 from collections.abc import Mapping, Sequence
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from typing import TYPE_CHECKING
 
 import numpy as np
-from tqdm import tqdm
 
 from oipp_ctrl.catching import (
     CatchConfig,
@@ -35,85 +34,118 @@ from oipp_ctrl.catching import (
     success_rates,
     trial_starts,
 )
+from oipp_ctrl.parallel import THROWS_PER_TASK
 from oipp_ctrl.robot import RobotConfig
 from oipp_est.types import Dataset, Predictor, Split, Trajectory
 
 if TYPE_CHECKING:
+    from oipp_ctrl.parallel import Executor
     from oipp_est.ekf import EKFConfig
 
 
-def _catch_job(key: str, ctrl_name: str, cases, preds, starts, robot: RobotConfig, protocol: dict):
-    """One predictor/controller pair over every trial (module level so a worker can run it)."""
-    from oipp_ctrl.registry import make_controller
-
-    t0 = time.perf_counter()
-    out = run_controller(cases, preds, starts, lambda: make_controller(ctrl_name, robot, protocol), robot)
-    out["seconds"] = time.perf_counter() - t0
-    return key, out
-
-
-def _predict_job(name: str, cases, observations, config: CatchConfig, predictor_kwargs: dict,
-                 predictor: Predictor | None = None):
-    """Every tick's predictions of one predictor (module level so a worker can run it); the
-    predictor is ``predictor`` when given, else built by name from ``predictor_kwargs``."""
+def build_predictor(name: str, predictor_kwargs: dict):
+    """Task: build the predictor ``name`` once (an SVR fit, a checkpoint load) by
+    :func:`oipp_ctrl.registry.make_predictor`; returns ``(predictor, seconds)``."""
     from oipp_ctrl.registry import make_predictor
 
     t0 = time.perf_counter()
-    if name == "oracle" and predictor is None:
+    return make_predictor(name, **predictor_kwargs), time.perf_counter() - t0
+
+
+def _predict_job(name: str, cases, observations, config: CatchConfig, predictor: Predictor | None):
+    """Every tick's predictions of one predictor for some cases (the oracle's when ``predictor`` is None)."""
+    t0 = time.perf_counter()
+    if predictor is None:
         preds = [oracle_predictions(c) for c in cases]
     else:
-        if predictor is None:
-            predictor = make_predictor(name, **predictor_kwargs)
         preds = predict_cases(predictor, cases, observations, config.plane_height)
     preds = [smooth_predictions(c, p, config.target_smoothing) for c, p in zip(cases, preds, strict=True)]
-    return name, preds, time.perf_counter() - t0
+    return preds, time.perf_counter() - t0
 
 
-def _one_thread() -> None:
-    """Worker initialiser: one math thread per process (the pool provides the parallelism)."""
-    os.environ["OMP_NUM_THREADS"] = "1"
-    if "torch" in sys.modules:
-        sys.modules["torch"].set_num_threads(1)
+def _catch_job(ctrl_name: str, cases, preds, starts, robot: RobotConfig, protocol: dict, keep_paths: int):
+    """One predictor/controller pair over the trials of some cases (a fresh controller: its outcome
+    does not depend on the throws before)."""
+    from oipp_ctrl.registry import make_controller
+
+    t0 = time.perf_counter()
+    out = run_controller(cases, preds, starts, lambda: make_controller(ctrl_name, robot, protocol), robot,
+                         keep_paths=keep_paths)
+    out["seconds"] = time.perf_counter() - t0
+    return out
 
 
-def _schedule(names, controllers, predict_args, catch_args, jobs: int, prebuilt: Mapping[str, Predictor] | None = None,
-              progress: bool = True):
-    """Predictions of every predictor, then its controller pairs as soon as they are ready.
+def _merge_outputs(parts: Sequence[dict]) -> dict:
+    """The closed-loop outputs of consecutive chunks of cases as one (misses in case order)."""
+    return {"miss": [m for part in parts for m in part["miss"]], "paths": parts[0]["paths"],
+            "fallbacks": sum(part["fallbacks"] for part in parts), "solves": sum(part["solves"] for part in parts),
+            "seconds": sum(part["seconds"] for part in parts)}
 
-    With ``jobs > 1`` both kinds of work share one process pool, so the closed loops of a fast
-    predictor run while a slow one (SVR fit, NAE rollouts) is still predicting. Returns
-    ``(predictions, predict_seconds, outputs)``; the content does not depend on ``jobs``.
-    ``prebuilt`` maps names to ready predictors (the others are built by name).
+
+def _schedule(names, controllers, cases, observations, starts, config: CatchConfig, kwargs: dict,
+              robot: RobotConfig, protocol: dict, executor: Executor, prebuilt: Mapping[str, Predictor],
+              progress: bool = True, throws_per_task: int = THROWS_PER_TASK):
+    """Predictions of every predictor per chunk of throws, then each chunk's closed loops as
+    soon as its predictions are ready.
+
+    Every task goes to ``executor``; predictors are built once (a task each, ``prebuilt`` ones
+    are used as given), the cases, observations and starts of each chunk and each chunk's
+    predictions are put in the executor's store once and shared by the tasks that read them.
+    The closed loops of a fast predictor run while a slow one (SVR fit, NAE rollouts) is still
+    predicting. Returns ``(predictions, predict_seconds, outputs)``, reduced over the chunks in
+    order: the content does not depend on the executor.
     """
     from oipp_ctrl import report
+    from oipp_ctrl.parallel import Pipeline, chunks, span
 
-    prebuilt = dict(prebuilt or {})
-    predictions, seconds, outputs = {}, {}, {}
-    bar = tqdm(total=len(names) * (1 + len(controllers)), desc="predict + catch", unit="job", disable=not progress)
-    if jobs <= 1:
+    ex = executor
+    parts = chunks(len(cases), throws_per_task)
+    case_refs = [ex.put(cases[sl]) for sl in parts]
+    obs_refs = [ex.put(observations[sl]) for sl in parts]
+    start_refs = [ex.put(starts[sl]) for sl in parts]
+    preds = {n: [None] * len(parts) for n in names}
+    seconds = dict.fromkeys(names, 0.0)
+    outs = {f"{n}/{c}": [None] * len(parts) for n in names for c in controllers}
+
+    builds = sum(n not in prebuilt and n != "oracle" for n in names)
+    total = builds + len(names) * len(parts) * (1 + len(controllers))
+    with Pipeline(ex, desc="predict + catch", progress=progress, unit="job", total=total) as pipe:
+        def predicted(name: str, j: int):
+            def then(value) -> None:
+                preds[name][j], sec = value
+                seconds[name] += sec
+                ref = ex.put(preds[name][j])
+                for c in controllers:
+                    key = f"{name}/{c}"
+                    pipe.submit(_catch_job, c, case_refs[j], ref, start_refs[j], robot, protocol, int(j == 0),
+                                task={"predictor": name, "controller": c, "throws": span(parts[j])},
+                                then=lambda out, key=key: outs[key].__setitem__(j, out))
+            return then
+
+        def ready(name: str, predictor) -> None:
+            for j, sl in enumerate(parts):
+                pipe.submit(_predict_job, name, case_refs[j], obs_refs[j], config, predictor,
+                            task={"predictor": name, "throws": span(sl)}, then=predicted(name, j))
+
+        def built(name: str):
+            def then(value) -> None:
+                predictor, sec = value
+                seconds[name] += sec
+                ready(name, ex.put(predictor))
+            return then
+
+        kwargs_ref = ex.put(kwargs)
         for name in names:
-            _, predictions[name], seconds[name] = _predict_job(name, *predict_args, prebuilt.get(name))
-            bar.update(1)
-            for c in controllers:
-                key, outputs[key] = _catch_job(f"{name}/{c}", c, catch_args[0], predictions[name], *catch_args[1:])
-                bar.update(1)
-    else:
-        with ProcessPoolExecutor(jobs, initializer=_one_thread) as pool:
-            predicting = {pool.submit(_predict_job, name, *predict_args, prebuilt.get(name)) for name in names}
-            pending = set(predicting)
-            while pending:
-                done, pending = wait(pending, return_when=FIRST_COMPLETED)
-                for fut in done:
-                    bar.update(1)
-                    if fut in predicting:  # a predictor finished: queue its controller pairs
-                        name, predictions[name], seconds[name] = fut.result()
-                        pending |= {pool.submit(_catch_job, f"{name}/{c}", c, catch_args[0], predictions[name],
-                                                *catch_args[1:]) for c in controllers}
-                    else:
-                        key, outputs[key] = fut.result()
-    bar.close()
-    return ({n: predictions[n] for n in names}, {n: seconds[n] for n in names},
-            {k: outputs[k] for k in report.keys(names, controllers)})
+            if name in prebuilt:
+                ready(name, ex.put(prebuilt[name]))
+            elif name == "oracle":
+                ready(name, None)
+            else:
+                pipe.submit(build_predictor, name, kwargs_ref, task={"predictor": name, "build": "by name"},
+                            then=built(name))
+    predictions = {n: [p for part in preds[n] for p in part] for n in names}
+    outputs = {k: _merge_outputs(outs[k]) for k in report.keys(names, controllers)}
+    return predictions, {n: seconds[n] for n in names}, outputs
 
 
 class NoCatchCasesError(ValueError):
@@ -175,7 +207,8 @@ def catch_cases(ds: Dataset, split: Split, groups: Mapping[str, Sequence[str]],
 def catch_benchmark(ds: Dataset, split: Split, groups: Mapping[str, Sequence[str]], names: Sequence[str],
                     controllers: Sequence[str], protocol: dict, robot: RobotConfig, config: CatchConfig,
                     ekf: EKFConfig, *, checkpoints: Mapping[str, str] | None = None, seed: int = 0, jobs: int = 1,
-                    predictors: Mapping[str, Predictor] | None = None, progress: bool = True) -> CatchRun:
+                    predictors: Mapping[str, Predictor] | None = None, progress: bool = True,
+                    executor: Executor | None = None, throws_per_task: int = THROWS_PER_TASK) -> CatchRun:
     """Closed-loop catching of the test throws of ``groups`` (``{"seen"|"unseen": objects}``).
 
     Parameters
@@ -197,10 +230,19 @@ def catch_benchmark(ds: Dataset, split: Split, groups: Mapping[str, Sequence[str
     seed : int
         Seed of the predictors built here (the trial starts use ``config.seed``).
     jobs : int
-        Worker processes; results do not depend on it.
+        Worker processes of the local pool opened here when no ``executor`` is given; results
+        do not depend on it.
     predictors : mapping of str to Predictor, optional
         Ready predictors used instead of building them by name (SVR fits, fold models,
         calibrated wrappers).
+    executor : oipp_ctrl.parallel.Executor, optional
+        Where the tasks run (a local pool or Ray, :func:`oipp_ctrl.parallel.open_executor`);
+        results do not depend on it. Predictors named here are built by name in a worker: a
+        name registered at run time must be known there too (or be passed in ``predictors``).
+    throws_per_task : int
+        Throws per prediction and per closed-loop task (:data:`THROWS_PER_TASK`; 0: one task per
+        predictor and pair). Results depend on it only in the last bits of batch-dependent
+        predictors (the SVR), never on the executor.
 
     Raises
     ------
@@ -223,10 +265,13 @@ def catch_benchmark(ds: Dataset, split: Split, groups: Mapping[str, Sequence[str
         train = augment(subset(ds, split, "train", "seen"), rng=seed)
         val = subset(ds, split, "val", "seen")
     kwargs = {"train": train, "val": val, "checkpoints": checkpoints, "seed": seed, "ekf": ekf}
+    from oipp_ctrl.parallel import open_executor
+
     t_run = time.perf_counter()
-    predictions, pred_seconds, outputs = _schedule(
-        names, controllers, (cases, observations, config, kwargs), (cases, starts, robot, protocol), jobs,
-        predictors, progress)
+    with contextlib.nullcontext(executor) if executor is not None else open_executor(jobs) as ex:
+        predictions, pred_seconds, outputs = _schedule(
+            names, controllers, cases, observations, starts, config, kwargs, robot, protocol, ex, predictors,
+            progress, throws_per_task)
     run_seconds = time.perf_counter() - t_run
     result = {
         "radii": list(config.radii),
@@ -235,7 +280,8 @@ def catch_benchmark(ds: Dataset, split: Split, groups: Mapping[str, Sequence[str
         "prediction_errors": {p: prediction_errors(cases, predictions[p]) for p in names},
         "details": {k: {"fallbacks": o["fallbacks"], "solves": o["solves"],
                         "mean_miss": float(np.mean(np.concatenate(o["miss"])))} for k, o in outputs.items()},
-        "timing": {"predict_seconds": pred_seconds, "wall_seconds": run_seconds, "jobs": jobs,
+        "timing": {"predict_seconds": pred_seconds, "wall_seconds": run_seconds, "executor": ex.kind,
+                   "workers": ex.workers, "throws_per_task": throws_per_task,
                    "pair_seconds": {k: round(o["seconds"], 2) for k, o in outputs.items()}},
     }
     return CatchRun(result, cases, trajs, starts, predictions, outputs)

@@ -6,7 +6,8 @@ For every test throw and every k the query is the history up to sample ``end = j
 positions where the throw has them, measurements otherwise), kept only when at least
 ``history`` samples are observed. IE is the horizontal distance between the predicted and
 the true impact point, m. EKF observations are computed once per throw and every predictor
-answers all queries in one ``predict_many`` call. Predictors are compared per k by the
+answers all queries in one ``predict_many`` call (or one per slice of whole throws,
+:func:`predict_all`, whose slices may run as tasks of an executor). Predictors are compared per k by the
 paired Wilcoxon signed-rank test (``scipy.stats.wilcoxon``) on the same queries.
 
 Coverage: given calibration queries (:func:`validation_queries`: the seen objects' validation
@@ -241,8 +242,80 @@ def summarise(errors: Mapping[str, np.ndarray], qs: QuerySet, config: EvalConfig
     return res
 
 
+def throw_slices(qs: QuerySet, throws_per_task: int = 0) -> list[slice]:
+    """The queries of ``qs`` cut into consecutive slices of ``throws_per_task`` whole throws each
+    (0: one slice of all; none for no query). A throw's queries share one observation and are
+    consecutive (:func:`build_queries`), so a slice never splits a throw."""
+    n = len(qs.queries)
+    if n == 0:
+        return []
+    if throws_per_task <= 0:
+        return [slice(0, n)]
+    firsts = [0] + [i for i in range(1, n) if qs.queries[i][0] is not qs.queries[i - 1][0]]
+    bounds = firsts[::throws_per_task] + [n]
+    return [slice(lo, hi) for lo, hi in zip(bounds[:-1], bounds[1:], strict=True)]
+
+
+def _predict_chunk(predictor: Predictor, queries: Sequence[Query], plane_height: float) -> ImpactBatch:
+    """One ``predict_many`` call (module level so a worker process can run it)."""
+    return predictor.predict_many(list(queries), plane_height)
+
+
+def concat_batches(parts: Sequence[ImpactBatch]) -> ImpactBatch:
+    """Consecutive batches as one, in order (the covariance only where every part has one)."""
+    if len(parts) == 1:
+        return parts[0]
+    cov = None if any(b.cov is None for b in parts) else np.concatenate([np.asarray(b.cov) for b in parts])
+    return ImpactBatch(np.concatenate([np.asarray(b.points) for b in parts]),
+                       np.concatenate([np.asarray(b.time_to_impact) for b in parts]), cov)
+
+
+def predict_all(predictors: Mapping[str, Predictor], sets: Mapping[str, QuerySet], plane_height: float,
+                executor=None, throws_per_task: int = 0, progress: bool = False) -> dict[str, dict[str, ImpactBatch]]:
+    """Every predictor's answers to every query set: ``{set: {name: ImpactBatch}}``.
+
+    Each predictor answers each slice of :func:`throw_slices` in one ``predict_many`` call; the
+    slices are concatenated in order, so the answers depend on ``throws_per_task`` (in the last
+    bits, for predictors whose arithmetic depends on the batch) but never on ``executor``. With an
+    ``executor`` (``oipp_ctrl.parallel``'s: ``submit(fn, *args, task=...) -> Future`` and
+    ``put(obj)``) the slices are its tasks, each predictor and each slice of queries put once;
+    without, they run here one after the other.
+    """
+    slices = {key: throw_slices(qs, throws_per_task) for key, qs in sets.items()}
+    out: dict[str, dict[str, list]] = {key: {name: [None] * len(slices[key]) for name in predictors} for key in sets}
+    if executor is None:
+        for key, qs in sets.items():
+            for name, predictor in predictors.items():
+                for j, sl in enumerate(slices[key]):
+                    out[key][name][j] = _predict_chunk(predictor, qs.queries[sl], plane_height)
+    else:
+        from concurrent.futures import as_completed
+
+        from oipp_est.progress import progress as progress_bar
+
+        refs = {name: executor.put(p) for name, p in predictors.items()}
+        futures = {}
+        for key, qs in sets.items():
+            for j, sl in enumerate(slices[key]):
+                chunk = executor.put(qs.queries[sl])
+                for name in predictors:
+                    fut = executor.submit(_predict_chunk, refs[name], chunk, plane_height,
+                                          task={"predictor": name, "queries": key,
+                                                "slice": f"{sl.start}-{sl.stop - 1}"})
+                    futures[fut] = (key, name, j)
+        with progress_bar(total=len(futures), desc="predict", unit="task", enabled=progress) as bar:
+            for fut in as_completed(futures):
+                key, name, j = futures[fut]
+                out[key][name][j] = fut.result()
+                bar.update(1)
+    empty = ImpactBatch(np.zeros((0, 3)), np.zeros(0))
+    return {key: {name: concat_batches(parts) if parts else empty for name, parts in by_name.items()}
+            for key, by_name in out.items()}
+
+
 def evaluate(predictors: Mapping[str, Predictor], groups: Mapping[str, Sequence[Trajectory]],
-             config: EvalConfig, ekf: EKFConfig | None = None, calibration: QuerySet | None = None) -> dict:
+             config: EvalConfig, ekf: EKFConfig | None = None, calibration: QuerySet | None = None, *,
+             executor=None, throws_per_task: int = 0, progress: bool = False) -> dict:
     """Build the queries, run every predictor once over all of them, summarise.
 
     With ``calibration`` (e.g. :func:`validation_queries`) every predictor also answers those
@@ -251,17 +324,24 @@ def evaluate(predictors: Mapping[str, Predictor], groups: Mapping[str, Sequence[
     (:func:`coverage_summary`), ``"error_model"`` (its ``as_dict``) and, where the predictor
     gives a covariance, ``"coverage_native"`` and ``"sigma_native"``. Without calibration
     queries only the native entries appear.
+
+    ``executor`` and ``throws_per_task`` are :func:`predict_all`'s: the predictions are its
+    tasks (per predictor and slice of throws); the result does not depend on the executor.
     """
     qs = build_queries(groups, config, ekf)
     if not qs.queries:
         raise ValueError("no evaluation queries: no test throw crosses the plane with enough history")
-    batches = {name: predict_queries(p, qs, config.plane_height) for name, p in predictors.items()}
+    sets = {"test": qs}
+    if calibration is not None and calibration.queries:
+        sets["calibration"] = calibration
+    answers = predict_all(predictors, sets, config.plane_height, executor, throws_per_task, progress)
+    batches = answers["test"]
     errors = {name: batch_errors(b, qs) for name, b in batches.items()}
     res = summarise(errors, qs, config)
     for name, batch in batches.items():
         model = None
-        if calibration is not None and calibration.queries:
-            vb = predict_queries(predictors[name], calibration, config.plane_height)
+        if "calibration" in answers:
+            vb = answers["calibration"][name]
             try:
                 model = fit_error_model(vb.points, vb.time_to_impact, calibration.truth)
             except ValueError:  # no finite validation answer: nothing to calibrate with

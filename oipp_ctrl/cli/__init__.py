@@ -30,6 +30,7 @@ COMMAND_MODULES = tuple(f"oipp_ctrl.cli.{name}" for name in (
     "tsne",  # oipp tsne
     "cv",  # oipp cv
     "catch",  # oipp catch
+    "sweep",  # oipp sweep
     "loop",  # oipp loop
     "serve",  # oipp serve
     "replay",  # oipp replay
@@ -61,6 +62,7 @@ USAGE_ERRORS = (
     "oipp_ctrl.registry.UnknownPredictorError",
     "oipp_ctrl.registry.UnknownControllerError",
     "oipp_ctrl.runtime.transport.TransportError",
+    "oipp_ctrl.parallel.ExecutorError",
 )
 """The project's own exceptions for a bad flag value, by ``module.Class``: exit :data:`EXIT_USAGE_ERROR`
 (so is :class:`FileExistsError`, an output that exists without ``--force``).
@@ -233,13 +235,26 @@ def refuse_clobbering(args: argparse.Namespace) -> None:
                                   "over them, or choose another folder")
 
 
+TASK_ERROR = "oipp_ctrl.parallel.TaskError"
+"""A failed task of a command's executor (:mod:`oipp_ctrl.parallel`): judged by the exception it carries."""
+
+
+def task_cause(exc: BaseException) -> tuple[BaseException, str]:
+    """The exception a failed task raised and `` (in task ...)`` naming it; ``(exc, "")`` for any other."""
+    task_error = _imported((TASK_ERROR,))
+    if task_error and isinstance(exc, task_error[0]):
+        return exc.cause, f" (in task {exc.where})"
+    return exc, ""
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point: parse ``argv``, run the chosen command and return its exit status.
 
     Argparse's usage errors exit through argparse (status 2). A user error prints one line
     ``oipp <command>: error: <message>`` to stderr and returns 2 for a usage error
     (:data:`USAGE_ERRORS`, an existing output, ``SystemExit`` with a message) or 1 for an input
-    error (:data:`DATA_ERRORS`, :data:`PATH_ERRORS`, a TOML syntax error); Ctrl-C returns 130;
+    error (:data:`DATA_ERRORS`, :data:`PATH_ERRORS`, a TOML syntax error), also when a task of
+    the command's executor raised it (the line then names the task); Ctrl-C returns 130;
     any other exception propagates with its traceback. With ``--debug`` or ``OIPP_DEBUG=1``
     every exception propagates.
     """
@@ -258,10 +273,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{args._command}: error: {error_message(exc)}", file=sys.stderr)
         return EXIT_USAGE_ERROR
     except Exception as exc:
-        if _debugging(args) or not isinstance(exc, user_error_types()):
+        cause, where = task_cause(exc)
+        if _debugging(args) or not isinstance(cause, user_error_types()):
             raise
-        print(f"{args._command}: error: {error_message(exc)}", file=sys.stderr)
-        return EXIT_USAGE_ERROR if isinstance(exc, usage_error_types()) else EXIT_DATA_ERROR
+        print(f"{args._command}: error: {error_message(cause)}{where}", file=sys.stderr)
+        return EXIT_USAGE_ERROR if isinstance(cause, usage_error_types()) else EXIT_DATA_ERROR
 
 
 if __name__ == "__main__":

@@ -8,7 +8,8 @@ Example::
 The protocol TOML (``oipp_ctrl/configs/catch_<protocol>.toml``) gives the defaults; flags override
 them. The run's full configuration is written beside the JSON (``<json>.config.json``) and
 under its ``"config"`` key. The work is :func:`oipp_ctrl.catch_table.catch_benchmark`; with
-``--jobs N`` predictions and closed loops share one pool of N processes.
+``--jobs N`` predictions and closed loops share one pool of N processes, with ``--ray [ADDRESS]``
+they run on Ray (:mod:`oipp_ctrl.parallel`); the results are the same.
 """
 
 from __future__ import annotations
@@ -16,7 +17,17 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
-from oipp_ctrl.cli.common import add_checkpoint_flag, count, name_list, names, parse_checkpoints, positive_int
+from oipp_ctrl.cli.common import (
+    add_checkpoint_flag,
+    add_parallel_flags,
+    count,
+    name_list,
+    names,
+    open_executor,
+    parse_checkpoints,
+    positive_int,
+)
+from oipp_ctrl.parallel import THROWS_PER_TASK
 
 # the controllers (casadi, osqp), the catching code and the report (matplotlib) are imported where
 # the command runs, so that building the parser (``oipp --help``) does not load them
@@ -45,7 +56,7 @@ def register(subparsers) -> None:
     p.add_argument("--unseen", default=None, help="unseen objects C,D or 'all'")
     add_checkpoint_flag(p)
     p.add_argument("--seed", type=int, default=0, help="seed of split, predictors and start positions")
-    p.add_argument("--jobs", type=positive_int, default=1, help="worker processes over predictor/controller pairs")
+    add_parallel_flags(p, "the predictions and closed loops", THROWS_PER_TASK)
     p.add_argument("--json", default=None, help="result JSON (its config beside it as .config.json)")
     p.add_argument("--table", default=None, help="Markdown table file (the table is printed in any case)")
     p.add_argument("--plot-dir", default=None, help="folder for the success and path plots")
@@ -88,8 +99,10 @@ def run_catch(args) -> int:
     checkpoints = parse_checkpoints(args.checkpoint)
     chosen = names(args.predictors)
     try:
-        run = catch_benchmark(ds, split, groups, chosen, controllers, protocol, robot, config, ekf,
-                              checkpoints=checkpoints, seed=args.seed, jobs=args.jobs)
+        with open_executor(args) as executor:
+            run = catch_benchmark(ds, split, groups, chosen, controllers, protocol, robot, config, ekf,
+                                  checkpoints=checkpoints, seed=args.seed, executor=executor,
+                                  throws_per_task=args.throws_per_task)
     except NoCatchCasesError as exc:
         raise SystemExit(str(exc)) from exc
     result, cases, starts, predictions, outputs = run.result, run.cases, run.starts, run.predictions, run.outputs
@@ -97,6 +110,7 @@ def run_catch(args) -> int:
         "data": args.data, "format": args.format, "protocol": args.protocol, "plane_height": h,
         "predictors": list(chosen), "controllers": list(controllers), "checkpoints": checkpoints,
         "seen": list(groups["seen"]), "unseen": list(groups["unseen"]), "seed": args.seed,
+        "throws_per_task": args.throws_per_task,
         "throws_with_trials": {g: sum(c.group == g for c in cases) for g in ("seen", "unseen")},
         "catch": dataclasses.asdict(config), "robot": dataclasses.asdict(robot), "controllers_config": protocol,
         "ekf": dataclasses.asdict(ekf),

@@ -84,3 +84,36 @@ def load_reporting_exclusions(data, fmt: str, plane_height: float):
     for label, reason in loaded.excluded:
         print(f"excluded {label}: {reason}")
     return loaded
+
+
+def int_list(text: str) -> tuple[int, ...]:
+    """An argparse type: ``"0"`` or ``"0,1,2"`` as a tuple of integers (at least one)."""
+    try:
+        values = tuple(int(part) for part in text.split(",") if part.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+    if not values:
+        raise argparse.ArgumentTypeError(f"expected one or more comma-separated integers, got {text!r}")
+    return values
+
+
+def add_parallel_flags(p: argparse.ArgumentParser, what: str, throws_per_task: int | None = None) -> None:
+    """``--jobs N`` and ``--ray [ADDRESS]`` (:mod:`oipp_ctrl.parallel`) of a command whose tasks are ``what``;
+    with ``throws_per_task``, also ``--throws-per-task`` (its default)."""
+    p.add_argument("--jobs", type=positive_int, default=1,
+                   help=f"worker processes of {what} (with --ray local: Ray's CPUs when > 1, else every core)")
+    p.add_argument("--ray", nargs="?", const="local", default=None, metavar="ADDRESS",
+                   help="run the tasks on Ray: an embedded Ray on this machine (no ADDRESS) or the cluster at "
+                        "ADDRESS (host:port, or 'auto'); results are the same as without; needs pip install "
+                        "\".[ray]\"")
+    if throws_per_task is not None:
+        p.add_argument("--throws-per-task", type=count, default=throws_per_task,
+                       help="throws per prediction and closed-loop task (0: one task per predictor and pair); "
+                            "the same results with any --jobs or --ray")
+
+
+def open_executor(args: argparse.Namespace):
+    """:func:`oipp_ctrl.parallel.open_executor` of the command's ``--jobs`` and ``--ray``."""
+    from oipp_ctrl.parallel import open_executor as opened
+
+    return opened(args.jobs, args.ray)

@@ -8,7 +8,11 @@ Pooled over folds: mean IE per k with a 95 % bootstrap interval over throws, per
 coverage of the 95 % ellipse of a cross-fitted error model (fitted on the other folds' unseen
 predictions) and of the predictor's own covariance, and the best predictor per k. With
 ``--catch PROTOCOL`` the closed loop catches each fold's unseen objects with the fold's
-predictors (wrapped in their cross-fitted error model unless ``--no-calibrated``). Example::
+predictors (wrapped in their cross-fitted error model unless ``--no-calibrated``). The work runs
+as tasks (one per fold and model, a fold's training data prepared once; the catching per
+predictor, pair and chunk of throws) in this process, in ``--jobs N`` processes or on Ray
+(``--ray [ADDRESS]``, :mod:`oipp_ctrl.parallel`), with the same results. On a Ray cluster of
+several machines ``--out-dir`` must be a folder every machine sees. Example::
 
     oipp cv --data ../shared/data/oipp-real --format oipp-csv --folds 4 \\
         --predictors ekf-physics,svr,dpe,oipp-nae --out-dir runs/cv --json runs/cv/cv.json
@@ -29,8 +33,16 @@ from pathlib import Path
 
 import numpy as np
 
-from oipp_ctrl.cli.common import load_reporting_exclusions, name_list, parse_ks, positive_int
+from oipp_ctrl.cli.common import (
+    add_parallel_flags,
+    load_reporting_exclusions,
+    name_list,
+    open_executor,
+    parse_ks,
+    positive_int,
+)
 from oipp_ctrl.cli.common import names as name_tuple
+from oipp_ctrl.parallel import THROWS_PER_TASK
 from oipp_est.data.formats import FORMATS, ekf_config, format_profile, plane_height
 
 # torch, casadi, sklearn, scipy and matplotlib are imported by run() only (``oipp --help`` stays fast)
@@ -66,7 +78,7 @@ def register(subparsers) -> None:
                    help="catching trials per object (default: the protocol's)")
     p.add_argument("--calibrated", action=argparse.BooleanOptionalAction, default=True,
                    help="catch with every predictor wrapped in its fold's cross-fitted error model (default on)")
-    p.add_argument("--jobs", type=positive_int, default=1, help="worker processes of the catching")
+    add_parallel_flags(p, "the fold trainings, predictions and catching", THROWS_PER_TASK)
     p.set_defaults(func=run)
 
 
@@ -169,16 +181,61 @@ def plot(result: dict, path: str | Path) -> None:
     plt.close(fig)
 
 
-def run(args: argparse.Namespace) -> int:
-    """Execute ``oipp cv``."""
-    from tqdm import tqdm
+def _prepare_fold(ds, split, cfg, seed: int, observe, observe_key: str, cache, source: dict):
+    """Task: one fold's training data (:func:`oipp_learn.train.prepare_data`) and its seconds."""
+    from oipp_learn.train import prepare_data
 
+    t0 = time.perf_counter()
+    data = prepare_data(ds, split, cfg, seed, observe, observe_key, cache)
+    data.source.update(source)
+    return data, time.perf_counter() - t0
+
+
+def _fold_model(name: str, kind: str, fold: int, split, qs, plane: float, ds, cfg, seed: int, ekf, path,
+                expect_model: str, data, progress: bool):
+    """Task: one fold's predictor ``name`` and its answers to the fold's queries ``qs``.
+
+    ``kind`` ``"learned"``: trained on ``data`` into ``path`` (a checkpoint found reusable by the
+    caller when ``data`` is None) and loaded; ``"svr"``: fitted on the fold's seen training
+    throws; else built by name. Returns ``(predictor, batch, training info or None, seconds)``.
+    """
     from oipp_ctrl import registry
-    from oipp_est.calibration import CalibratedPredictor
     from oipp_est.data.split import augment, subset
-    from oipp_est.evaluation import DEFAULT_KS, EvalConfig, band_coverage, batch_errors, build_queries, predict_queries
+    from oipp_est.evaluation import predict_queries
     from oipp_learn import cv
-    from oipp_learn.train import TrainConfig, default_observe, prepare_data, split_to_dict
+
+    t0 = time.perf_counter()
+    info = None
+    if kind == "learned":
+        if data is None:
+            info = {"path": str(path), "reused": True, "summary": None}
+        else:
+            info = cv.train_fold_model(lambda: data, split, name, cfg, path, seed=seed, progress=progress,
+                                       expect_model=expect_model)
+        predictor = registry.make_predictor(name, checkpoints={name: str(path)})
+    elif kind == "svr":
+        predictor = registry.make_predictor("svr", train=augment(subset(ds, split, "train", "seen"), rng=seed),
+                                            val=subset(ds, split, "val", "seen"), seed=seed, ekf=ekf)
+    else:
+        predictor = registry.make_predictor(name, seed=seed, ekf=ekf)
+    return predictor, predict_queries(predictor, qs, plane), info, time.perf_counter() - t0
+
+
+def run(args: argparse.Namespace) -> int:
+    """Execute ``oipp cv`` (its tasks on the executor of ``--jobs`` / ``--ray``)."""
+    with open_executor(args) as executor:
+        return _run(args, executor)
+
+
+def _run(args: argparse.Namespace, executor) -> int:
+    from oipp_ctrl import registry
+    from oipp_ctrl.parallel import Pipeline
+    from oipp_est.calibration import CalibratedPredictor
+    from oipp_est.data.split import subset
+    from oipp_est.evaluation import DEFAULT_KS, EvalConfig, band_coverage, batch_errors, build_queries
+    from oipp_est.progress import progress
+    from oipp_learn import cv
+    from oipp_learn.train import TrainConfig, default_observe, split_to_dict
 
     start = time.perf_counter()
     names = name_tuple(args.predictors) or ()
@@ -221,47 +278,78 @@ def run(args: argparse.Namespace) -> int:
     cache = out_dir / "cache"
     observe, observe_key = default_observe(args.format)
 
-    # phase 1: per fold, train / reuse and predict every unseen throw at every k
+    # phase 1: per fold and model, train / reuse / fit / build and predict every unseen throw at every k:
+    # one task each (a fold's training data prepared once, by a task of its own, when a model needs it)
+    ex = executor
+    ds_ref = ex.put(ds)
+    specs = []
+    for unseen in folds:
+        split = cv.fold_split(ds, unseen, args.seed)
+        qs = build_queries({"unseen": list(subset(ds, split, "test", "unseen"))}, eval_cfg, ekf)
+        specs.append((split, qs, ex.put(qs)))
+    to_train: dict[int, list[str]] = {}
+    for f, (split, _, _) in enumerate(specs):
+        for name in ie_names:
+            if name in learned_names:
+                try:  # a stale --out-dir is a user error (one line) before anything runs
+                    reusable = cv.check_checkpoint(cv.fold_checkpoint(out_dir, f, name), split, cfg, args.seed,
+                                                   aliases.get(name, name))
+                except cv.FoldMismatchError as exc:
+                    raise SystemExit(str(exc)) from exc
+                if not reusable:
+                    to_train.setdefault(f, []).append(name)
+    done: dict[tuple[int, str], tuple] = {}
+    fold_seconds = [0.0] * len(folds)
+    train_progress = ex.kind == "inline"
+    source = {"path": str(args.data), "format": args.format, "loader_excluded": loaded.excluded,
+              "split_seed": args.seed}
+
+    def finished(f: int, name: str):
+        def then(value) -> None:
+            done[(f, name)] = value
+            fold_seconds[f] += value[3]
+        return then
+
+    with Pipeline(ex, desc="cv folds x models", unit="task", total=len(folds) * len(ie_names) + len(to_train)) as pipe:
+        def submit(f: int, name: str, data) -> None:
+            split, _, qs_ref = specs[f]
+            kind = "learned" if name in learned_names else name
+            pipe.submit(_fold_model, name, kind, f, split, qs_ref, h, ds_ref, cfg, args.seed, ekf,
+                        cv.fold_checkpoint(out_dir, f, name), aliases.get(name, name), data, train_progress,
+                        task={"fold": f, "model": name, "work": "train" if f in to_train and name in to_train[f]
+                              else "predict"}, then=finished(f, name))
+
+        def prepared(f: int):
+            def then(value) -> None:
+                data, seconds = value
+                fold_seconds[f] += seconds
+                ref = ex.put(data)
+                for name in to_train[f]:
+                    submit(f, name, ref)
+            return then
+
+        for f, (split, _, _) in enumerate(specs):
+            for name in ie_names:
+                if name not in to_train.get(f, ()):
+                    submit(f, name, None)
+            if f in to_train:
+                pipe.submit(_prepare_fold, ds_ref, split, cfg, args.seed, observe, observe_key, cache, source,
+                            task={"fold": f, "work": "prepare training data"}, then=prepared(f))
+
+    # in fold and model order: the same arrays and JSON wherever the tasks ran
     meta = {"fold": [], "k": [], "obj": [], "label": [], "truth": []}
     preds = {n: {"points": [], "tti": [], "cov": [], "err": []} for n in ie_names}
     fold_predictors: list[dict] = []
     fold_info, training = [], {}
-    bar = tqdm(total=len(folds) * len(ie_names), desc="cv folds x models", unit="model")
-    for f, unseen in enumerate(folds):
-        t_fold = time.perf_counter()
-        split = cv.fold_split(ds, unseen, args.seed)
-        prepared: dict = {}
-
-        def data_fn(split=split, prepared=prepared):
-            if "data" not in prepared:
-                prepared["data"] = prepare_data(ds, split, cfg, args.seed, observe, observe_key, cache)
-                prepared["data"].source.update({"path": str(args.data), "format": args.format,
-                                                "loader_excluded": loaded.excluded, "split_seed": args.seed})
-            return prepared["data"]
-
-        qs = build_queries({"unseen": list(subset(ds, split, "test", "unseen"))}, eval_cfg, ekf)
+    for f, (split, qs, _) in enumerate(specs):
         built = {}
         for name in ie_names:
-            bar.set_postfix(fold=f, model=name)
-            if name in learned_names:
-                path = cv.fold_checkpoint(out_dir, f, name)
-                try:
-                    info = cv.train_fold_model(data_fn, split, name, cfg, path, seed=args.seed,
-                                               expect_model=aliases.get(name, name))
-                except cv.FoldMismatchError as exc:  # a stale --out-dir: a user error, one line
-                    raise SystemExit(str(exc)) from exc
+            built[name], batch, info, _ = done[(f, name)]
+            if info is not None:
                 training.setdefault(name, {})[str(f)] = {
                     "checkpoint": info["path"], "reused": info["reused"],
                     **({k: info["summary"][k] for k in ("epochs", "stop_reason", "best_val_ie", "minutes")
                         if k in info["summary"]} if info["summary"] else {})}
-                built[name] = registry.make_predictor(name, checkpoints={name: str(path)})
-            elif name == "svr":
-                built[name] = registry.make_predictor(
-                    "svr", train=augment(subset(ds, split, "train", "seen"), rng=args.seed),
-                    val=subset(ds, split, "val", "seen"), seed=args.seed, ekf=ekf)
-            else:
-                built[name] = registry.make_predictor(name, seed=args.seed, ekf=ekf)
-            batch = predict_queries(built[name], qs, h)
             q = len(qs.queries)
             preds[name]["points"].append(np.asarray(batch.points, dtype=float).reshape(q, 3))
             preds[name]["tti"].append(np.asarray(batch.time_to_impact, dtype=float).reshape(q))
@@ -269,7 +357,6 @@ def run(args: argparse.Namespace) -> int:
                                       else np.asarray(batch.cov, dtype=float).reshape(q, 2, 2))
             preds[name]["err"].append(batch_errors(batch, qs))
             preds[name].setdefault("native", []).append(batch.cov is not None)
-            bar.update(1)
         meta["fold"].append(np.full(len(qs.queries), f))
         meta["k"].append(qs.k)
         meta["obj"].append(qs.obj)
@@ -278,8 +365,7 @@ def run(args: argparse.Namespace) -> int:
         fold_predictors.append(built)
         fold_info.append({"fold": f, "unseen": list(split.unseen), "seen": list(split.seen),
                           "unseen_throws": len(subset(ds, split, "test", "unseen")), "queries": len(qs.queries),
-                          "split": split_to_dict(split), "seconds": round(time.perf_counter() - t_fold, 1)})
-    bar.close()
+                          "split": split_to_dict(split), "seconds": round(fold_seconds[f], 1)})
     fold = np.concatenate(meta["fold"])
     k = np.concatenate(meta["k"])
     obj = np.concatenate(meta["obj"])
@@ -332,7 +418,7 @@ def run(args: argparse.Namespace) -> int:
 
         all_cases, all_starts, misses = [], [], {}
         per_fold, catch_names = {}, list(names)
-        for f, unseen in enumerate(tqdm(folds, desc="cv catching", unit="fold")):
+        for f, unseen in enumerate(progress(folds, desc="cv catching", unit="fold")):
             split = cv.fold_split(ds, unseen, args.seed)
             ready = {}
             for name in ie_names:
@@ -341,8 +427,8 @@ def run(args: argparse.Namespace) -> int:
                 ready[name] = CalibratedPredictor(base, model, name=name) if args.calibrated and model else base
             try:
                 run_f = catch_benchmark(ds, split, {"unseen": unseen}, catch_names, controllers, protocol, robot,
-                                        catch_cfg, ekf, seed=args.seed, jobs=args.jobs, predictors=ready,
-                                        progress=False)
+                                        catch_cfg, ekf, seed=args.seed, predictors=ready, progress=False,
+                                        executor=ex, throws_per_task=args.throws_per_task)
             except NoCatchCasesError:
                 print(f"fold {f}: no throw usable for catching")
                 continue
@@ -371,7 +457,8 @@ def run(args: argparse.Namespace) -> int:
         "train_config_name": args.config, "train_config": dataclasses.asdict(cfg), "out_dir": str(out_dir),
         "ekf_preset": preset, "ekf": dataclasses.asdict(ekf), "observe": observe_key,
         "catch": args.catch, "controllers": list(controllers) if args.catch else [], "trials": args.trials,
-        "calibrated": bool(args.calibrated), "splits": [fi["split"] for fi in fold_info],
+        "calibrated": bool(args.calibrated), "throws_per_task": args.throws_per_task,
+        "splits": [fi["split"] for fi in fold_info],
         "excluded": [list(e) for e in loaded.excluded], "seconds": round(time.perf_counter() - start, 1),
     }
     result["config"] = run_config

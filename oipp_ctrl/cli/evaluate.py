@@ -23,13 +23,16 @@ import numpy as np
 
 from oipp_ctrl.cli.common import (
     add_checkpoint_flag,
+    add_parallel_flags,
     load_reporting_exclusions,
     name_list,
     names,
+    open_executor,
     parse_checkpoints,
     parse_ks,
     positive_int,
 )
+from oipp_ctrl.parallel import THROWS_PER_TASK
 from oipp_est.data.formats import FORMATS, ekf_config, format_profile, plane_height
 
 # the predictors, the filter and the evaluation (scipy, casadi, sklearn, matplotlib) are imported
@@ -54,6 +57,7 @@ def register(subparsers) -> None:
     p.add_argument("--ekf-preset", default=None,
                    help="EKF preset of observations and classical predictors (default: sim for sim data, else real)")
     p.add_argument("--seed", type=int, default=0, help="seed of split, augmentation and predictors")
+    add_parallel_flags(p, "the predictor builds and predictions", THROWS_PER_TASK)
     p.add_argument("--json", default=None, help="output JSON (optional)")
     p.add_argument("--plot", default=None, help="output PNG (optional)")
     p.set_defaults(func=run)
@@ -61,7 +65,7 @@ def register(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Execute ``oipp evaluate``."""
-    from oipp_ctrl.registry import make_predictor
+    from oipp_ctrl.catch_table import build_predictor
     from oipp_est.data.split import augment, describe_split, make_split, subset
     from oipp_est.evaluation import DEFAULT_KS, EvalConfig, coverage_table, evaluate, plot, table, validation_queries
 
@@ -80,19 +84,23 @@ def run(args: argparse.Namespace) -> int:
         val = subset(ds, split, "val", "seen")
     preset = args.ekf_preset or format_profile(args.format).ekf_preset
     ekf = ekf_config(args.format, preset)
-    predictors = {n: make_predictor(n, train=train, val=val, checkpoints=checkpoints, seed=args.seed, ekf=ekf)
-                  for n in chosen}
     groups = {"seen": list(subset(ds, split, "test", "seen")), "unseen": list(subset(ds, split, "test", "unseen"))}
     groups = {g: trs for g, trs in groups.items() if trs}
     config = EvalConfig(plane_height=h, ks=tuple(args.ks or DEFAULT_KS), history=args.history)
     calib = validation_queries(ds, split, config, ekf)
     if not calib.queries:
         print("no validation throws of seen objects: coverage only for predictors with their own covariance")
-    result = evaluate(predictors, groups, config, ekf, calibration=calib)
+    with open_executor(args) as executor:
+        kwargs = executor.put({"train": train, "val": val, "checkpoints": checkpoints, "seed": args.seed, "ekf": ekf})
+        built = executor.map(build_predictor, [(n, kwargs) for n in chosen], [{"predictor": n} for n in chosen],
+                             desc="build predictors", progress=executor.kind != "inline")
+        predictors = {n: predictor for n, (predictor, _) in zip(chosen, built, strict=True)}
+        result = evaluate(predictors, groups, config, ekf, calibration=calib, executor=executor,
+                          throws_per_task=args.throws_per_task, progress=executor.kind != "inline")
     result["config"] = {
         "data": args.data, "format": args.format, "plane_height": h, "predictors": list(chosen),
         "checkpoints": checkpoints, "seen": list(split.seen), "unseen": list(split.unseen),
-        "ks": list(config.ks), "history": config.history, "seed": args.seed,
+        "ks": list(config.ks), "history": config.history, "seed": args.seed, "throws_per_task": args.throws_per_task,
         "ekf_preset": preset, "ekf": dataclasses.asdict(ekf),
         "test_throws": {g: len(trs) for g, trs in groups.items()},
         "calibration": {"throws": "seen objects' validation throws", "queries": len(calib.queries),

@@ -198,7 +198,8 @@ def test_every_shipped_toml_is_packaged_and_known():
     names = {p.relative_to(ROOT).as_posix() for p in shipped_tomls()}
     assert names == {"oipp_est/configs/ekf.toml", "oipp_est/configs/world.toml", "oipp_learn/configs/train_cpu.toml",
                      "oipp_learn/configs/train_paper.toml", "oipp_ctrl/configs/catch_paper.toml",
-                     "oipp_ctrl/configs/catch_quadruped.toml"}
+                     "oipp_ctrl/configs/catch_quadruped.toml", "oipp_ctrl/configs/sweeps/tune_ekf.toml",
+                     "oipp_ctrl/configs/sweeps/tune_pid.toml"}
     assert not list(ROOT.glob("configs/*.toml"))  # no config outside the packages
     package_data = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]
     for path in shipped_tomls():
