@@ -33,6 +33,7 @@ but ``--ray`` works, and ``--ray`` says how to install it (:class:`ExecutorError
 
 from __future__ import annotations
 
+import abc
 import contextlib
 import os
 import sys
@@ -169,15 +170,16 @@ def _name(fn: Callable) -> str:
     return getattr(fn, "__name__", type(fn).__name__).lstrip("_")
 
 
-class _Wrapped(Executor):
+class _Wrapped(Executor, abc.ABC):
     """A pool whose futures are translated: a failure becomes a :class:`TaskError`."""
 
     def __init__(self) -> None:
         super().__init__()
         self._inner: set[Future] = set()
 
+    @abc.abstractmethod
     def _start(self, fn: Callable, args: tuple) -> Future:
-        raise NotImplementedError
+        """Hand ``fn(*args)`` to the pool; its own future (translated by :meth:`submit`)."""
 
     def submit(self, fn: Callable, *args, task: Mapping[str, Any] | None = None) -> Future:
         inner = self._start(fn, args)
