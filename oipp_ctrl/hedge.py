@@ -131,6 +131,11 @@ class HedgeConfig(MPCConfig):
     huber_sides: int = 8
     """Vertices of the polygon whose gauge stands in for the norm in the Huber term's linear part
     (even, so the gauge is symmetric, a norm)."""
+    max_iter: int = 1000
+    """OSQP iteration limit: the scenario QP, five plans in one, converges in more iterations
+    than the point MPC's (its catches were measured with this limit)."""
+    accept_max_iter: bool = False
+    """A solve stopped at ``max_iter`` falls back to the shifted plan (as measured)."""
 
     def __post_init__(self) -> None:
         super().__post_init__()

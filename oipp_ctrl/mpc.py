@@ -62,9 +62,14 @@ weight changes, ``q``, ``u``) and warm-started from each trial's previous soluti
 first solve starts from OSQP's set-up state (zero iterate, initial ``rho``), so a trial's
 commands never depend on the trials solved before it.
 The issued command is projected onto the acceleration and speed norms (the solver meets
-the polygons only to its tolerance). On any status other than solved, the controller falls
-back to its previous plan shifted by one tick (on the first tick, which has none, to the
-unconverged iterate) and counts the fallback.
+the polygons only to its tolerance). The iteration limit bounds the tick time (about 10 us
+per ADMM iteration on the quadruped's QP): a solve stopped there gives its last iterate,
+which is used as a solution (projected like every command; counted in ``inexact``), since
+after ``max_iter`` iterations it is a better plan than the previous one shifted (measured on
+300 real throws under the quadruped protocol: the same catches as with 1000 iterations,
+docs/control.md). On any other status than solved, the controller falls back to its previous
+plan shifted by one tick (on the first tick, which has none, to the unconverged iterate) and
+counts the fallback.
 
 Per-tick cost: a solve of this QP takes tens of microseconds, so the work around it is kept
 small. OSQP is driven through its extension object (the Python wrapper rebuilds dictionaries
@@ -161,8 +166,11 @@ class MPCConfig:
     """OSQP absolute tolerance."""
     eps_rel: float = 1e-3
     """OSQP relative tolerance."""
-    max_iter: int = 1000
-    """OSQP iteration limit; reaching it is a failure (counted fallback), which bounds the tick time."""
+    max_iter: int = 400
+    """OSQP iteration limit, which bounds the tick time (~4 ms on the quadruped's QP)."""
+    accept_max_iter: bool = True
+    """Use the last iterate of a solve stopped at ``max_iter`` (counted in ``inexact``);
+    False: such a solve is a failure (counted fallback, previous plan shifted)."""
     scaling: int = 0
     """OSQP Ruiz scaling iterations (0: measured fewer fallbacks on the accel-limited QP)."""
     check_termination: int = 5
@@ -200,6 +208,8 @@ _EYE = np.eye(2)
 """The weight without (or with an invalid) covariance."""
 
 _SOLVED = int(osqp.SolverStatus.OSQP_SOLVED)
+_AT_MAX_ITER = (int(osqp.SolverStatus.OSQP_MAX_ITER_REACHED), int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE))
+"""Statuses of a solve stopped at ``max_iter`` (OSQP says "inaccurate" when it meets ten times the tolerances)."""
 _INTERRUPTED = int(osqp.SolverStatus.OSQP_SIGINT)
 
 _NODE_BISECT_LIMIT = 1e3
@@ -334,6 +344,8 @@ class MPCController:
         previous plan, unconverged iterate or safe stop)."""
         self.solves = 0
         """QP solves attempted."""
+        self.inexact = 0
+        """Solves stopped at ``max_iter`` whose last iterate was used (``accept_max_iter``)."""
         self.faults = 0
         """Trial ticks with a bad input (non-finite state, target or time to go; invalid covariance)."""
         self.tau = config.stage_ticks * robot.dt
@@ -552,7 +564,8 @@ class MPCController:
 
     def _solve(self) -> tuple[np.ndarray, np.ndarray, bool, bool]:
         """One OSQP solve: ``(x, y, finite, solved)``; a Ctrl-C that OSQP caught is
-        re-raised, a solver left non-finite is set up again, a failure is counted as a fallback."""
+        re-raised, a solver left non-finite is set up again, a failure is counted as a fallback
+        (a finite iterate at ``max_iter`` is taken as solved with ``accept_max_iter``)."""
         qp = self._qp
         self._dirty = True
         self.solves += 1
@@ -566,6 +579,9 @@ class MPCController:
         if not finite:
             self._setup_solver()
         solved = finite and status == _SOLVED
+        if finite and status in _AT_MAX_ITER and self.config.accept_max_iter:
+            solved = True
+            self.inexact += 1
         if not solved:
             self.fallbacks += 1
         self._last_solved = -1

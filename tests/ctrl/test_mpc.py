@@ -106,17 +106,42 @@ def test_on_target_at_impact_time_with_delay_and_accel_limit(t_go):
     assert np.linalg.norm(positions[-1] - target) < 0.005  # millimetre task accuracy (measured ~1 mm)
 
 
-def test_solver_failure_falls_back_to_shifted_plan():
-    ctrl = MPCController(MPCConfig(), PAPER)
+@pytest.mark.parametrize("status, accept", [
+    (osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE, True),
+    (osqp.SolverStatus.OSQP_UNSOLVED, True),
+    (osqp.SolverStatus.OSQP_MAX_ITER_REACHED, False),
+])
+def test_solver_failure_falls_back_to_shifted_plan(status, accept):
+    ctrl = MPCController(MPCConfig(accept_max_iter=accept), PAPER)
     robot = Robot(PAPER, np.zeros((1, 2)))
     target = np.array([0.5, 0.0])
     ctrl.reset(1)
     robot.step(ctrl.command(_inp(robot, target, 0.5)))
     planned_u = ctrl.plan(0)
-    ctrl._qp = SolverProxy(ctrl._qp, status=osqp.SolverStatus.OSQP_MAX_ITER_REACHED)
+    ctrl._qp = SolverProxy(ctrl._qp, status=status)
     u = ctrl.command(_inp(robot, target, 0.5 - PAPER.dt))
-    assert ctrl.fallbacks == 1
+    assert ctrl.fallbacks == 1 and ctrl.inexact == 0
     np.testing.assert_allclose(u[0], planned_u[1])
+
+
+def test_solve_stopped_at_the_iteration_limit_gives_its_iterate():
+    """At max_iter the last iterate is the plan (counted inexact), projected onto the limits."""
+    ctrl = MPCController(MPCConfig(max_iter=5, check_termination=1), QUADRUPED)
+    robot = Robot(QUADRUPED, np.zeros((1, 2)))
+    target = np.array([0.8, -0.4])
+    ctrl.reset(1)
+    for k in range(20):
+        v0 = robot.preview_velocities()[-1, 0]
+        u = ctrl.command(_inp(robot, target, 0.6 - k * QUADRUPED.dt))
+        x = ctrl._qp.solution.x
+        assert ctrl.last_info.status_val == osqp.SolverStatus.OSQP_MAX_ITER_REACHED
+        assert np.linalg.norm(u[0] - v0) <= QUADRUPED.max_dv * (1 + 1e-12)
+        assert np.linalg.norm(u[0]) <= QUADRUPED.max_speed * (1 + 1e-12)
+        # the plan kept is the iterate, turned back into the world frame
+        assert np.isclose(np.linalg.norm(ctrl.plan(0)), np.linalg.norm(x), rtol=1e-12)
+        robot.step(u)
+    assert (ctrl.inexact, ctrl.fallbacks, ctrl.solves) == (20, 0, 20)
+    assert np.linalg.norm(robot.velocity[0]) > 0.5  # it moves on the iterates, it does not stand
 
 
 @pytest.mark.parametrize("has_plan", [False, True])
@@ -145,7 +170,7 @@ def test_non_finite_solution_never_reaches_the_warm_start(has_plan):
 
 
 def test_failure_without_plan_uses_projected_iterate():
-    ctrl = MPCController(MPCConfig(max_iter=1), QUADRUPED)
+    ctrl = MPCController(MPCConfig(max_iter=1, accept_max_iter=False), QUADRUPED)
     robot = Robot(QUADRUPED, np.zeros((1, 2)))
     ctrl.reset(1)
     u = ctrl.command(_inp(robot, np.array([0.5, 0.3]), 0.5))
@@ -244,7 +269,9 @@ class _Reference:
                 qp._solver.update_settings(rho=cfg.rho)
             self.solves += 1
             res = qp._solver.solve(raise_error=False)
-            solved = res.info.status_val == osqp.SolverStatus.OSQP_SOLVED
+            status = res.info.status_val
+            at_limit = status in (osqp.SolverStatus.OSQP_MAX_ITER_REACHED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
+            solved = status == osqp.SolverStatus.OSQP_SOLVED or (at_limit and cfg.accept_max_iter)
             self.fallbacks += not solved
             if solved or not self.has_plan[b]:
                 self.x[b], self.y[b] = (res.x.reshape(-1, 2) @ rot).ravel(), res.y
