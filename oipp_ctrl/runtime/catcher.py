@@ -30,6 +30,10 @@ missing frame), ``gated`` (a sample the filter's innovation gate rejected, e.g. 
 ``frame_gap`` (one or more frames missing before this one: the filter bridges the gap, and the
 queue of pending commands, like the simulated base, takes the last command as held through the
 missing ticks, as a robot that gets no new command does),
+``missed_frame`` (``step(t, None)``: a frame that did not come in time, e.g. told by a
+watchdog on the frame clock: the filter predicts through it and the tick is commanded as
+usual, so the robot is not left holding the previous command; a sample of that frame that
+arrives afterwards is ``late_sample`` and ignored),
 ``bad_base`` (a non-finite or malformed measured base state: the last good one is used),
 ``stale_stamp`` (a stamp not after the previous one: the sample is ignored and
 the last command repeated), ``gap`` (a stamp more than ``max_gap`` s after the previous one:
@@ -215,6 +219,7 @@ class Catcher:
         and :meth:`step` needs no measured base state; without it the base must be measured.
         """
         self._t: float | None = None
+        self._t_missed = -math.inf  # stamp of the last frame commanded as missed
         self._end_throw(IDLE)
         self._queue: deque[np.ndarray] = deque([self._zero] * self.robot.delay_ticks)
         self._t_last_command = -math.inf
@@ -265,8 +270,9 @@ class Catcher:
         ----------
         t : float
             Sample stamp, s.
-        xyz : (3,) float
-            Measured object position, m (NaN: a missing frame).
+        xyz : (3,) float or None
+            Measured object position, m (NaN: a bad sample; None: the frame did not come, the
+            tick is commanded from the prediction alone).
         base_position, base_velocity : (2,) float, optional
             Measured base state, m and m/s (a simulated base needs none).
         """
@@ -280,11 +286,18 @@ class Catcher:
             else:
                 events.append("bad_base")
         t = float(t)
-        z = np.asarray(xyz, dtype=float).reshape(-1)
+        missed = xyz is None
+        z = np.full(3, np.nan) if missed else np.asarray(xyz, dtype=float).reshape(-1)
+        if not missed and abs(t - self._t_missed) < 0.5 * self.robot.dt:
+            events.append("late_sample")  # its frame was already commanded as missed
+            return self._finish(t, self._last_command, events, t0, 0, 0, 0, advance=False)
         if not math.isfinite(t) or (self._t is not None and t <= self._t):
             events.append("stale_stamp")
             return self._finish(t, self._last_command, events, t0, 0, 0, 0, advance=False)
-        if z.shape != (3,) or not np.isfinite(z).all() or float(np.abs(z).max()) > self.config.max_position:
+        if missed:
+            events.append("missed_frame")
+            self._t_missed = t
+        elif z.shape != (3,) or not np.isfinite(z).all() or float(np.abs(z).max()) > self.config.max_position:
             events.append("bad_sample")
             z = np.full(3, np.nan)
         if self.status in (TRACKING, CATCHING) and self._t is not None:

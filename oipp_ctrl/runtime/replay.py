@@ -5,12 +5,16 @@ protocol's :class:`~oipp_ctrl.robot.Robot`) at the trial's start, then for every
 at its recorded time divided by ``rate``, publishes the base's measured state and the
 sample, and applies to the base, at each control tick of the offline protocol, the command
 that answers that sample if it came back before the next sample is due (else the previous
-command: the robot holds it). The miss is measured at the true impact instant as the offline
-loop measures it (:func:`oipp_ctrl.catching.simulate_throw`), on the same trials (same
-starts, one trial per throw), so the offline success rates are the reference.
+command: the robot holds it). For a frame that is not sent (a dropped frame), the base applies
+the newest command that arrives before the next sample is due, if any (the catcher's watchdog
+answers missing frames: :mod:`oipp_ctrl.runtime.serve`), else it holds the previous one. The
+miss is measured at the true impact instant as the offline loop measures it
+(:func:`oipp_ctrl.catching.simulate_throw`), on the same trials (same starts, one trial per
+throw), so the offline success rates are the reference.
 
 ``rate = 0`` runs in lock-step as fast as the catcher answers (each sample waits for its
-command): the way to replay quickly with the offline result guaranteed.
+command, a dropped frame for the watchdog's, at most ``MISSED_WAIT``): the way to replay
+quickly with the offline result guaranteed.
 
 Faults (:class:`Faults`) are injected into the stream, seeded: dropped frames (alone or in
 bursts), outliers of 1-5 m, jittered stamps.
@@ -19,6 +23,7 @@ bursts), outliers of 1-5 m, jittered stamps.
 from __future__ import annotations
 
 import gc
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -33,6 +38,8 @@ from oipp_est.types import Trajectory
 
 SPIN = 0.0015
 """The last this many seconds before a sample is due are busy-waited, s."""
+MISSED_WAIT = 0.2
+"""In lock-step, how long a dropped frame waits for the catcher's watchdog command, s."""
 
 
 @dataclass(frozen=True)
@@ -95,7 +102,8 @@ class ThrowReplay:
     latency_ms: list[float]
     """Per answered sample: published -> command received, ms."""
     late: int
-    """Control ticks whose command had not come when the next sample was due (the base held the previous one)."""
+    """Control ticks whose command (for a dropped frame: any newer command) had not come when the
+    next sample was due (the base held the previous one)."""
     unanswered: int
     """Samples sent that got no command."""
     injected: dict
@@ -119,6 +127,21 @@ def _wait_command(endpoint: SourceEndpoint, stamp: float, until: float,
     return got[stamp]
 
 
+def _wait_newer(endpoint: SourceEndpoint, after: float, until: float,
+                got: dict[float, CommandMsg]) -> CommandMsg | None:
+    """Poll until a command stamped later than ``after`` arrived (the newest one) or ``until`` passed."""
+    while True:
+        newer = [s for s in got if s > after]
+        if newer:
+            return got[max(newer)]
+        left = until - time.perf_counter()
+        if left <= 0:
+            return None
+        for msg in endpoint.poll(min(left, 0.002)):
+            if isinstance(msg, CommandMsg):
+                got[msg.stamp] = msg
+
+
 def replay_throw(endpoint: SourceEndpoint, traj: Trajectory, case: ThrowCase, start: np.ndarray,
                  robot: RobotConfig, *, rate: float, seq0: int, faults: Faults,
                  rng: np.random.Generator, timeout: float = 2.0) -> ThrowReplay:
@@ -132,6 +155,7 @@ def replay_throw(endpoint: SourceEndpoint, traj: Trajectory, case: ThrowCase, st
     got: dict[float, CommandMsg] = {}
     published: dict[float, float] = {}
     late, t_wall0 = 0, time.perf_counter()
+    applied = -math.inf  # stamp of the command the base applies
     for k in range(traj.n):
         due_next = t_wall0 + (traj.t[min(k + 1, traj.n - 1)] - traj.t[0]) / rate if rate > 0 else None
         if rate > 0:
@@ -150,9 +174,16 @@ def replay_throw(endpoint: SourceEndpoint, traj: Trajectory, case: ThrowCase, st
             msg = _wait_command(endpoint, stamps[k], until, got)
             if k <= last_tick:
                 if msg is not None:
-                    u = msg.velocity[None].astype(float)
+                    u, applied = msg.velocity[None].astype(float), msg.stamp
                 else:
                     late += 1
+        elif k <= last_tick:  # a dropped frame: whatever newer command comes before the next frame
+            until = due_next if due_next is not None else time.perf_counter() + MISSED_WAIT
+            msg = _wait_newer(endpoint, applied + 0.25 * robot.dt, until, got)
+            if msg is not None:
+                u, applied = msg.velocity[None].astype(float), msg.stamp
+            else:
+                late += 1
         if k in ticks:
             base.step(u)
             path.append(base.position[0].copy())

@@ -4,7 +4,16 @@
 object sample to :meth:`Catcher.step` in arrival order and publishes the command (and the
 impact estimate, when there is one) at once. With a measured base, a sample whose base
 state has not arrived yet (the two come on separate topics) waits for it at most
-``base_wait`` s, then goes on with the last one. Python's garbage collector is off while it
+``base_wait`` s, then goes on with the last one.
+
+A watchdog keeps the frame clock during a throw: when the next frame has not arrived
+``frame_timeout`` s after it was due (one period after the last frame's arrival), the catcher
+is stepped with the frame missing (:meth:`Catcher.step` with ``None``: the filter predicts
+through it) and the command for that frame is published with the frame's stamp (the last
+stamp plus one period). A robot that holds its last command through a missing frame loses
+that tick of acceleration for good under an acceleration limit; with the watchdog it gets a
+command every frame (measured on 100 real throws with 10 % of the frames dropped: docs/runtime.md).
+Missing frames are bridged so for at most the catcher's ``max_gap``. Python's garbage collector is off while it
 serves and runs only after ``IDLE_COLLECT`` s without a message. It runs until ``stop()`` returns True, a
 ``duration`` has passed or nothing arrived for ``idle_exit`` s, and returns its statistics.
 """
@@ -19,11 +28,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from oipp_ctrl.runtime.catcher import Catcher
+from oipp_ctrl.runtime.catcher import CATCHING, TRACKING, Catcher
 from oipp_ctrl.runtime.transport import BaseState, CatcherEndpoint, Sample
 
 IDLE_COLLECT = 0.05
 """Seconds without a message after which the garbage collector runs (once per idle spell)."""
+FRAME_TIMEOUT = 0.003
+"""Default watchdog delay after a frame was due before it is handled as missing, s."""
 
 
 @dataclass
@@ -36,43 +47,78 @@ class ServeStats:
     """Samples whose handling (received -> command published) took longer than the deadline."""
     handling_ms: list[float] = field(default_factory=list)
     """Per sample: reception to command published, ms."""
+    missed_frames: int = 0
+    """Frames that did not come in time, commanded by the watchdog."""
 
     def to_dict(self, catcher: Catcher) -> dict:
         """JSON-ready summary with the catcher's event counters."""
         ms = np.asarray(self.handling_ms) if self.handling_ms else np.zeros(1)
-        return {"samples": self.samples, "overruns": self.overruns,
+        return {"samples": self.samples, "overruns": self.overruns, "missed_frames": self.missed_frames,
                 "throws": catcher.throws, "events": dict(sorted(catcher.events.items())),
                 "handling_ms": {"median": float(np.median(ms)), "p99": float(np.percentile(ms, 99)),
                                 "max": float(ms.max())}}
 
 
 def serve(catcher: Catcher, endpoint: CatcherEndpoint, *, measured_base: bool = True, base_wait: float = 0.002,
-          duration: float | None = None, idle_exit: float | None = None,
+          frame_timeout: float | None = FRAME_TIMEOUT, duration: float | None = None, idle_exit: float | None = None,
           stop: Callable[[], bool] = lambda: False) -> ServeStats:
-    """Run ``catcher`` on ``endpoint`` (see the module docstring)."""
+    """Run ``catcher`` on ``endpoint`` (see the module docstring; ``frame_timeout`` None: no watchdog)."""
     stats = ServeStats()
     gc_was_enabled = gc.isenabled()
     gc.disable()  # a collection can take tens of ms: collect only while idle (between throws)
     try:
-        return _loop(catcher, endpoint, stats, measured_base, base_wait, duration, idle_exit, stop)
+        return _loop(catcher, endpoint, stats, measured_base, base_wait, frame_timeout, duration, idle_exit, stop)
     finally:
         if gc_was_enabled:
             gc.enable()
 
 
-def _loop(catcher, endpoint, stats, measured_base, base_wait, duration, idle_exit, stop) -> ServeStats:
+def _loop(catcher, endpoint, stats, measured_base, base_wait, frame_timeout, duration, idle_exit, stop) -> ServeStats:
     queue: deque[Sample] = deque()
     base: BaseState | None = None
     t_start = t_last = time.perf_counter()
     collected = False
     deadline_ms = catcher.config.deadline * 1e3
+    period = catcher.robot.dt
+    # mid-throw: (last frame's stamp, when the next one is expected, last real stamp)
+    clock: tuple[float, float, float] | None = None
+
+    def handle(stamp: float, position, received: float, seq: int) -> None:
+        nonlocal clock
+        args = (base.position, base.velocity) if (measured_base and base is not None) else ()
+        cmd = catcher.step(stamp, position, *args)
+        endpoint.publish_command(stamp, cmd.velocity, seq)
+        if cmd.impact is not None:
+            endpoint.publish_impact(stamp, cmd.impact, cmd.time_to_impact)
+        if position is None:
+            stats.missed_frames += 1
+        else:
+            handled = (time.perf_counter() - received) * 1e3
+            stats.samples += 1
+            stats.handling_ms.append(handled)
+            stats.overruns += handled > deadline_ms
+        # the next frame is expected one period after this one arrived, and not before this
+        # command went out (a slow tick must not make its successor look missing)
+        expected = max(received + period, time.perf_counter())
+        if frame_timeout is None or catcher.status not in (TRACKING, CATCHING):
+            clock = None
+        elif "late_sample" in cmd.events:
+            pass  # its frame was handled as missed: the clock stands
+        elif position is None:
+            clock = (stamp, expected, clock[2])
+        else:
+            clock = (stamp, expected, stamp)
+
     while not stop():
         now = time.perf_counter()
         if duration is not None and now - t_start > duration:
             break
         if idle_exit is not None and not queue and now - t_last > idle_exit:
             break
-        msgs = endpoint.poll(0.0005 if queue else 0.05)
+        wait = 0.0005 if queue else 0.05
+        if clock is not None and not queue:
+            wait = min(wait, max(clock[1] + frame_timeout - now, 0.0))
+        msgs = endpoint.poll(wait)
         if not msgs and not queue and now - t_last > IDLE_COLLECT and not collected:
             gc.collect()
             collected = True
@@ -89,13 +135,11 @@ def _loop(catcher, endpoint, stats, measured_base, base_wait, duration, idle_exi
                     and time.perf_counter() - sample.received < base_wait:
                 break  # its base state is probably still on the way
             queue.popleft()
-            args = (base.position, base.velocity) if (measured_base and base is not None) else ()
-            cmd = catcher.step(sample.stamp, sample.position, *args)
-            endpoint.publish_command(sample.stamp, cmd.velocity, sample.seq)
-            if cmd.impact is not None:
-                endpoint.publish_impact(sample.stamp, cmd.impact, cmd.time_to_impact)
-            handled = (time.perf_counter() - sample.received) * 1e3
-            stats.samples += 1
-            stats.handling_ms.append(handled)
-            stats.overruns += handled > deadline_ms
+            handle(sample.stamp, sample.position, sample.received, sample.seq)
+        if clock is not None and not queue and time.perf_counter() >= clock[1] + frame_timeout:
+            stamp = clock[0] + period  # the frame that did not come
+            if stamp - clock[2] > catcher.config.max_gap:
+                clock = None  # too long without a frame: the catcher drops the throw at the next one
+            else:
+                handle(stamp, None, clock[1], -1)
     return stats

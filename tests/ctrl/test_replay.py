@@ -69,11 +69,19 @@ def test_ros2_replay_matches_the_offline_loop(sim_folder, tmp_path):
     assert res["max_miss_difference_m"] < 1e-6  # stamps travel as whole nanoseconds
 
 
-def test_replay_with_faults_counts_them_and_keeps_catching(sim_folder, tmp_path):
-    res = run_replay(sim_folder, tmp_path, *udp_ports(), "--faults", "dropout=0.1,outliers=0.05,burst=2")
+@pytest.mark.parametrize("watchdog", [True, False])
+def test_replay_with_faults_counts_them_and_keeps_catching(sim_folder, tmp_path, watchdog):
+    """Dropped frames are commanded by the catcher's watchdog (or, without it, bridged at the next sample)."""
+    extra = [] if watchdog else ["--frame-timeout", "-1"]
+    res = run_replay(sim_folder, tmp_path, *udp_ports(), "--faults", "dropout=0.1,outliers=0.05,burst=2", *extra)
     assert res["faults"]["dropped"] > 0 and res["faults"]["outliers"] > 0
     events = res["catcher"]["events"]
-    assert events.get("frame_gap", 0) > 0 and events.get("gated", 0) > 0
+    assert events.get("gated", 0) > 0
+    if watchdog:
+        assert events.get("missed_frame", 0) == res["catcher"]["missed_frames"] > 0
+        assert events.get("frame_gap", 0) == 0 and res["late_ticks"] == 0  # every dropped frame was commanded
+    else:
+        assert events.get("frame_gap", 0) > 0 and res["catcher"]["missed_frames"] == 0
     assert res["success"]["0.20"] >= res["offline_success"]["0.20"] - 0.5
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
@@ -312,3 +314,90 @@ def test_missing_frames_are_held_and_jitter_is_not_a_gap(sim_throws):
     for k in range(traj.n):
         jittered.step(traj.t[k] + noise[k], traj.p[k])
     assert jittered.events["frame_gap"] == 0
+
+
+def test_a_missed_frame_is_commanded_from_the_prediction_and_its_late_sample_ignored(sim_throws):
+    """``step(t, None)``: the frame did not come; the tick is commanded (not held), the filter
+    predicts through it, and the sample of that frame arriving afterwards changes nothing."""
+    traj = sim_throws[0]
+    protocol = load_protocol("quadruped")
+    robot = robot_config(protocol)
+    ekf = EKFConfig.preset("sim")
+    catchers = [Catcher(make_predictor("ekf-physics", ekf=ekf), make_controller("mpc", robot, protocol), robot,
+                        CatcherConfig(ekf=ekf)) for _ in range(2)]
+    start = traj.p[-1, :2] + 0.5
+    for c in catchers:
+        c.reset(base_position=start)
+    missed, nan = catchers
+    cmd = None
+    for k in range(traj.n):
+        if k == 40:
+            a = missed.step(traj.t[k], None)
+            b = nan.step(traj.t[k], np.full(3, np.nan))  # the same as a sample that carries no position
+            assert a.status == CATCHING and "missed_frame" in a.events and "bad_sample" in b.events
+            np.testing.assert_array_equal(a.velocity, b.velocity)
+            assert np.linalg.norm(a.velocity - cmd.velocity) > 0  # a new command, not the held one
+            late = missed.step(traj.t[k], traj.p[k])  # the frame's own sample, too late
+            assert late.events == ("late_sample",) and np.array_equal(late.velocity, a.velocity)
+            continue
+        cmd = missed.step(traj.t[k], traj.p[k])
+        np.testing.assert_array_equal(cmd.velocity, nan.step(traj.t[k], traj.p[k]).velocity)
+        if cmd.status == DONE:
+            break
+    assert missed.events["missed_frame"] == 1 and missed.events["late_sample"] == 1
+    assert "frame_gap" not in missed.events
+
+
+class ScheduledEndpoint:
+    """A catcher endpoint in memory: samples arrive at their stamps (wall clock from the first poll)."""
+
+    def __init__(self, samples) -> None:
+        self.pending, self.commands, self.t0 = list(samples), [], None
+
+    def poll(self, timeout):
+        import time
+
+        from oipp_ctrl.runtime.transport import Sample
+        now = time.perf_counter()
+        if self.t0 is None:
+            self.t0 = now - self.pending[0][0]
+        due = [s for s in self.pending if self.t0 + s[0] <= now]
+        if not due:
+            nxt = self.t0 + self.pending[0][0] if self.pending else math.inf
+            time.sleep(max(0.0, min(timeout, nxt - now)))
+            due = [s for s in self.pending if self.t0 + s[0] <= time.perf_counter()]
+        self.pending = self.pending[len(due):]
+        return [Sample(t, p, k, time.perf_counter()) for k, (t, p) in enumerate(due)]
+
+    def publish_command(self, stamp, velocity, seq):
+        self.commands.append((stamp, velocity.copy()))
+
+    def publish_impact(self, stamp, point, time_to_impact):
+        pass
+
+
+@pytest.mark.parametrize("watchdog", [True, False])
+def test_serve_watchdog_commands_the_frames_that_did_not_come(sim_throws, watchdog):
+    """Frames 40 and 41 never arrive: with the watchdog each gets a command stamped one period
+    after the previous frame, as ``step(t, None)`` gives it; without, the next sample bridges the gap."""
+    from oipp_ctrl.runtime.serve import serve
+
+    traj = sim_throws[0]
+    drop = {40, 41}
+    samples = [(traj.t[k], traj.p[k]) for k in range(traj.n) if k not in drop]
+    start = traj.p[-1, :2] + 0.5
+    catcher = Catcher.from_names("ekf-physics", "pid", "quadruped", ekf=EKFConfig.preset("sim"))
+    catcher.reset(base_position=start)
+    endpoint = ScheduledEndpoint(samples)
+    stats = serve(catcher, endpoint, measured_base=False, frame_timeout=0.003 if watchdog else None, idle_exit=0.3)
+    stamps = [s for s, _ in endpoint.commands]
+    assert stats.samples == len(samples)
+    if not watchdog:
+        assert stats.missed_frames == 0 and catcher.events["frame_gap"] == 1 and len(stamps) == len(samples)
+        return
+    assert stats.missed_frames == 2 and catcher.events["missed_frame"] == 2 and "frame_gap" not in catcher.events
+    np.testing.assert_allclose([stamps[40], stamps[41]], [traj.t[39] + DT, traj.t[39] + 2 * DT], atol=1e-12)
+    ref = Catcher.from_names("ekf-physics", "pid", "quadruped", ekf=EKFConfig.preset("sim"))
+    ref.reset(base_position=start)
+    expected = [ref.step(stamps[k], None if k in drop else traj.p[k]).velocity for k in range(len(stamps))]
+    np.testing.assert_array_equal(np.array([v for _, v in endpoint.commands]), np.array(expected))
