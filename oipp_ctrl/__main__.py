@@ -1,7 +1,5 @@
 """``python -m oipp_ctrl`` runs the ``oipp`` console script."""
 
-import sys
+from oipp_ctrl.cli import entry
 
-from oipp_ctrl.cli import main
-
-sys.exit(main())
+entry()

@@ -5,8 +5,10 @@ from __future__ import annotations
 import argparse
 import errno
 import os
+import signal
 import subprocess
 import sys
+import time
 import tomllib
 from importlib import import_module, metadata
 from pathlib import Path
@@ -311,3 +313,25 @@ def _subparsers(parser):
                 leaves = _subparsers(sub)
                 out.extend(leaves or [sub])
     return out
+
+
+def test_ctrl_c_ends_the_console_script_within_its_grace_inside_a_long_library_call():
+    """A Ctrl-C during one long compiled call (which defers Python's KeyboardInterrupt until it
+    returns) ends the process within the grace period, with status 130 and the message."""
+    code = ("import numpy as np, sys\n"
+            "from oipp_ctrl.cli import _exit_soon_after_ctrl_c\n"
+            "_exit_soon_after_ctrl_c(0.3)\n"
+            "a = np.random.default_rng(0).random((4000, 4000))\n"
+            "print('ready', flush=True)\n"
+            "for _ in range(20):\n"
+            "    np.linalg.svd(a)\n")
+    proc = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    assert proc.stdout.readline().strip() == "ready"
+    time.sleep(0.5)  # inside the first decomposition (seconds long)
+    t0 = time.perf_counter()
+    proc.send_signal(signal.SIGINT)
+    rc = proc.wait(timeout=60)
+    took = time.perf_counter() - t0
+    assert rc == 130 and "interrupted" in proc.stderr.read()
+    assert took < 2.5, f"took {took:.2f} s"  # grace 0.3 s; one decomposition alone takes longer

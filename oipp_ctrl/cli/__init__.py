@@ -16,8 +16,13 @@ from __future__ import annotations
 import argparse
 import copy
 import importlib
+import multiprocessing
 import os
+import signal
+import socket
 import sys
+import threading
+import time
 
 DESCRIPTION = "OIPP: impact-point prediction of thrown objects and catching control."
 """The one-line description of ``oipp --help``."""
@@ -280,5 +285,51 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_USAGE_ERROR if isinstance(cause, usage_error_types()) else EXIT_DATA_ERROR
 
 
+INTERRUPT_GRACE = 0.5
+"""Seconds a Ctrl-C waits for the command to stop by itself before the process exits anyway, s."""
+
+
+def _exit_soon_after_ctrl_c(grace: float = INTERRUPT_GRACE) -> None:
+    """Make a Ctrl-C end the process within ``grace`` s even inside a long library call.
+
+    Python raises ``KeyboardInterrupt`` only when the main thread returns to the interpreter;
+    a single call into a compiled library (an SVR fit, a large array operation) can take
+    seconds. The signal's wake-up byte reaches a watcher thread at once; if the command has not
+    exited ``grace`` s later, the watcher stops the worker processes and exits with status 130.
+    Outputs are written atomically (temp file + rename), so none is left half-written.
+    """
+    reader, writer = socket.socketpair()
+    writer.setblocking(False)
+    signal.set_wakeup_fd(writer.fileno(), warn_on_full_buffer=False)
+
+    def watch(reader: socket.socket, _writer: socket.socket) -> None:  # holds the writing end open
+        while signal.SIGINT not in reader.recv(64):
+            pass
+        time.sleep(grace)
+        for child in multiprocessing.active_children():
+            child.terminate()
+        print("oipp: interrupted", file=sys.stderr, flush=True)
+        os._exit(EXIT_INTERRUPTED)
+
+    threading.Thread(target=watch, args=(reader, writer), name="ctrl-c", daemon=True).start()
+
+
+def entry() -> None:
+    """The ``oipp`` console script: :func:`main`, then exit without the interpreter's teardown.
+
+    When a command returns, its outputs are written and closed (atomically, ``oipp_est.outputs``);
+    tearing down the libraries it imported (torch, scikit-learn, matplotlib) takes another
+    1.5-3 s, which neither a finished command nor a Ctrl-C should wait for. An exception that
+    propagates (a bug, ``--debug``) and argparse's own exits leave the normal way. A Ctrl-C
+    ends the process within :data:`INTERRUPT_GRACE` s (:func:`_exit_soon_after_ctrl_c`).
+    """
+    if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+        _exit_soon_after_ctrl_c()
+    code = main()
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()
