@@ -4,22 +4,25 @@ Not in the paper; the strong classical baseline. For a query ``(obs, end)`` the 
 :mod:`oipp_est.ekf` is run (causally, once per observed throw, vectorised over throws) on
 the measured positions ``obs.p``; its augmented posterior ``[p, v, k_d, c]`` at ``end`` is
 then integrated with RK4 until the path crosses the plane z = h descending (linear
-interpolation between steps, as :mod:`oipp_est.impact`). The state covariance is carried
-along, ``P <- F P F^T + Q``, and mapped to the horizontal impact point by the first-order
+interpolation between steps, as :mod:`oipp_est.impact`). The state covariance carried
+along, ``P <- F P F^T + Q``, is mapped to the horizontal impact point by the first-order
 crossing rule
 
 .. math::
 
     \\delta x_{xy} = \\delta p_{xy} - \\frac{v_{xy}}{v_z} \\delta p_z ,
 
-so ``cov = G P_pp G^T`` with ``G = [I_2, -v_{xy}/v_z]`` at the first step past the plane.
+so ``cov = G P_pp G^T`` with ``G = [I_2, -v_{xy}/v_z]`` at the first step past the plane. It
+is computed backwards on the two rows of ``G`` (:func:`impact_covariance`), never as the
+forward 10 x 10 recursion: the same arithmetic for one state and for a batch, so the online
+loop's covariance is bitwise the batch's.
 The filter's augmented states are needed (k_d and c are not in ``Observation.states``),
 which is why the predictor re-runs the filter instead of reading ``obs.states``.
 
 :func:`rollout_single` (and :meth:`PhysicsPredictor.predict_state`) is the one-state fast path
 of the 120 Hz online loop: the same rollout on casadi SX functions, several RK4 steps per
-call, with the impact covariance accumulated backwards on the two rows of ``G`` instead of
-the forward ``F P F^T`` on 10 x 10; equal to :func:`rollout_to_plane` to round-off.
+call (the same arithmetic as numpy's: the same states bit for bit), and the same covariance
+pass; it equals :func:`rollout_to_plane` bit for bit.
 """
 
 from __future__ import annotations
@@ -95,22 +98,18 @@ def rollout_to_plane(
     points = np.full((B, 3), np.nan)
     tti = np.full(B, np.nan)
     cov = np.full((B, 2, 2), np.nan) if P is not None else None
-    Q = process_noise(config.ekf, config.step)
     below = x[:, 2] <= plane_height
     points[below] = x[below, :3]
     points[below, 2] = plane_height
     tti[below] = 0.0
     todo = np.flatnonzero(~below)
-    cur, Pc = x[todo].copy(), None if P is None else P[todo].copy()
+    cur = x[todo].copy()
+    steps = [(todo, cur)]  # with P: the states of the rows still rolling, after each step
     n_steps = int(np.ceil(config.horizon / config.step))
     for i in range(n_steps):
         if todo.size == 0:
             break
-        if Pc is None:
-            nxt = dyn.rk4_step(cur, config.step)
-        else:
-            nxt, F = dyn.rk4_step_jacobian(cur, config.step)
-            Pc = F @ Pc @ np.swapaxes(F, -1, -2) + Q
+        nxt = dyn.rk4_step(cur, config.step)
         hit = nxt[:, 2] <= plane_height
         if hit.any():
             z0, z1 = cur[hit, 2], nxt[hit, 2]
@@ -119,15 +118,15 @@ def rollout_to_plane(
             points[rows] = cur[hit, :3] + w[:, None] * (nxt[hit, :3] - cur[hit, :3])
             points[rows, 2] = plane_height
             tti[rows] = (i + w) * config.step
-            if Pc is not None:
-                v = nxt[hit, 3:6]
-                G = np.zeros((rows.size, 2, 3))
-                G[:, :, :2] = np.eye(2)
-                G[:, :, 2] = -v[:, :2] / v[:, 2:3]
-                cov[rows] = G @ Pc[hit][:, :3, :3] @ np.swapaxes(G, -1, -2)
+            if P is not None:  # each row's path x_0 .. x_{i+1}, gathered from the steps
+                paths = np.stack([st[np.searchsorted(idx, rows)] for idx, st in steps] + [nxt[hit]], axis=1)
+                roll = _single_rollout(config)
+                for r, path in zip(rows.tolist(), paths, strict=True):
+                    cov[r] = impact_covariance(roll, path, P[r])
         keep = ~hit
         todo, cur = todo[keep], nxt[keep]
-        Pc = None if Pc is None else Pc[keep]
+        if P is not None:
+            steps.append((todo, cur))
     if todo.size:
         points[todo], tti[todo] = parabola_impact(x[todo, :3], x[todo, 3:6], plane_height)
     return ImpactBatch(points, tti, cov)
@@ -330,6 +329,23 @@ def rollout_single(
     tti = float((cross - 1 + w) * config.step)
     if P is None:
         return point, tti, None
+    return point, tti, impact_covariance(roll, path[: cross + 1], P)
+
+
+def impact_covariance(roll: _SingleRollout, path: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """Horizontal impact covariance ``G P_N G^T`` (2, 2) m^2 of one rolled-out path.
+
+    ``path`` (N + 1, 10) holds the states x_0 .. x_N, x_N the first past the plane; ``P``
+    (10, 10) the covariance of x_0. The forward ``P <- F P F^T + Q`` over N steps is accumulated
+    backwards on the two rows of ``G`` (the module docstring):
+
+    .. math::
+
+        G P_N G^T = \\sum_{k=1}^{N} R_k Q R_k^T + R_0 P R_0^T, \\qquad
+        R_N = [G, 0], \\quad R_{k-1} = R_k F_k .
+    """
+    cross = path.shape[0] - 1
+    nxt = path[cross]
     R = np.zeros((2, dyn.AUG_DIM))
     R[0, 0] = R[1, 1] = 1.0
     R[:, 2] = -nxt[3:5] / nxt[5]
@@ -350,7 +366,7 @@ def rollout_single(
         lo += m
     cov = R @ P @ R.T
     cov += np.array([[C[0], C[1]], [C[1], C[2]]])
-    return point, tti, cov
+    return cov
 
 
 class PhysicsPredictor:

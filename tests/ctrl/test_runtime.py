@@ -83,11 +83,10 @@ LEARNED = ["nae", "dpe", "oipp-nae", "oipp-dpe", "oipp-nae-fc", "oipp-nae-tr", "
 @pytest.mark.parametrize("ctrl_name", ["pid", "pid-paper", "p", "mpc"])
 @pytest.mark.parametrize("protocol_name", ["paper", "quadruped"])
 def test_catcher_commands_equal_offline_loop_ekf_physics(sim_throws, ctrl_name, protocol_name):
-    """EKF-physics with every controller under both protocols: the same predictions to 1e-9, the same
-    commands to 1e-9 (1e-8 with the MPC, whose closed loop of warm-started QP solves carries the
-    predictions' 1e-16 round-off into the commands at up to ~1e-9)."""
-    tol = 1e-8 if ctrl_name == "mpc" else 1e-9
-    check_equal("ekf-physics", ctrl_name, protocol_name, sim_throws, EKFConfig.preset("sim"), tol=tol,
+    """EKF-physics with every controller under both protocols: the same predictions and covariances
+    and the same commands to 1e-9 (measured: bit for bit, since the online and the batched
+    covariance pass are the same arithmetic)."""
+    check_equal("ekf-physics", ctrl_name, protocol_name, sim_throws, EKFConfig.preset("sim"), tol=1e-9,
                 point_tol=1e-9)
 
 

@@ -5,8 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from oipp_est.baselines.physics import PhysicsConfig, PhysicsPredictor, rollout_single, rollout_to_plane
-from oipp_est.ekf import EKFConfig, observe, run_filter
+from oipp_est.baselines.physics import (
+    PhysicsConfig,
+    PhysicsPredictor,
+    clip_parameters,
+    rollout_single,
+    rollout_to_plane,
+)
+from oipp_est.dynamics import rk4_step_jacobian
+from oipp_est.ekf import EKFConfig, observe, process_noise, run_filter
 from oipp_est.impact import path_impact
 from tests.synth import P0, PLANE, V0, drag_throw, parabola, parabola_impact
 
@@ -77,17 +84,49 @@ def test_many_equals_single_and_state_below_plane(rng):
 
 
 def _assert_single_equals_batched(x, P, config, plane=PLANE):
-    """rollout_single of one state equals the batched rollout of that state alone to 1e-9."""
+    """rollout_single of one state equals the batched rollout of that state alone, bit for bit."""
     batch = rollout_to_plane(x[None], None if P is None else P[None], plane, config)
     point, tti, cov = rollout_single(x, P, plane, config)
-    np.testing.assert_allclose(point, batch.points[0], rtol=0, atol=1e-9)
-    assert abs(tti - batch.time_to_impact[0]) <= 1e-9
+    np.testing.assert_array_equal(point, batch.points[0])
+    assert tti == batch.time_to_impact[0]
     if P is None:
         assert cov is None
     else:
         assert cov.shape == (2, 2)
-        np.testing.assert_allclose(cov, batch.cov[0], rtol=0, atol=1e-9)  # NaN where the batch's is NaN
+        np.testing.assert_array_equal(cov, batch.cov[0])  # NaN where the batch's is NaN
     return point, tti, cov
+
+
+def _forward_impact_covariance(x, P, plane, config):
+    """The impact covariance by the forward recursion P <- F P F^T + Q on 10 x 10 (the reference)."""
+    Q = process_noise(config.ekf, config.step)
+    cur = clip_parameters(x[None], config)
+    if cur[0, 2] <= plane:  # at or below the plane already: no crossing to map to
+        return np.full((2, 2), np.nan)
+    for _ in range(int(np.ceil(config.horizon / config.step))):
+        nxt, F = rk4_step_jacobian(cur, config.step)
+        P = F[0] @ P @ F[0].T + Q
+        if nxt[0, 2] <= plane:
+            G = np.hstack([np.eye(2), -nxt[0, 3:5, None] / nxt[0, 5]])
+            return G @ P[:3, :3] @ G.T
+        cur = nxt
+    return np.full((2, 2), np.nan)
+
+
+def test_backward_impact_covariance_equals_the_forward_recursion(rng):
+    """The two-row backward pass gives the forward G P_N G^T (round-off only), batched and single."""
+    config, runs = _filtered_throws(rng, n_throws=2)
+    checked = 0
+    for run in runs:
+        for k in range(0, run.x.shape[0], 9):
+            x, P = run.x[k], run.P[k]
+            ref = _forward_impact_covariance(x, P, PLANE, config)
+            if not np.isfinite(ref).all():
+                continue
+            batch = rollout_to_plane(x[None], P[None], PLANE, config).cov[0]
+            np.testing.assert_allclose(batch, ref, rtol=1e-10, atol=1e-15)
+            checked += 1
+    assert checked >= 10
 
 
 def _filtered_throws(rng, n_throws=3):
