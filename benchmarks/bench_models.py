@@ -13,8 +13,9 @@ Measures (milliseconds):
   states of the default ``EKFConfig()``; one predictor at a time over a throw's ticks, as in
   the tick loop) with the largest difference of their impact points,
 - the shipped OIPP-NAE's 120-step rollout at batch 1 without a plane (target < 2 ms median):
-  naive ``nn.LSTM`` per step, the torch model and the fast path (median and p99, the three
-  in alternating blocks), and each shipped rollout model's torch model against its fast path.
+  naive ``nn.LSTM`` per step, the torch model, the previous numpy fast path (:class:`NumpyPath`,
+  the loops in Python) and the fast path with its compiled loops (median and p99, the four in
+  alternating blocks), and each shipped rollout model's torch model against its fast path.
 
 Run: ``taskset -c 0 python benchmarks/bench_models.py [--repeats N] [--throws N] [--fast-only]``.
 Untrained weights (timing only) for the first four lines, the shipped checkpoints after.
@@ -27,10 +28,12 @@ import time
 
 import numpy as np
 import torch
+from scipy.linalg.blas import sgemv
 
 from oipp_est.data.loaders import load
 from oipp_est.ekf import observe
 from oipp_est.types import DT, GRAVITY, Observation
+from oipp_learn.fast_models import DEC, F32, FastNAE
 from oipp_learn.fast_rollout import fast_predictor
 from oipp_learn.models import MODEL_SPECS, build_model
 from oipp_learn.predictor import LearnedPredictor, load_predictor
@@ -60,6 +63,93 @@ def naive_rollout(model, hist: torch.Tensor, steps: int) -> torch.Tensor:
         h, state = model.core(h, state)
         preds.append(model.decoder(h))
     return torch.cat(preds, dim=1)
+
+
+class NumpyPath:
+    """Reference: the previous numpy fast path of an OIPP-NAE model with an LSTM encoder, no plane.
+
+    The arithmetic of :meth:`FastNAE.rollout` on the engine's own weights, with the loops in
+    Python and every LSTM cell as six ufunc / BLAS calls (``tanh``, ``add``, ``multiply``, a
+    ``dot`` with ``[0.5, 0.5]``, ``tanh``, ``multiply``), the recurrent term of the history
+    pass as one ``sgemv`` per sample: the path that :mod:`oipp_learn.fused_lstm` replaced
+    (the same operations in the same order). Rows ``[lead | o i f g | c]`` (a cell's
+    ``[g | c]`` is one operand, its new c goes to the next row), in the engine's arena.
+    """
+
+    def __init__(self, engine: FastNAE, length: int, steps: int) -> None:
+        hist = engine.history
+        if engine.feedback or hist.kind != "lstm":
+            raise ValueError("the reference runs OIPP-NAE models with an LSTM encoder")
+        H, arena = engine.hidden, engine.arena
+        self.engine, self.hidden = engine, H
+        self.prod, self.tc = arena.array((2 * H,)), arena.array((H,))
+        self.x = arena.array((length, 10), 1.0)
+        self.layers = []  # per layer: (w_in, ones_first, W_hh^T, rows, out, per-sample views)
+        for layer in [hist.enc, *hist.core]:
+            lead = layer.lead
+            rows = arena.array((length + 1, lead + 5 * H))  # row k: [lead | o i f g | c_{k-1}]
+            out = arena.array((length, 16 + H + 16), 1.0)  # [. | 1 | h~_k | 1 | .]
+            views = [(rows[k, : lead + 4 * H], *self._cell_views(rows[k, lead:], rows[k + 1, lead + 4 * H :]),
+                      out[k, 16 : 16 + H], out[k - 1, 16 : 16 + H]) for k in range(length)]
+            self.layers.append((layer.w_in, layer.ones_first, layer.w_hh.T, rows, out, views))
+        self.u = arena.array((2 * H + 1,))  # [h~top; 1; h~0]
+        self.u[H] = 1.0
+        self.future = arena.array((steps, DEC + 5 * H))  # row n: [z_n | gates of layer 0 | c0_{n-1}]
+        self.cell1 = arena.array((5 * H,))  # [gates | c] of layer 1
+        self.step_views = [(self.future[n, : DEC + 4 * H],
+                            *self._cell_views(self.future[n, DEC:], self.future[n + 1, DEC + 4 * H :]))
+                           for n in range(steps - 1)]
+
+    def _cell_views(self, buf: np.ndarray, c_next: np.ndarray) -> tuple:
+        """Views of one cell buffer ``[o | i | f | g | c]``: gates, o i f, i f, g c, o, c'."""
+        H = self.hidden
+        return buf[: 4 * H], buf[: 3 * H], buf[H : 3 * H], buf[3 * H :], buf[:H], c_next
+
+    def rollout(self, hist: np.ndarray) -> np.ndarray:
+        """Future raw states ``(steps, 9)`` of a raw history ``(L, 9)``."""
+        e, H = self.engine, self.hidden
+        tanh, add, mul, dot = np.tanh, np.add, np.multiply, np.dot
+        one, half2, prod, tc = np.ones((), F32), np.array([0.5, 0.5], F32), self.prod, self.tc
+        prod2 = prod.reshape(2, H)
+        np.subtract(np.asarray(hist, dtype=F32), e.mean, out=self.x[:, :9])
+        np.divide(self.x[:, :9], e.std, out=self.x[:, :9])
+        src = None  # the previous layer's out
+        for w_in, ones_first, w_hh, rows, out, views in self.layers:
+            x = self.x if src is None else src[:, 15 : 16 + H] if ones_first else src[:, 16 : 17 + H]
+            np.matmul(x, w_in, out=rows[:-1, : w_in.shape[1]])
+            for k, (row, g4, s3, sif, gc, so, c_next, h, h_prev) in enumerate(views):
+                if k:
+                    sgemv(1.0, w_hh, h_prev, 1.0, row, 0, 1, 0, 1, 0, 1)  # gates += W_hh h~_{k-1}, in place
+                tanh(g4, g4)
+                add(s3, one, s3)  # 1 + tanh(a / 2) = 2 sigmoid(a)
+                mul(sif, gc, prod)
+                dot(half2, prod2, c_next)  # c_k = sigmoid_f c + sigmoid_i g
+                tanh(c_next, tc)
+                mul(so, tc, h)  # h~_k = 2 sigmoid_o tanh(c_k)
+            src = out
+        (*_, rows0, out0, _), (*_, rows1, out1, _) = self.layers[1:]
+        u, h_top, h0 = self.u, self.u[:H], self.u[H + 1 :]
+        h0[...], h_top[...] = out0[-1, 16 : 16 + H], out1[-1, 16 : 16 + H]
+        self.future[0, DEC + 4 * H :], self.cell1[4 * H :] = rows0[-1, -H:], rows1[-1, -H:]
+        g1, s1, sif1, gc1, so1, c1 = self._cell_views(self.cell1, self.cell1[4 * H :])
+        w0, w1 = e.w0, e.w1
+        for out, g0, s0, sif0, gc0, so0, c0 in self.step_views:
+            dot(u, w0, out)  # z_n = D(h~top) and layer 0's gates
+            tanh(g0, g0)
+            add(s0, one, s0)
+            mul(sif0, gc0, prod)
+            dot(half2, prod2, c0)
+            tanh(c0, tc)
+            mul(so0, tc, h0)
+            dot(u, w1, g1)
+            tanh(g1, g1)
+            add(s1, one, s1)
+            mul(sif1, gc1, prod)
+            dot(half2, prod2, c1)
+            tanh(c1, tc)
+            mul(so1, tc, h_top)
+        dot(u[: H + 1], e.dec, self.future[-1, :DEC])
+        return self.future[:, :9] * e.std + e.mean
 
 
 def interleaved_ms(fns: dict, repeats: int, block: int = 10) -> dict[str, np.ndarray]:
@@ -195,15 +285,23 @@ def fast_paths(args: argparse.Namespace) -> None:
     fast = fast_predictor(shipped)
     hist_np = history_from_states(throws[0].states, 30, shipped.window.history)
     hist = torch.as_tensor(hist_np)[None]
+    previous = NumpyPath(fast.fast, hist_np.shape[0], 120)
     with torch.inference_mode():
+        ref = shipped.model.rollout(hist, 120)[0].numpy()
         roll = interleaved_ms({"naive nn.LSTM per step": lambda: naive_rollout(shipped.model, hist, 120),
                                "torch model": lambda: shipped.model.rollout(hist, 120),
+                               "previous numpy path": lambda: previous.rollout(hist_np),
                                "fast path": lambda: fast.fast.rollout(hist_np, 120)}, args.rollout_repeats)
     print(f"\nshipped OIPP-NAE rollout, 120 steps, batch 1, no plane (target < 2 ms median), "
-          f"{args.rollout_repeats} repeats, median / p99 ms:")
-    naive = np.median(roll["naive nn.LSTM per step"])
+          f"{args.rollout_repeats} repeats, median / p99 ms (max |d|: largest difference from the torch model's "
+          "raw states, m, m/s, m/s^2):")
+    naive, mine = np.median(roll["naive nn.LSTM per step"]), np.median(roll["fast path"])
+    diffs = {"previous numpy path": np.abs(previous.rollout(hist_np) - ref).max(),
+             "fast path": np.abs(fast.fast.rollout(hist_np, 120) - ref).max()}
     for key, ms in roll.items():
-        print(f"  {key:24s} {stats(ms)}   naive / this {naive / np.median(ms):5.1f}x")
+        diff = f"   max |d| {diffs[key]:.1e}" if key in diffs else ""
+        print(f"  {key:24s} {stats(ms)}   naive / this {naive / np.median(ms):5.1f}x   "
+              f"this / fast {np.median(ms) / mine:5.2f}x{diff}")
     print("  every shipped rollout model, torch model / fast path, median ms:")
     for name in sorted(n for n, spec in MODEL_SPECS.items() if spec.kind == "rollout"):
         learned = load_predictor(name)

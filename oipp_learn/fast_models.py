@@ -3,9 +3,10 @@
 The 120 Hz loop asks one prediction per tick. At batch 1 the torch models spend most of their
 time in per-call overhead (module calls, small-tensor dispatch), so these engines run the
 *same equations on the model's own float32 weights* in numpy, with preallocated buffers and
-as few calls per step as the arithmetic allows. Results equal the torch model's to float32
-round-off: only the order of sums and the form of a few expressions differ (the sigmoid
-through tanh, the drag and lift as one matrix, factors folded into weights).
+as few calls per step as the arithmetic allows; the LSTM recurrences (history pass and
+rollout) are compiled loops (:mod:`oipp_learn.fused_lstm`). Results equal the torch model's
+to float32 round-off: only the order of sums and the form of a few expressions differ (the
+sigmoid through tanh, the drag and lift as one matrix, factors folded into weights).
 
 - :class:`FastNAE`: heads ``"oipp-nae"`` (LSTM, FC or Transformer encoder) and ``"nae"``
   (FC encoder, the re-encoded prediction fed back), :meth:`~FastNAE.rollout` as
@@ -20,20 +21,20 @@ LSTM cells (encoder, core, every step)
   halved, so that one ``tanh`` covers all four gates: ``sigmoid(a) = (1 + tanh(a / 2)) / 2``.
 - The hidden state is kept doubled, ``h~ = 2 h = (1 + tanh(a_o / 2)) tanh(c)``, and every
   weight that reads it is halved: both factors are powers of two, so the products are the
-  same floats as with ``h`` (no extra rounding), and one call is saved per cell.
-- A cell's buffer is ``[o | i | f | g | c]``, so that ``[1 + t_i, 1 + t_f] * [g, c]`` is one
-  product, and ``c' = ([1 + t_i] g + [1 + t_f] c) / 2`` one ``dot`` with ``[0.5, 0.5]``: a cell
-  is six ufunc / BLAS calls after its gate product.
+  same floats as with ``h`` (no extra rounding).
+- The recurrences are compiled loops (:mod:`oipp_learn.fused_lstm`, numba): each cell is one
+  fused pass over its units, ``c' = ([1 + t_i] g + [1 + t_f] c) / 2``, and the products stay
+  BLAS calls into preallocated rows.
 - History pass (layer by layer): the input projection of all L samples of a layer (bias
   included through a column of ones) is one matrix product written into per-sample rows;
-  inside the recurrence one ``sgemv`` adds ``W_hh h~`` to the row in place.
+  one compiled call then runs the recurrence, adding ``W_hh h~`` to each row.
 - Future steps: both core layers read one buffer ``u = [h~top; 1; h~0]`` through
   ``[W | b]`` matrices, and each layer writes its new state straight into ``u`` (no copies).
   For OIPP-NAE-type heads the decoder of the previous top state rides along as 16 extra
-  columns of layer 0's product, whose output row is the step's own row (``z`` is never
-  copied). A step is then two matrix-vector products (about 1 MB of weights at H = 128,
-  read from the L2 cache: the floor of a step) and twelve small calls. All row views are
-  made once per buffer size, not per step.
+  columns of layer 0's product (one product for both). A step is then two matrix-vector
+  products (about 1 MB of weights at H = 128, read from the L2 cache: the floor of a step)
+  and two fused cells; the whole rollout is one compiled call, which keeps only the decoded
+  states per step (the gates live in one scratch row: a smaller working set).
 - The history pass of a NAE-type model reads its core weights from the future loop's
   matrices (views, no second copy), and all arrays live in 64-byte aligned blocks backed by
   huge pages where the system has them (:class:`_Arena`): the working set of a prediction
@@ -61,17 +62,13 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from scipy.linalg.blas import sgemv
 from torch import nn
 
 from oipp_est.types import DT, GRAVITY
+from oipp_learn import fused_lstm
 from oipp_learn.models import ImpactNet
 
 F32 = np.float32
-ONE = np.ones((), dtype=F32)
-"""1 as a 0-d float32 array: a Python float operand costs a ufunc call about twice as much."""
-HALF2 = np.array([0.5, 0.5], dtype=F32)
-"""Weights of the cell update ``c' = (p_a + p_b) / 2`` as one ``dot``."""
 DT32 = np.array(DT, dtype=F32)
 """The step as a 0-d float32 array (torch multiplies by it in float32), s."""
 DEC = 16
@@ -140,16 +137,6 @@ def _lstm_layer(lstm: nn.LSTM, layer: int) -> tuple[np.ndarray, np.ndarray, np.n
     return w_ih, w_hh, b
 
 
-def _cell_views(buf: np.ndarray, hidden: int, c_next: np.ndarray | None = None) -> tuple:
-    """Views of one cell buffer ``[o | i | f | g | c]`` (5H,): gates (4H), o i f (3H), i f (2H), g c (2H), o, c'.
-
-    ``c_next`` is where the new cell state goes (default: the buffer's own c, updated in place).
-    """
-    H = hidden
-    return (buf[: 4 * H], buf[: 3 * H], buf[H : 3 * H], buf[3 * H :], buf[:H],
-            buf[4 * H :] if c_next is None else c_next)
-
-
 class _Layer:
     """The weights of one LSTM layer as its history pass reads them (often views of the future loop's matrices).
 
@@ -180,10 +167,10 @@ class _Layer:
 class _Sequence:
     """One LSTM layer over a history of ``length`` samples from the zero state, on preallocated rows.
 
-    Row k of ``rows`` is ``[lead | gates of sample k | c_{k-1}]``; the cell of sample k writes
-    c_k into row k + 1, so the rows need no copies. ``out`` holds ``[1 | h~_k | 1]`` per sample (``h~``
-    on a cache line): the next layer's projection reads ``[1 | h~]`` or ``[h~ | 1]``, whichever
-    order its bias row has.
+    Row k of ``rows`` is ``[lead | gates of sample k]`` (the input projection, then the
+    recurrence adds ``W_hh h~_{k-1}`` in place: :func:`oipp_learn.fused_lstm.sequence`).
+    ``out`` holds ``[1 | h~_k | 1]`` per sample (``h~`` on a cache line): the next layer's
+    projection reads ``[1 | h~]`` or ``[h~ | 1]``, whichever order its bias row has.
 
     Parameters
     ----------
@@ -198,19 +185,12 @@ class _Sequence:
         H, lead = layer.w_hh.shape[0], layer.lead
         self.hidden = H
         self.w_in, self.input_ones_first = layer.w_in, layer.ones_first
-        self.w_hh = layer.w_hh.T  # (lead + 4H, H) column-major, for sgemv
-        self.rows = arena.array((length + 1, lead + 5 * H))  # row k: [lead | o i f g | c_{k-1}]; c_{-1} = 0
+        self.w_hh = layer.w_hh  # (H, lead + 4H), C-contiguous
+        self.rows = arena.array((length, lead + 4 * H))  # row k: [lead | o i f g]
         self.out = arena.array((length, 16 + H + 16), 1.0)  # [. | 1 | h~_k | 1 | .]
         self.ones_first, self.ones_last = self.out[:, 15 : 16 + H], self.out[:, 16 : 17 + H]  # (L, H + 1) views
-        self.gates = self.rows[:length, : lead + 4 * H]  # (L, lead + 4H) strided view: the projection's target
-        self.prod = arena.array((2 * H,))  # [(1 + t_i) g, (1 + t_f) c]
-        self.prod2 = self.prod.reshape(2, H)
-        self.tc = arena.array((H,))  # tanh(c')
-        self.steps = [
-            (self.rows[k, : lead + 4 * H],) + _cell_views(self.rows[k, lead:], H, self.rows[k + 1, lead + 4 * H :])
-            + (self.out[k, 16 : 16 + H], self.out[k - 1, 16 : 16 + H])
-            for k in range(length)
-        ]
+        self.tmp = arena.array((lead + 4 * H,))  # W_hh h~ of one sample
+        self.c = arena.array((H,))  # cell state
 
     @property
     def h_last(self) -> np.ndarray:
@@ -220,25 +200,12 @@ class _Sequence:
     @property
     def c_last(self) -> np.ndarray:
         """Cell state after the last sample (H,)."""
-        return self.rows[-1, -self.hidden :]
+        return self.c
 
     def run(self, x: np.ndarray) -> _Sequence:
         """Run over inputs ``x (L, in + 1)`` (with their column of ones where ``w_in`` has its bias row)."""
-        tanh, add, mul, dot = np.tanh, np.add, np.multiply, np.dot
-        w_hh, prod, prod2, tc = self.w_hh, self.prod, self.prod2, self.tc
-        np.matmul(x, self.w_in, out=self.gates)  # (L, 4H): W_ih x_k + b, all samples at once
-        first = True
-        for row, g4, s3, sif, gc, so, c_next, h, h_prev in self.steps:
-            if first:
-                first = False  # h~_{-1} = 0: no recurrent term
-            else:
-                sgemv(1.0, w_hh, h_prev, 1.0, row, 0, 1, 0, 1, 0, 1)  # gates += W_hh h~_{k-1}, in place
-            tanh(g4, g4)
-            add(s3, ONE, s3)  # 1 + tanh(a / 2) = 2 sigmoid(a)
-            mul(sif, gc, prod)
-            dot(HALF2, prod2, c_next)  # c_k = sigmoid_f c + sigmoid_i g
-            tanh(c_next, tc)
-            mul(so, tc, h)  # h~_k = 2 sigmoid_o tanh(c_k)
+        np.matmul(x, self.w_in, out=self.rows)  # (L, lead + 4H): W_ih x_k + b, all samples at once
+        fused_lstm.sequence(self.rows, self.out, 16, self.w_hh, self.tmp, self.c)
         return self
 
 
@@ -442,7 +409,8 @@ class FastNAE(_Engine):
 
     The history pass reads the core weights from the future loop's matrices (views, not
     copies): one copy of the weights keeps the working set of a whole prediction within
-    one CPU core's L2 cache.
+    one CPU core's L2 cache. The future loop is one compiled call
+    (:func:`oipp_learn.fused_lstm.decoded_input_loop`, :func:`~oipp_learn.fused_lstm.feedback_loop`).
 
     Parameters
     ----------
@@ -464,12 +432,11 @@ class FastNAE(_Engine):
         self.feedback = spec.head == "nae"  # NAE: the next input is E(s_hat), not h
         (wi0, wh0, b0), (wi1, wh1, b1) = (_lstm_layer(model.core, layer) for layer in range(2))
         w_d, b_d = _np(model.decoder.weight), _np(model.decoder.bias)  # (9, H), (9,)
-        # u = [. | h~top | 1 | h~0 | e | 1]: layer 1 (and OIPP-NAE's layer 0) read [h~top; 1; h~0],
+        # u = [h~top | 1 | h~0 | e | 1]: layer 1 (and OIPP-NAE's layer 0) read [h~top; 1; h~0],
         # the decoder [h~top; 1], NAE's layer 0 [h~0; e; 1]; h~top starts a cache line
-        u = self.u = arena.array((16 + 3 * H + 2,))
-        u[16 + H] = u[17 + 3 * H] = 1.0
-        self.h_top, self.h0, self.e = u[16 : 16 + H], u[17 + H : 17 + 2 * H], u[17 + 2 * H : 17 + 3 * H]
-        self.u_core, self.u_dec, self.u_nae0 = u[16 : 17 + 2 * H], u[16 : 17 + H], u[17 + H : 18 + 3 * H]
+        u = self.u = arena.array((3 * H + 2,))
+        u[H] = u[3 * H + 1] = 1.0
+        self.h_top, self.h0 = u[:H], u[H + 1 : 2 * H + 1]
         self.w1 = arena.copy(np.vstack([0.5 * wh1.T, b1, 0.5 * wi1.T]))  # (2H + 1, 4H) on [h~top; 1; h~0]
         dec = self.dec = arena.array((H + 1, DEC))  # on [h~top; 1] -> [z | 1 | 0...]
         dec[:H, :9], dec[H, :9], dec[H, 9] = 0.5 * w_d.T, b_d, 1.0  # column 9: the one the encoder's bias reads
@@ -487,39 +454,22 @@ class FastNAE(_Engine):
             embed_scale = 2.0
         layer1 = _Layer(self.w1[H:], True, self.w1[:H])  # history: [b1 | W_ih1 / 2] on [1 | h~0]
         self.history = _History(model, arena, [layer0, layer1], embed_scale)
-        self.cell0 = arena.array((5 * H,))  # [gates | c] of layer 0 (NAE; OIPP-NAE uses the rows)
-        self.cell1 = arena.array((5 * H,))  # [gates | c] of layer 1
-        self.prod = arena.array((2 * H,))
-        self.tc = arena.array((H,))
+        self.gates = arena.array((2, self.w0.shape[1]))  # products of layers 0 and 1 (OIPP-NAE: [z | gates] in row 0)
+        self.c = arena.array((2, H))  # cell states of layers 0 and 1
         self._rows = np.zeros((0, 0), dtype=F32)
-        self._row_views: list = []
 
-    def _buffers(self, steps: int) -> tuple[np.ndarray, list]:
-        """Per-step rows for ``steps`` future states and their views (made anew for a longer rollout)."""
-        if self._rows.shape[0] < steps + 1:
-            H, n = self.hidden, steps + 1
-            if self.feedback:  # row k: [z_k | 1 | 0...]; the layers keep fixed buffers
-                self._rows = rows = self.arena.array((n, DEC))
-                self._row_views = [(r, r[:10]) for r in rows]
-            else:  # row k: [z_k | 0... | gates of layer 0 for state k + 1 | c0_k]
-                self._rows = rows = self.arena.array((n, DEC + 5 * H))
-                self._row_views = [
-                    (rows[k, : DEC + 4 * H], rows[k, :DEC]) + _cell_views(rows[k, DEC:], H, rows[k + 1, DEC + 4 * H :])
-                    for k in range(n - 1)
-                ]
-        return self._rows, self._row_views
+    def _buffers(self, steps: int) -> np.ndarray:
+        """Per-step rows for ``steps`` future states (made anew for a longer rollout)."""
+        if self._rows.shape[0] < steps:
+            self._rows = self.arena.array((steps, DEC))  # row k: [z_k | 1 (NAE) | 0...]
+        return self._rows
 
     def _start(self, hist: np.ndarray) -> None:
-        """History pass: load h~0, h~top into ``u`` and the cell states into their buffers."""
-        H = self.hidden
+        """History pass: load h~0, h~top into ``u`` and the cell states into ``c``."""
         _, l0, l1 = self.history.run(hist)
         self.h0[...] = l0.h_last
         self.h_top[...] = l1.h_last
-        self.cell1[4 * H :] = l1.c_last
-        if self.feedback:
-            self.cell0[4 * H :] = l0.c_last
-        else:
-            self._rows[0, DEC + 4 * H :] = l0.c_last
+        self.c[0], self.c[1] = l0.c_last, l1.c_last
 
     def rollout(self, hist: np.ndarray, steps: int, plane: float | None = None) -> np.ndarray:
         """:meth:`ImpactNet.rollout` at batch 1: future raw window-frame states ``(steps', 9)``.
@@ -533,74 +483,16 @@ class FastNAE(_Engine):
         plane : float, optional
             Window-frame plane height, m: the loop stops after the first state at or below it.
         """
-        rows, views = self._buffers(steps)
+        rows = self._buffers(steps)
         self._start(np.asarray(hist, dtype=F32))
-        zlim = None if plane is None else _norm_threshold(F32(plane), self.mean[2], self.std[2])
-        n = (self._feedback_loop if self.feedback else self._loop)(steps, zlim, views)
+        zlim = -math.inf if plane is None else _norm_threshold(F32(plane), self.mean[2], self.std[2])
+        if self.feedback:
+            n = fused_lstm.feedback_loop(self.u, self.w0, self.w1, self.dec, self.enc, rows, self.gates, self.c,
+                                         steps, zlim)
+        else:
+            n = fused_lstm.decoded_input_loop(self.u[: 2 * self.hidden + 1], self.w0, self.w1, self.dec, rows,
+                                              self.gates, self.c, steps, zlim)
         return rows[:n, :9] * self.std + self.mean
-
-    def _loop(self, steps: int, zlim: float | None, views: list) -> int:
-        """OIPP-NAE future loop (the input of layer 0 is the previous top state); returns the states made."""
-        H = self.hidden
-        tanh, add, mul, dot = np.tanh, np.add, np.multiply, np.dot
-        w0, w1, dec, prod, tc = self.w0, self.w1, self.dec, self.prod, self.tc
-        prod2 = prod.reshape(2, H)
-        u, u_dec, h0, h_top = self.u_core, self.u_dec, self.h0, self.h_top
-        g1, s1, sif1, gc1, so1, c1 = _cell_views(self.cell1, H)
-        for n in range(steps - 1):
-            out, z, g0, s0, sif0, gc0, so0, c0 = views[n]
-            dot(u, w0, out)  # z_n = D(h~top) and layer 0's gates
-            if zlim is not None and z[2] <= zlim:
-                return n + 1
-            tanh(g0, g0)
-            add(s0, ONE, s0)
-            mul(sif0, gc0, prod)
-            dot(HALF2, prod2, c0)
-            tanh(c0, tc)
-            mul(so0, tc, h0)
-            dot(u, w1, g1)
-            tanh(g1, g1)
-            add(s1, ONE, s1)
-            mul(sif1, gc1, prod)
-            dot(HALF2, prod2, c1)
-            tanh(c1, tc)
-            mul(so1, tc, h_top)
-        dot(u_dec, dec, views[steps - 1][1])
-        return steps
-
-    def _feedback_loop(self, steps: int, zlim: float | None, views: list) -> int:
-        """NAE future loop (the input of layer 0 is E(s_hat) of the last decoded state)."""
-        H = self.hidden
-        tanh, add, mul, dot = np.tanh, np.add, np.multiply, np.dot
-        w0, w1, dec, enc, prod, tc = self.w0, self.w1, self.dec, self.enc, self.prod, self.tc
-        prod2 = prod.reshape(2, H)
-        u0, u1, u_dec, e, h0, h_top = self.u_nae0, self.u_core, self.u_dec, self.e, self.h0, self.h_top
-        g0, s0, sif0, gc0, so0, c0 = _cell_views(self.cell0, H)
-        g1, s1, sif1, gc1, so1, c1 = _cell_views(self.cell1, H)
-        z, z1 = views[0]
-        dot(u_dec, dec, z)
-        for n in range(1, steps):
-            if zlim is not None and z[2] <= zlim:
-                return n
-            dot(z1, enc, e)  # e = tanh(W_e z + b_e)
-            tanh(e, e)
-            dot(u0, w0, g0)
-            tanh(g0, g0)
-            add(s0, ONE, s0)
-            mul(sif0, gc0, prod)
-            dot(HALF2, prod2, c0)
-            tanh(c0, tc)
-            mul(so0, tc, h0)
-            dot(u1, w1, g1)
-            tanh(g1, g1)
-            add(s1, ONE, s1)
-            mul(sif1, gc1, prod)
-            dot(HALF2, prod2, c1)
-            tanh(c1, tc)
-            mul(so1, tc, h_top)
-            z, z1 = views[n]
-            dot(u_dec, dec, z)
-        return steps
 
     def impact(self, hist: np.ndarray, plane: float, max_future: int) -> tuple[np.ndarray, float, np.ndarray]:
         """Window-frame impact of one history, as ``oipp_learn.predictor.predict_windows`` at B = 1.
