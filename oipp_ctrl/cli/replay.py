@@ -29,12 +29,9 @@ from oipp_ctrl.cli.catcher_args import (
     svr_training,
     transport_config,
 )
+from oipp_ctrl.cli.common import positive_float
 from oipp_est.data.formats import ekf_config, plane_height
 from oipp_est.outputs import write_json
-
-LOCKSTEP_FRAME_TIMEOUT = 0.05
-"""The catcher's watchdog delay in lock-step (``--rate 0``), s: there the next sample follows
-the last command at once, and only a frame the replay dropped is waited for this long."""
 
 
 def register(subparsers) -> None:
@@ -49,9 +46,9 @@ def register(subparsers) -> None:
                    help="speed-up of the recorded timing; 0: lock-step, as fast as the catcher answers "
                         "(default: %(default)s)")
     p.add_argument("--faults", default=None, help="dropout=P,outliers=P[,jitter=S,burst=N] (default: none)")
-    p.add_argument("--frame-timeout", type=float, default=None,
-                   help="the catcher's watchdog delay for frames that did not come (serve's flag; negative: none) "
-                        "(default: serve's; 0.05 s in lock-step)")
+    p.add_argument("--frame-timeout", type=positive_float, default=None,
+                   help="the catcher's watchdog for frames that did not come (serve's flag; in lock-step, "
+                        "--rate 0, give 0.05) (default: no watchdog)")
     p.add_argument("--connect", action="store_true", help="use a catcher already serving instead of starting one")
     p.add_argument("--serve-cpu", type=int, default=None,
                    help="pin the catcher it starts to this CPU core (default: not pinned)")
@@ -71,11 +68,8 @@ def _serve_argv(args, stats: Path) -> list[str]:
         argv.append("--network")
     if args.serve_cpu is not None:
         argv += ["--cpu", str(args.serve_cpu)]
-    timeout = args.frame_timeout
-    if timeout is None and args.rate == 0:
-        timeout = LOCKSTEP_FRAME_TIMEOUT
-    if timeout is not None:
-        argv += ["--frame-timeout", str(timeout)]
+    if args.frame_timeout is not None:
+        argv += ["--frame-timeout", str(args.frame_timeout)]
     return argv
 
 

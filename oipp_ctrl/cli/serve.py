@@ -11,6 +11,7 @@ import os
 import signal
 
 from oipp_ctrl.cli.catcher_args import add_catcher_flags, add_transport_flags, build_catcher, transport_config
+from oipp_ctrl.cli.common import positive_float
 from oipp_est.outputs import write_json
 
 
@@ -21,9 +22,9 @@ def register(subparsers) -> None:
     add_catcher_flags(p)
     add_transport_flags(p)
     p.add_argument("--sim-base", action="store_true", help="simulate the base instead of reading its state")
-    p.add_argument("--frame-timeout", type=float, default=None,
-                   help="mid-throw, a frame not arrived this many seconds after it was due is commanded as missed; "
-                        "negative: no watchdog (default: the runtime's, 0.003 s)")
+    p.add_argument("--frame-timeout", type=positive_float, default=None,
+                   help="the watchdog: mid-throw, a frame not arrived this many seconds after it was due is "
+                        "commanded as missed, e.g. 0.003 (default: no watchdog)")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     p.add_argument("--idle-exit", type=float, default=None, help="stop after this many seconds without a message")
     p.add_argument("--stats", default=None, help="write the run's statistics (JSON) here on exit")
@@ -45,10 +46,8 @@ def run_serve(args) -> int:
     with open_catcher(transport_config(args)) as endpoint:
         print(f"ready: {args.predictor} + {args.controller}, {args.protocol} protocol, {args.transport}", flush=True)
         try:
-            timeout = {} if args.frame_timeout is None else {
-                "frame_timeout": args.frame_timeout if args.frame_timeout >= 0 else None}
-            stats = serve(catcher, endpoint, measured_base=not args.sim_base, duration=args.duration,
-                          idle_exit=args.idle_exit, stop=lambda: bool(stopping), **timeout)
+            stats = serve(catcher, endpoint, measured_base=not args.sim_base, frame_timeout=args.frame_timeout,
+                          duration=args.duration, idle_exit=args.idle_exit, stop=lambda: bool(stopping))
         except KeyboardInterrupt:
             stats = None
     if stats is not None and args.stats:

@@ -13,9 +13,16 @@ through it) and the command for that frame is published with the frame's stamp (
 stamp plus one period). A robot that holds its last command through a missing frame loses
 that tick of acceleration for good under an acceleration limit; with the watchdog it gets a
 command every frame (measured on 100 real throws with 10 % of the frames dropped: docs/runtime.md).
-Missing frames are bridged so for at most the catcher's ``max_gap``. Python's garbage collector is off while it
-serves and runs only after ``IDLE_COLLECT`` s without a message. It runs until ``stop()`` returns True, a
-``duration`` has passed or nothing arrived for ``idle_exit`` s, and returns its statistics.
+Missing frames are bridged so for at most the catcher's ``max_gap``. The watchdog is off by
+default: on a loaded machine a sample that is merely late (its sender or this process
+descheduled) is then taken for missing, and arrives as a ``late_sample`` that is ignored
+(measured at real time with two other busy processes on this 2-core machine: 571 frames
+commanded as missing in a clean replay of 100 throws, 565 of them arriving later; success at
+r = 0.10 fell to 0.40 from 0.46). Ask for it on a robot computer whose catcher has a core.
+
+Python's garbage collector is off while it serves and runs only after ``IDLE_COLLECT`` s
+without a message. It runs until ``stop()`` returns True, a ``duration`` has passed or
+nothing arrived for ``idle_exit`` s, and returns its statistics.
 """
 
 from __future__ import annotations
@@ -34,7 +41,8 @@ from oipp_ctrl.runtime.transport import BaseState, CatcherEndpoint, Sample
 IDLE_COLLECT = 0.05
 """Seconds without a message after which the garbage collector runs (once per idle spell)."""
 FRAME_TIMEOUT = 0.003
-"""Default watchdog delay after a frame was due before it is handled as missing, s."""
+"""A watchdog delay that leaves a fast tick time to answer before the next frame, s (the watchdog
+is off unless asked for: under CPU load it also fires for samples that are merely late)."""
 
 
 @dataclass
@@ -60,9 +68,10 @@ class ServeStats:
 
 
 def serve(catcher: Catcher, endpoint: CatcherEndpoint, *, measured_base: bool = True, base_wait: float = 0.002,
-          frame_timeout: float | None = FRAME_TIMEOUT, duration: float | None = None, idle_exit: float | None = None,
+          frame_timeout: float | None = None, duration: float | None = None, idle_exit: float | None = None,
           stop: Callable[[], bool] = lambda: False) -> ServeStats:
-    """Run ``catcher`` on ``endpoint`` (see the module docstring; ``frame_timeout`` None: no watchdog)."""
+    """Run ``catcher`` on ``endpoint`` (see the module docstring; ``frame_timeout`` None: no watchdog,
+    e.g. :data:`FRAME_TIMEOUT`: the watchdog)."""
     stats = ServeStats()
     gc_was_enabled = gc.isenabled()
     gc.disable()  # a collection can take tens of ms: collect only while idle (between throws)

@@ -72,7 +72,7 @@ def test_ros2_replay_matches_the_offline_loop(sim_folder, tmp_path):
 @pytest.mark.parametrize("watchdog", [True, False])
 def test_replay_with_faults_counts_them_and_keeps_catching(sim_folder, tmp_path, watchdog):
     """Dropped frames are commanded by the catcher's watchdog (or, without it, bridged at the next sample)."""
-    extra = [] if watchdog else ["--frame-timeout", "-1"]
+    extra = ["--frame-timeout", "0.05"] if watchdog else []
     res = run_replay(sim_folder, tmp_path, *udp_ports(), "--faults", "dropout=0.1,outliers=0.05,burst=2", *extra)
     assert res["faults"]["dropped"] > 0 and res["faults"]["outliers"] > 0
     events = res["catcher"]["events"]
