@@ -8,6 +8,14 @@ success rates, the physical bound, the prediction errors and the raw outcomes. T
 on an executor of :mod:`oipp_ctrl.parallel`: this process, a pool of ``jobs`` processes, or
 Ray; the results are reduced over the chunks in order and do not depend on it. ``oipp catch``
 and ``oipp cv --catch`` are its callers.
+
+What the schedule does not repeat: a predictor loaded from a checkpoint stays in the worker
+processes (:class:`ByName`, built once per run in each), so neither its weights nor torch travel
+through this process; the training throws go only to the builds that read them (the SVR fit),
+and are let go of when those are done; observations that a predictor re-filters with its own
+filter (the learned models) are re-filtered here once per filter, not in each of its tasks; the
+SVR of the built-in simulated dataset is read from its shipped fit (:func:`know_shipped_fits`).
+Filters run over batches of :data:`FILTER_BATCH` throws (memory).
 """
 
 from __future__ import annotations
@@ -15,7 +23,11 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import time
+import typing
+import uuid
 from collections.abc import Mapping, Sequence
+from importlib import resources
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -43,18 +55,90 @@ if TYPE_CHECKING:
     from oipp_est.ekf import EKFConfig
 
 
-def build_predictor(name: str, predictor_kwargs: dict):
+def build_predictor(name: str, predictor_kwargs: dict, keep: str | None = None):
     """Task: build the predictor ``name`` once (an SVR fit, a checkpoint load) by
-    :func:`oipp_ctrl.registry.make_predictor`; returns ``(predictor, seconds)``."""
+    :func:`oipp_ctrl.registry.make_predictor`; returns ``(predictor, seconds)``.
+
+    With ``keep`` (a run's token) the predictor stays in this process (:class:`ByName`) and a
+    :class:`ByName` recipe is returned in its place: a checkpoint load is checked here, and
+    the predictor itself (and torch) never travels to the caller."""
     from oipp_ctrl.registry import make_predictor
 
     t0 = time.perf_counter()
-    return make_predictor(name, **predictor_kwargs), time.perf_counter() - t0
+    if name == "svr":
+        know_shipped_fits()
+    predictor = make_predictor(name, **predictor_kwargs)
+    if keep is not None:
+        recipe = ByName(name, predictor_kwargs, keep, getattr(predictor, "filter_config", None))
+        recipe.keep(predictor)
+        predictor = recipe
+    return predictor, time.perf_counter() - t0
 
 
-def _predict_job(name: str, cases, observations, config: CatchConfig, predictor: Predictor | None):
+SHIPPED_SVR_FIT = "svr-sim.json"
+"""The SVR fit of the built-in simulated dataset's default split (the training throws of ``oipp catch
+--format sim`` and ``oipp evaluate --format sim`` with seed 0), beside the shipped checkpoints."""
+
+
+def shipped_svr_fit() -> Path:
+    """Path of the shipped SVR fit (``oipp_learn/checkpoints/svr-sim.json``)."""
+    return Path(str(resources.files("oipp_learn").joinpath("checkpoints", SHIPPED_SVR_FIT)))
+
+
+def know_shipped_fits() -> None:
+    """Name the shipped SVR fit in :data:`oipp_est.baselines.svr.KNOWN_FITS`: an SVR fit on exactly
+    its inputs (checked by their key) is read from it instead of fitted (~20 CPU-s)."""
+    from oipp_est.baselines import svr
+
+    path = shipped_svr_fit()
+    if path.is_file() and path not in svr.KNOWN_FITS:
+        svr.KNOWN_FITS.append(path)
+
+
+@dataclasses.dataclass(frozen=True)
+class ByName:
+    """A predictor handed to the tasks by name: each process builds it once per run (``token``)
+    and reuses it for every chunk, instead of receiving a copy of it with each task.
+
+    For the predictors loaded from a checkpoint, which are the same wherever they are loaded.
+    ``filter_config`` is the predictor's own filter (a learned model's training filter), if any."""
+
+    name: str
+    kwargs: dict
+    token: str
+    filter_config: object | None = None
+
+    _built: typing.ClassVar[dict[tuple[str, str], Predictor]] = {}
+
+    def keep(self, predictor: Predictor) -> None:
+        """Remember ``predictor`` in this process (forgetting the predictors of other runs)."""
+        for key in [k for k in ByName._built if k[0] != self.token]:
+            del ByName._built[key]
+        ByName._built[(self.token, self.name)] = predictor
+
+    def get(self) -> Predictor:
+        """The predictor, built here on first use in this run."""
+        from oipp_ctrl.registry import make_predictor
+
+        predictor = ByName._built.get((self.token, self.name))
+        if predictor is None:
+            predictor = make_predictor(self.name, **self.kwargs)
+            self.keep(predictor)
+        return predictor
+
+
+def _loaded_by_name(name: str, checkpoints: Mapping[str, str]) -> bool:
+    """Whether :func:`oipp_ctrl.registry.make_predictor` loads ``name`` from a checkpoint (no fit)."""
+    from oipp_ctrl.registry import PREDICTORS
+
+    return name not in PREDICTORS or name in checkpoints
+
+
+def _predict_job(name: str, cases, observations, config: CatchConfig, predictor: Predictor | ByName | None):
     """Every tick's predictions of one predictor for some cases (the oracle's when ``predictor`` is None)."""
     t0 = time.perf_counter()
+    if isinstance(predictor, ByName):
+        predictor = predictor.get()
     if predictor is None:
         preds = [oracle_predictions(c) for c in cases]
     else:
@@ -82,6 +166,22 @@ def _merge_outputs(parts: Sequence[dict]) -> dict:
             "seconds": sum(part["seconds"] for part in parts)}
 
 
+FILTER_BATCH = 64
+"""Throws filtered together: the batch filter keeps every sample's covariances of the batch, padded to
+its longest throw (the 550 test throws of the main job at once peaked at about 330 MB)."""
+
+
+def in_batches(filter_many, items: Sequence, config) -> list:
+    """``filter_many(items, config)`` (``observe_many`` / ``refilter``) over batches of
+    :data:`FILTER_BATCH` items: the filter runs per throw, so the result is the same to the bit."""
+    items = list(items)
+    return [o for lo in range(0, len(items), FILTER_BATCH) for o in filter_many(items[lo : lo + FILTER_BATCH], config)]
+
+
+_NO_TRAINING_DATA = frozenset({"newton", "ekf-physics"})
+"""Built-in predictors whose builders read no training throws (the SVR's fit does)."""
+
+
 def _schedule(names, controllers, cases, observations, starts, config: CatchConfig, kwargs: dict,
               robot: RobotConfig, protocol: dict, executor: Executor, prebuilt: Mapping[str, Predictor],
               progress: bool = True, throws_per_task: int = THROWS_PER_TASK):
@@ -89,20 +189,43 @@ def _schedule(names, controllers, cases, observations, starts, config: CatchConf
     soon as its predictions are ready.
 
     Every task goes to ``executor``; predictors are built once (a task each, ``prebuilt`` ones
-    are used as given), the cases, observations and starts of each chunk and each chunk's
-    predictions are put in the executor's store once and shared by the tasks that read them.
+    are used as given; checkpoint loads are kept in the workers, :class:`ByName`), the cases,
+    observations and starts of each chunk and each chunk's predictions are put in the
+    executor's store once and shared by the tasks that read them.
     The closed loops of a fast predictor run while a slow one (SVR fit, NAE rollouts) is still
     predicting. Returns ``(predictions, predict_seconds, outputs)``, reduced over the chunks in
     order: the content does not depend on the executor.
     """
     from oipp_ctrl import report
-    from oipp_ctrl.parallel import Pipeline, chunks, span
+    from oipp_ctrl.parallel import Pipeline, chunks, release_freed_memory, span
 
     ex = executor
     parts = chunks(len(cases), throws_per_task)
     case_refs = [ex.put(cases[sl]) for sl in parts]
     obs_refs = [ex.put(observations[sl]) for sl in parts]
     start_refs = [ex.put(starts[sl]) for sl in parts]
+    own_obs: dict[str, list] = {}
+
+    def obs_for(predictor) -> list:
+        """The chunks' observations as the predictor reads them: a predictor with a
+        ``filter_config`` of its own (a learned model's training filter) filters the observations
+        of another filter again, which is done here once per configuration for all chunks instead
+        of in each of its tasks (the filter runs per throw: the same states to the bit)."""
+        from oipp_est.ekf import refilter
+
+        cfg = getattr(predictor, "filter_config", None)
+        foreign = [i for i, o in enumerate(observations) if cfg is not None and o.filter_config is not None
+                   and o.filter_config != cfg]
+        if not foreign:
+            return obs_refs
+        key = repr(cfg)
+        if key not in own_obs:
+            own = list(observations)
+            for i, o in zip(foreign, in_batches(refilter, [observations[i] for i in foreign], cfg), strict=True):
+                own[i] = o
+            own_obs[key] = [ex.put(own[sl]) for sl in parts]
+        return own_obs[key]
+
     preds = {n: [None] * len(parts) for n in names}
     seconds = dict.fromkeys(names, 0.0)
     outs = {f"{n}/{c}": [None] * len(parts) for n in names for c in controllers}
@@ -122,30 +245,60 @@ def _schedule(names, controllers, cases, observations, starts, config: CatchConf
                                 then=lambda out, key=key: outs[key].__setitem__(j, out))
             return then
 
-        def ready(name: str, predictor) -> None:
+        def ready(name: str, predictor, ref) -> None:
+            chunk_obs = obs_for(predictor)
             for j, sl in enumerate(parts):
-                pipe.submit(_predict_job, name, case_refs[j], obs_refs[j], config, predictor,
+                pipe.submit(_predict_job, name, case_refs[j], chunk_obs[j], config, ref,
                             task={"predictor": name, "throws": span(sl)}, then=predicted(name, j))
 
         def built(name: str):
             def then(value) -> None:
                 predictor, sec = value
                 seconds[name] += sec
-                ready(name, ex.put(predictor))
+                reading.discard(name)
+                if not reading:
+                    let_go()
+                ready(name, predictor, ex.put(predictor))
             return then
 
-        kwargs_ref = ex.put(kwargs)
+        def let_go() -> None:
+            """The training throws (60 MB for the main job) go once no build needs them."""
+            if "data" in refs:
+                del refs["data"]
+                kwargs["train"] = kwargs["val"] = None
+                release_freed_memory()
+
+        # training throws only to the builds that read them (a copy is pickled with each task);
+        # checkpoint loads stay in the worker processes (ByName), the driver never loads torch
+        token = uuid.uuid4().hex
+        no_data = {k: v for k, v in kwargs.items() if k not in ("train", "val")}
+        refs = {"data": ex.put(kwargs), "none": ex.put({**no_data, "train": None, "val": None})}
+        reading = set()  # the builds that were given the training throws and have not returned
         for name in names:
             if name in prebuilt:
-                ready(name, ex.put(prebuilt[name]))
+                ready(name, prebuilt[name], ex.put(prebuilt[name]))
             elif name == "oracle":
-                ready(name, None)
+                ready(name, None, None)
             else:
-                pipe.submit(build_predictor, name, kwargs_ref, task={"predictor": name, "build": "by name"},
-                            then=built(name))
+                loaded = _loaded_by_name(name, kwargs.get("checkpoints") or {})
+                data = "none" if loaded or name in _NO_TRAINING_DATA else "data"
+                if data == "data":
+                    reading.add(name)
+                pipe.submit(build_predictor, name, refs[data], token if loaded else None,
+                            task={"predictor": name, "build": "by name"}, then=built(name))
+        if not reading:
+            let_go()
     predictions = {n: [p for part in preds[n] for p in part] for n in names}
     outputs = {k: _merge_outputs(outs[k]) for k in report.keys(names, controllers)}
     return predictions, {n: seconds[n] for n in names}, outputs
+
+
+def training_throws(ds: Dataset, split: Split, seed: int) -> tuple[Dataset, Dataset]:
+    """The training (augmented with ``seed``) and validation throws of the seen objects that the
+    predictors built here are fitted on (the SVR)."""
+    from oipp_est.data.split import augment, subset
+
+    return augment(subset(ds, split, "train", "seen"), rng=seed), subset(ds, split, "val", "seen")
 
 
 class NoCatchCasesError(ValueError):
@@ -250,21 +403,19 @@ def catch_benchmark(ds: Dataset, split: Split, groups: Mapping[str, Sequence[str
         For an unknown controller; :class:`NoCatchCasesError` when no test throw is usable.
     """
     from oipp_ctrl.registry import check_controllers
-    from oipp_est.data.split import augment, subset
     from oipp_est.ekf import observe_many
 
     check_controllers(controllers)
     cases, trajs, starts = catch_cases(ds, split, groups, config)
     if not cases:
         raise NoCatchCasesError("no usable test throws for catching")
-    observations = observe_many(trajs, ekf)
+    observations = in_batches(observe_many, trajs, ekf)
     checkpoints = dict(checkpoints or {})
     predictors = dict(predictors or {})
-    train = val = None
+    kwargs = {"train": None, "val": None, "checkpoints": checkpoints, "seed": seed, "ekf": ekf}
     if any((n == "svr" or n in checkpoints) and n not in predictors for n in names):
-        train = augment(subset(ds, split, "train", "seen"), rng=seed)
-        val = subset(ds, split, "val", "seen")
-    kwargs = {"train": train, "val": val, "checkpoints": checkpoints, "seed": seed, "ekf": ekf}
+        # only in ``kwargs``: the schedule lets go of them once the builds that read them are done
+        kwargs["train"], kwargs["val"] = training_throws(ds, split, seed)
     from oipp_ctrl.parallel import open_executor
 
     t_run = time.perf_counter()

@@ -2,7 +2,10 @@
 
 For each test throw, the impact estimates of every 120 Hz tick do not depend on the robot:
 they are computed once per throw and predictor (one batched ``predict_many`` call for all
-throws and ticks, :func:`predict_cases`) and reused across all trials and controllers.
+throws and ticks, :func:`predict_cases`) and reused across all trials and controllers. A
+controller whose trials are independent rows (the PIDs, :func:`rows_independent`) runs the
+trials of all the throws of a call as one batch (:func:`simulate_throws`, the same outcomes to
+the bit); the MPCs run one throw's trials per batch.
 
 Open choices fixed here (and in :class:`CatchConfig`):
 
@@ -209,26 +212,85 @@ class ThrowOutcome:
     path: np.ndarray
 
 
+def _tick_inputs(preds: Sequence[ThrowPredictions], sizes: np.ndarray, owner: np.ndarray, ticks: int):
+    """Each tick's targets ``(T, R, 2)``, times to go and validity ``(T, R)`` and covariances
+    ``(T, R, 2, 2)`` (or None) of the R trial rows, row ``r`` reading throw ``owner[r]``'s
+    prediction. Past a throw's last tick (ticks its rows do not use) its last prediction is
+    repeated, without target (a controller counts no fault there)."""
+    at = np.minimum(np.arange(ticks)[None, :], sizes[:, None] - 1)  # (J, T) tick read by each throw
+    points = np.stack([p.points[a] for p, a in zip(preds, at, strict=True)])[owner]  # (R, T, 2)
+    ttg = np.stack([p.time_to_go[a] for p, a in zip(preds, at, strict=True)])[owner]
+    inside = np.arange(ticks)[None, :] < sizes[:, None]
+    valid = np.stack([p.valid[a] & ok for p, a, ok in zip(preds, at, inside, strict=True)])[owner]
+    cov = None
+    if preds[0].cov is not None:
+        cov = np.ascontiguousarray(np.stack([p.cov[a] for p, a in zip(preds, at, strict=True)])[owner].swapaxes(0, 1))
+    return (np.ascontiguousarray(points.swapaxes(0, 1)), np.ascontiguousarray(ttg.T), np.ascontiguousarray(valid.T),
+            cov)
+
+
+def _closed_loop(controller: Controller, robot: RobotConfig, starts: np.ndarray, targets: np.ndarray,
+                 time_to_go: np.ndarray, valid: np.ndarray, cov: np.ndarray | None) -> np.ndarray:
+    """Base positions ``(T + 1, R, 2)`` at the first tick and after each of the T ticks."""
+    ticks, batch = valid.shape
+    base = Robot(robot, starts)
+    controller.reset(batch)
+    path = np.empty((ticks + 1, batch, 2))
+    path[0] = base.position
+    for i in range(ticks):
+        inp = ControlInput(base.position.copy(), base.velocity.copy(), base.preview_velocities(), targets[i],
+                           time_to_go[i], valid[i], None if cov is None else cov[i])
+        path[i + 1] = base.step(controller.command(inp))
+    return path
+
+
+def _miss(case: ThrowCase, path: np.ndarray, robot: RobotConfig) -> np.ndarray:
+    """Distance to the true impact of the bases ``path (K + 1, B, 2)`` at the impact instant, m."""
+    # impact between the last tick and the next sample: interpolate inside that tick
+    frac = np.clip((case.t_impact - case.t_ticks[-1]) / robot.dt, 0.0, 1.0)
+    at_impact = path[-2] + frac * (path[-1] - path[-2])
+    return np.linalg.norm(at_impact - case.impact, axis=1)
+
+
 def simulate_throw(case: ThrowCase, pred: ThrowPredictions, controller: Controller, robot: RobotConfig,
                    starts: np.ndarray) -> ThrowOutcome:
     """Run the closed loop of one throw for the B trials starting at ``starts (B, 2)``."""
-    batch = starts.shape[0]
-    base = Robot(robot, starts)
-    controller.reset(batch)
-    path = [base.position.copy()]
-    for i in range(case.ticks.size):
-        has = np.full(batch, bool(pred.valid[i]))
-        cov = None if pred.cov is None else np.broadcast_to(pred.cov[i], (batch, 2, 2))
-        inp = ControlInput(base.position.copy(), base.velocity.copy(), base.preview_velocities(),
-                           np.broadcast_to(pred.points[i], (batch, 2)), np.full(batch, pred.time_to_go[i]),
-                           has, cov)
-        base.step(controller.command(inp))
-        path.append(base.position.copy())
-    path_arr = np.array(path)
-    # impact between the last tick and the next sample: interpolate inside that tick
-    frac = np.clip((case.t_impact - case.t_ticks[-1]) / robot.dt, 0.0, 1.0)
-    at_impact = path_arr[-2] + frac * (path_arr[-1] - path_arr[-2])
-    return ThrowOutcome(np.linalg.norm(at_impact - case.impact, axis=1), path_arr)
+    k = case.ticks.size
+    owner = np.zeros(starts.shape[0], dtype=int)
+    path = _closed_loop(controller, robot, starts, *_tick_inputs([pred], np.array([k]), owner, k))
+    return ThrowOutcome(_miss(case, path, robot), path)
+
+
+def rows_independent(controller: Controller) -> bool:
+    """Whether ``controller`` treats the trials of a batch as independent rows, every operation
+    elementwise per trial (the PID family), so that the trials of several throws can share
+    one batch with the same results to the bit. The MPCs solve the trials one after the other
+    with one warm-started solver: their batches stay one throw each."""
+    from oipp_ctrl.pid import PIDController
+
+    return type(controller) is PIDController
+
+
+def simulate_throws(cases: Sequence[ThrowCase], preds: Sequence[ThrowPredictions], controller: Controller,
+                    robot: RobotConfig, starts: Sequence[np.ndarray]) -> list[ThrowOutcome]:
+    """:func:`simulate_throw` of several throws as ONE batch of all their trials.
+
+    For a controller whose trials are independent rows (:func:`rows_independent`): each row
+    reads its own throw's prediction, and the loop runs to the longest throw's last tick;
+    a throw's outcome is read from its rows up to its own last tick, so it is the one
+    :func:`simulate_throw` gives (tested to the bit), at one controller call per tick of the
+    longest throw instead of one per tick of every throw.
+    """
+    sizes = np.array([c.ticks.size for c in cases])
+    owner = np.concatenate([np.full(st.shape[0], j) for j, st in enumerate(starts)]).astype(int)
+    path = _closed_loop(controller, robot, np.concatenate(starts).reshape(-1, 2),
+                        *_tick_inputs(preds, sizes, owner, int(sizes.max())))
+    out, lo = [], 0
+    for case, k, st in zip(cases, sizes, starts, strict=True):
+        own = path[: k + 1, lo : lo + st.shape[0]]
+        lo += st.shape[0]
+        out.append(ThrowOutcome(_miss(case, own, robot), own))
+    return out
 
 
 def physical_bound(case: ThrowCase, starts: np.ndarray, robot: RobotConfig, radii: Sequence[float]) -> np.ndarray:
@@ -251,11 +313,18 @@ def run_controller(cases: Sequence[ThrowCase], predictions: Sequence[ThrowPredic
     """
     controller = make_controller()
     misses, paths = [], []
+    used = [i for i, st in enumerate(starts) if st.shape[0]]
+    if used and rows_independent(controller) and len({predictions[i].cov is None for i in used}) == 1:
+        # one batch of every trial (the same outcomes)
+        outcomes = dict(zip(used, simulate_throws([cases[i] for i in used], [predictions[i] for i in used],
+                                                  controller, robot, [starts[i] for i in used]), strict=True))
+    else:
+        outcomes = None
     for i, (case, pred, st) in enumerate(zip(cases, predictions, starts, strict=True)):
         if st.shape[0] == 0:
             misses.append(np.zeros(0))
             continue
-        out = simulate_throw(case, pred, controller, robot, st)
+        out = outcomes[i] if outcomes is not None else simulate_throw(case, pred, controller, robot, st)
         misses.append(out.miss)
         if i < keep_paths:
             paths.append(out.path[:, 0])

@@ -36,6 +36,7 @@ from __future__ import annotations
 import abc
 import contextlib
 import os
+import signal
 import sys
 import time
 from collections.abc import Callable, Iterator, Mapping, Sequence
@@ -109,11 +110,83 @@ def _unwrap(exc: BaseException) -> BaseException:
     return exc
 
 
+_LIMITED: list[object] = []
+"""The thread-pool limit of this process once :func:`one_thread` has set it (kept alive here)."""
+
+
 def one_thread() -> None:
-    """Worker initialiser: one math thread per process (the pool provides the parallelism)."""
+    """Worker initialiser: one math thread per process (the pool provides the parallelism).
+
+    The environment reaches the libraries loaded after it (torch in a worker); those loaded
+    before (numpy's OpenBLAS in a worker forked from the driver) read their thread count at load
+    time, so their pools are limited through ``threadpoolctl`` (once per process). Without it
+    each forked worker kept one BLAS thread per core, and two workers oversubscribed the cores.
+    """
     os.environ.update(ONE_THREAD_ENV)
     if "torch" in sys.modules:
         sys.modules["torch"].set_num_threads(1)
+    if not _LIMITED:
+        try:
+            from threadpoolctl import threadpool_limits
+        except ImportError:  # scikit-learn's dependency; without it only the environment applies
+            return
+        _LIMITED.append(threadpool_limits(1))
+
+
+TRIM_GROWTH = 32 << 20
+"""Growth of a pool worker's resident memory (bytes) after which it hands the heap that its tasks
+freed back to the system (glibc keeps freed memory for reuse: a worker that ran a large task
+otherwise stays at its peak for the rest of the run)."""
+
+_trim: dict[str, Any] = {}
+
+
+def _resident() -> int:
+    """This process's resident memory, bytes (0 where ``/proc`` is not there)."""
+    try:
+        with open("/proc/self/statm") as f:
+            return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE")
+    except (OSError, ValueError, IndexError):
+        return 0
+
+
+def release_freed_memory() -> None:
+    """Hand the heap that this process has freed back to the system (glibc's ``malloc_trim``, a
+    few ms; nothing where the C library has none)."""
+    if "fn" not in _trim:
+        import ctypes
+
+        try:
+            _trim["fn"] = ctypes.CDLL(None).malloc_trim
+        except (OSError, AttributeError):
+            _trim["fn"] = None
+    if _trim["fn"] is not None:
+        _trim["fn"](0)
+    _trim["rss"] = _resident()
+
+
+def _release_freed() -> None:
+    """:func:`release_freed_memory` when the resident memory grew by :data:`TRIM_GROWTH` since the
+    last release (the first call only takes the measure)."""
+    if "rss" not in _trim:
+        _trim["rss"] = _resident()
+    elif _resident() > _trim["rss"] + TRIM_GROWTH:
+        release_freed_memory()
+
+
+def _pool_task(fn: Callable, *args):
+    """What a pool worker runs: ``fn(*args)``, then the freed heap back to the system if it grew."""
+    try:
+        return fn(*args)
+    finally:
+        _release_freed()
+
+
+def _pool_worker() -> None:
+    """Process-pool initialiser: one math thread; Ctrl-C is left to the parent, which stops the
+    workers (SIGTERM: no interpreter teardown) instead of each unwinding its own task."""
+    one_thread()
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
 def _call(fn: Callable, *args):
@@ -211,10 +284,10 @@ class ProcessExecutor(_Wrapped):
     def __init__(self, jobs: int) -> None:
         super().__init__()
         self.workers = int(jobs)
-        self._pool = ProcessPoolExecutor(self.workers, initializer=one_thread)
+        self._pool = ProcessPoolExecutor(self.workers, initializer=_pool_worker)
 
     def _start(self, fn, args):
-        return self._pool.submit(fn, *args)
+        return self._pool.submit(_pool_task, fn, *args)
 
     def close(self, error: bool = False) -> None:
         if error:  # do not wait for running tasks (a training can take minutes): stop the workers

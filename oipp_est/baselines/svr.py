@@ -15,22 +15,36 @@ Choices the papers leave open (all in :class:`SVRConfig`):
   ``C = 2^(i-5)``, ``gamma = 2^(j-15)`` for the documented exponent ranges;
 - training samples are subsampled (seeded) to ``max_samples`` so that the grid search
   fits within about a minute on two cores;
-- prediction evaluates the RBF expansions in numpy on all queries at once (exactly the
-  sklearn decision function), RK4 with ``step``. The three axes' support vectors are
+- prediction evaluates the RBF expansions in numpy on all queries at once (the sklearn
+  decision function to round-off), RK4 with ``step``. The three axes' support vectors are
   subsets of the same training samples: axes of equal ``gamma`` share one kernel evaluation
   per distinct support vector (:class:`MergedField`), which is the same sum to round-off.
+  The kernel exponents of a block of states are one matrix product with the lifted states
+  ``[X, |X|^2, 1]``, exponentiated in place and reduced with the dual coefficients while
+  the block's ``(rows, M)`` buffer is still in the cache (:data:`BLOCK_ENTRIES`), in one
+  math thread (the commands' worker processes are the parallelism: a BLAS thread per core in
+  each of them oversubscribed the cores).
   :meth:`SVRPredictor.rollout_single` is the one-state fast path of the online loop.
+
+A fit can be saved (:meth:`SVRPredictor.save`, JSON, exact to the bit) and named in
+:data:`KNOWN_FITS`: :meth:`SVRPredictor.fit` then reads it instead of fitting again when the key
+of its inputs (:func:`fit_key`: the throws, the settings and the filter) is that file's. The
+commands name the shipped fit of the built-in simulated dataset this way.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
+from pathlib import Path
 
 import numpy as np
 from scipy.signal import savgol_filter
 from sklearn.preprocessing import StandardScaler
 from sklearn.svm import SVR
+from threadpoolctl import threadpool_limits
 
 from oipp_est.baselines.newton import parabola_impact
 from oipp_est.ekf import EKFConfig, observe_many
@@ -61,9 +75,66 @@ class SVRConfig:
     horizon: float = 3.0
     """Longest rollout, s; a path not crossed by then falls back to the ballistic parabola."""
     chunk: int = 2048
-    """Queries integrated together (memory: chunk x support vectors)."""
+    """Queries integrated together (memory: chunk x 6 states; the kernel buffer is one block of
+    :data:`BLOCK_ENTRIES`)."""
     seed: int = 0
     """Seed of the subsampling."""
+
+
+BLOCK_ENTRIES = 1 << 16
+"""Kernel values per block of :meth:`SVRPredictor.acceleration` (512 kB of float64: the block's
+exponents, kernel values and their product with the dual coefficients stay in the L2 cache)."""
+
+
+FIT_FORMAT = 1
+"""Layout version of a saved fit (:meth:`SVRPredictor.save`); part of :func:`fit_key`."""
+
+KNOWN_FITS: list[Path] = []
+"""Saved fits that :meth:`SVRPredictor.fit` reads instead of fitting when their key is the one of
+its inputs (:func:`fit_key`); the commands add the shipped fit of the simulated dataset."""
+
+_read_fits: dict[tuple[str, int], dict] = {}
+
+
+def fit_key(train: Dataset, val: Dataset | None, config: SVRConfig, ekf: EKFConfig | None) -> str:
+    """SHA-256 (hex) of everything :meth:`SVRPredictor.fit` reads: the measured stamps and
+    positions of every training and validation throw in order, the settings and the filter."""
+    h = hashlib.sha256(repr((FIT_FORMAT, config, ekf or EKFConfig())).encode())
+    for part in (train, val if val is not None and len(val) else None):
+        h.update(b"\0none" if part is None else f"\0set {len(part)}".encode())
+        for tr in part or ():
+            h.update(np.ascontiguousarray(tr.t, dtype=float).tobytes())
+            h.update(np.ascontiguousarray(tr.p, dtype=float).tobytes())
+    return h.hexdigest()
+
+
+def _known_fit(key: str) -> dict | None:
+    """The saved fit of :data:`KNOWN_FITS` whose key is ``key`` (files are read once)."""
+    for path in KNOWN_FITS:
+        path = Path(path)
+        try:
+            stamp = (str(path), path.stat().st_mtime_ns)
+        except OSError:
+            continue
+        if stamp not in _read_fits:
+            _read_fits[stamp] = json.loads(path.read_text())
+        if _read_fits[stamp].get("key") == key:
+            return _read_fits[stamp]
+    return None
+
+
+def _scaler_dict(scaler: StandardScaler) -> dict:
+    return {"mean": scaler.mean_.tolist(), "scale": scaler.scale_.tolist(), "var": scaler.var_.tolist(),
+            "n_samples_seen": int(scaler.n_samples_seen_)}
+
+
+def _scaler_of(d: dict) -> StandardScaler:
+    """A fitted ``StandardScaler`` with the saved statistics."""
+    scaler = StandardScaler()
+    scaler.mean_, scaler.scale_, scaler.var_ = (np.array(d[k], dtype=float) for k in ("mean", "scale", "var"))
+    scaler.n_features_in_ = scaler.mean_.size
+    scaler.n_samples_seen_ = np.int64(d["n_samples_seen"])
+    return scaler
 
 
 def _usable(ds: Dataset, config: SVRConfig) -> list:
@@ -73,9 +144,17 @@ def _usable(ds: Dataset, config: SVRConfig) -> list:
     return trajs
 
 
+FILTER_BATCH = 64
+"""Training throws filtered together (the batch filter keeps every sample's covariances of the
+batch, padded to its longest throw: 1,300 throws at once peaked at 1 GB). The filter runs per
+throw, so the states do not depend on the batch."""
+
+
 def _samples_of(trajs, config: SVRConfig, ekf: EKFConfig | None) -> tuple[list[np.ndarray], list[np.ndarray]]:
     xs, ys = [], []
-    for tr, obs in zip(trajs, observe_many(trajs, ekf), strict=True):
+    observed = [o for lo in range(0, len(trajs), FILTER_BATCH)
+                for o in observe_many(trajs[lo : lo + FILTER_BATCH], ekf)]
+    for tr, obs in zip(trajs, observed, strict=True):
         dt = float(np.median(np.diff(tr.t)))
         xs.append(obs.states[:, :6])
         ys.append(savgol_filter(tr.p, config.savgol_window, config.savgol_order, deriv=2, delta=dt, axis=0))
@@ -149,7 +228,8 @@ class MergedField:
         Target standardisation.
     exponent : (M, 8) float, Fortran order
         ``[2 gamma s_i, -gamma, -gamma |s_i|^2]``: ``exponent @ [X, |X|^2, 1]`` is the kernel
-        exponent ``-gamma |X - s_i|^2`` in one matrix-vector product (the one-state path).
+        exponent ``-gamma |X - s_i|^2`` in one matrix-vector product (the one-state path; the
+        batch multiplies the lifted states by ``exponent.T``, C-contiguous).
     alpha_t : (3, M) float
         ``alpha`` transposed, contiguous.
     """
@@ -207,9 +287,11 @@ class SVRPredictor:
     name = "svr"
 
     def __init__(self, x_scaler: StandardScaler, y_scaler: StandardScaler, axes: Sequence[AxisModel],
-                 config: SVRConfig, ekf: EKFConfig | None = None) -> None:
+                 config: SVRConfig, ekf: EKFConfig | None = None, key: str | None = None) -> None:
         self.x_scaler, self.y_scaler, self.axes = x_scaler, y_scaler, tuple(axes)
         self.config, self.ekf = config, ekf
+        self.key = key
+        """:func:`fit_key` of the inputs it was fitted on (None: made by hand)."""
         self.field = MergedField.build(self.axes, x_scaler, y_scaler)
         self._x_mean, self._x_scale = self.field.x_mean.tolist(), self.field.x_scale.tolist()
         self._y_affine = (self.field.intercept.tolist(), self.field.y_scale.tolist(), self.field.y_mean.tolist())
@@ -217,7 +299,8 @@ class SVRPredictor:
     @classmethod
     def fit(cls, train: Dataset, val: Dataset | None = None, config: SVRConfig | None = None,
             ekf: EKFConfig | None = None) -> SVRPredictor:
-        """Grid-search and fit the three per-axis SVRs.
+        """Grid-search and fit the three per-axis SVRs (or read the fit of :data:`KNOWN_FITS` whose
+        key is :func:`fit_key` of these inputs: the same predictor, without the ~20 CPU-s of fitting).
 
         Parameters
         ----------
@@ -228,6 +311,10 @@ class SVRPredictor:
             training samples is held out instead.
         """
         config = config or SVRConfig()
+        key = fit_key(train, val, config, ekf)
+        known = _known_fit(key)
+        if known is not None:
+            return cls.from_dict(known, ekf)
         rng = np.random.default_rng(config.seed)
         if val is not None and len(val):
             x, y = subsampled_training_samples(train, config.max_samples, rng, config, ekf)
@@ -257,23 +344,65 @@ class SVRPredictor:
             axes.append(AxisModel(model.support_vectors_.copy(), model.dual_coef_[0].copy(),
                                   float(model.intercept_[0]), gamma, C))
         bar.close()
-        return cls(xs, ys, axes, config, ekf)
+        return cls(xs, ys, axes, config, ekf, key)
+
+    def to_dict(self) -> dict:
+        """The fit as JSON-ready data (every float as its shortest repr: exact to the bit)."""
+        return {"format": FIT_FORMAT, "key": self.key, "config": asdict(self.config),
+                "x_scaler": _scaler_dict(self.x_scaler), "y_scaler": _scaler_dict(self.y_scaler),
+                "axes": [{"support": ax.support.tolist(), "alpha": ax.alpha.tolist(), "intercept": ax.intercept,
+                          "gamma": ax.gamma, "C": ax.C} for ax in self.axes]}
+
+    @classmethod
+    def from_dict(cls, d: dict, ekf: EKFConfig | None = None) -> SVRPredictor:
+        """The predictor of :meth:`to_dict`'s data (the same arrays to the bit)."""
+        if d.get("format") != FIT_FORMAT:
+            raise DataError(f"saved SVR fit of format {d.get('format')!r}, this version reads {FIT_FORMAT}")
+        cfg = {k: tuple(v) if isinstance(v, list) else v for k, v in d["config"].items()}
+        axes = [AxisModel(np.array(ax["support"], dtype=float).reshape(-1, 6), np.array(ax["alpha"], dtype=float),
+                          float(ax["intercept"]), float(ax["gamma"]), float(ax["C"])) for ax in d["axes"]]
+        return cls(_scaler_of(d["x_scaler"]), _scaler_of(d["y_scaler"]), axes, SVRConfig(**cfg), ekf, d.get("key"))
+
+    def save(self, path: str | Path) -> Path:
+        """Write :meth:`to_dict` as JSON to ``path``; returns the path."""
+        path = Path(path)
+        path.write_text(json.dumps(self.to_dict(), separators=(",", ":")) + "\n")
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path, ekf: EKFConfig | None = None) -> SVRPredictor:
+        """The fit saved by :meth:`save` (``ekf``: the filter of the observations it reads)."""
+        return cls.from_dict(json.loads(Path(path).read_text()), ekf)
 
     def acceleration(self, state: np.ndarray) -> np.ndarray:
-        """Learned acceleration (B, 3), m/s^2, at states [p, v] (B, 6)."""
+        """Learned acceleration (B, 3), m/s^2, at states [p, v] (B, 6).
+
+        Per block of ``BLOCK_ENTRIES // M`` states: the exponents ``-gamma_i |X - s_i|^2`` as
+        one product ``[X, |X|^2, 1] @ exponent.T``, ``exp`` in place, times ``alpha``. Equal to
+        the per-axis expansions to round-off (the clip of ``|X - s_i|^2`` at 0 is left out as
+        in the one-state path: it only removed round-off).
+        """
         f = self.field
         X = (np.asarray(state, dtype=float) - f.x_mean) / f.x_scale
-        # |X|^2 - 2 X s_i + |s_i|^2, clipped at 0, times -gamma, exponentiated: in place in one
-        # (B, M) buffer (the same operations as the plain expression, so the same bits)
-        k = X @ f.support.T
-        k *= -2.0
-        k += (X**2).sum(1)[:, None]
-        k += f.sq_norm
-        np.maximum(k, 0.0, out=k)
-        k *= f.neg_gamma
-        np.exp(k, out=k)
-        out = k @ f.alpha + f.intercept
-        return out * f.y_scale + f.y_mean
+        n, m = X.shape[0], f.support.shape[0]
+        lifted = np.empty((n, X.shape[1] + 2))
+        lifted[:, :-2] = X
+        lifted[:, -2] = (X**2).sum(1)
+        lifted[:, -1] = 1.0
+        out = np.empty((n, f.alpha.shape[1]))
+        rows = max(1, BLOCK_ENTRIES // max(m, 1))
+        work = np.empty((min(rows, n), m))
+        exponent_t = f.exponent.T  # (8, M), C-contiguous
+        for lo in range(0, n, rows):
+            hi = min(lo + rows, n)
+            k = work[: hi - lo]
+            np.matmul(lifted[lo:hi], exponent_t, out=k)
+            np.exp(k, out=k)
+            np.matmul(k, f.alpha, out=out[lo:hi])
+        out += f.intercept
+        out *= f.y_scale
+        out += f.y_mean
+        return out
 
     def _acceleration_single(self, x: list[float], work: np.ndarray) -> list[float]:
         """:meth:`acceleration` of one state [p, v] (list of 6 floats), m/s^2, equal to round-off.
@@ -391,9 +520,10 @@ class SVRPredictor:
                 raise IndexError(f"query end {end} outside the observation of {obs.t.size} samples")
         s = np.array([obs.states[end, :6] for obs, end in queries]).reshape(-1, 6)
         points, tti = np.zeros((s.shape[0], 3)), np.zeros(s.shape[0])
-        for lo in range(0, s.shape[0], self.config.chunk):
-            sl = slice(lo, lo + self.config.chunk)
-            points[sl], tti[sl] = self._rollout(s[sl], plane_height)
+        with threadpool_limits(1, user_api="blas"):  # one math thread (module docstring)
+            for lo in range(0, s.shape[0], self.config.chunk):
+                sl = slice(lo, lo + self.config.chunk)
+                points[sl], tti[sl] = self._rollout(s[sl], plane_height)
         return ImpactBatch(points, tti)
 
     def predict(self, obs: Observation, end: int, plane_height: float) -> ImpactEstimate:

@@ -168,3 +168,84 @@ def test_target_smoothing_keeps_a_steady_prediction_and_lags_a_step_by_tau():
     np.testing.assert_array_equal(out.valid, valid)
     with pytest.raises(ValueError):
         CatchConfig(target_smoothing=-1.0)
+
+
+def _uneven_cases(config, n=4):
+    """Throws of different flight times (so of different tick counts), of two objects."""
+    flights = [parabola(SAMPLES, p0=(0.0, 0.0, 1.6), v0=(2.5, 0.3 * i, 1.4 + 0.4 * i)).above(0.2) for i in range(n)]
+    cases = [prepare_case(fl.trajectory("ball" if i % 2 == 0 else "box", i, truth=True),
+                          "seen" if i % 2 == 0 else "unseen", config) for i, fl in enumerate(flights)]
+    assert len({c.ticks.size for c in cases}) == n
+    return cases
+
+
+def _noisy_predictions(cases, rng, cov=False):
+    """Per-tick predictions that wander around the truth, invalid for the first ticks, one target not finite."""
+    out = []
+    for i, case in enumerate(cases):
+        k = case.ticks.size
+        points = case.impact + rng.normal(0.0, 0.2, (k, 2)) * np.linspace(1.0, 0.0, k)[:, None]
+        valid = np.arange(k) >= 2 + i
+        if i == 1:
+            points[k // 2] = np.nan  # a bad target: the PID's safe stop for that tick
+        if i == 0:
+            points[-1] = np.inf  # at the last tick of a throw shorter than others
+        covs = np.tile(np.eye(2) * 0.01, (k, 1, 1)) if cov else None
+        out.append(ThrowPredictions(points, case.t_impact - case.t_ticks + rng.normal(0.0, 0.01, k), valid, covs))
+    return out
+
+
+@pytest.mark.parametrize("robot_kw", [{}, {"accel_limit": 4.0, "latency": 0.03}])
+@pytest.mark.parametrize("controller", ["pid", "pid-paper", "p"])
+def test_trials_of_several_throws_in_one_batch_are_the_per_throw_outcomes_to_the_bit(controller, robot_kw):
+    from oipp_ctrl.catching import rows_independent, simulate_throw, simulate_throws
+    from oipp_ctrl.protocol import load_protocol
+    from oipp_ctrl.registry import make_controller
+    from oipp_ctrl.robot import RobotConfig
+
+    robot, protocol = RobotConfig(**robot_kw), load_protocol("quadruped" if robot_kw else "paper")
+    config = CatchConfig(trials_per_object=7, start_radius=0.8)
+    cases = _uneven_cases(config)
+    starts = trial_starts(cases, config)
+    preds = _noisy_predictions(cases, np.random.default_rng(2))
+    make = lambda: make_controller(controller, robot, protocol)  # noqa: E731
+    assert rows_independent(make())
+    together = simulate_throws(cases, preds, make(), robot, starts)
+    for case, pred, st, out in zip(cases, preds, starts, together, strict=True):
+        alone = simulate_throw(case, pred, make(), robot, st)
+        np.testing.assert_array_equal(out.miss, alone.miss)
+        np.testing.assert_array_equal(out.path, alone.path)
+        assert out.path.shape == (case.ticks.size + 1, st.shape[0], 2)
+    # run_controller takes the batched path for the PID, and counts the same faults
+    batched, single = make(), make()
+    res = run_controller(cases, preds, starts, lambda: batched, robot, keep_paths=2)
+    for case, pred, st, miss in zip(cases, preds, starts, res["miss"], strict=True):
+        np.testing.assert_array_equal(miss, simulate_throw(case, pred, single, robot, st).miss)
+    assert batched.faults == single.faults > 0
+    assert [p.shape for p in res["paths"]] == [(c.ticks.size + 1, 2) for c in cases[:2]]
+
+
+def test_the_mpc_keeps_one_batch_per_throw():
+    from oipp_ctrl.catching import rows_independent
+    from oipp_ctrl.robot import RobotConfig
+
+    assert not rows_independent(MPCController(MPCConfig(), RobotConfig()))
+
+
+def test_tick_inputs_of_one_throw_are_its_predictions_for_every_trial():
+    from oipp_ctrl.catching import _tick_inputs
+
+    cases = _uneven_cases(CatchConfig(), n=2)
+    preds = _noisy_predictions(cases, np.random.default_rng(3), cov=True)
+    sizes = np.array([c.ticks.size for c in cases])
+    owner = np.array([0, 1, 1])
+    targets, ttg, valid, cov = _tick_inputs(preds, sizes, owner, int(sizes.max()))
+    for r, j in enumerate(owner):
+        k = sizes[j]
+        np.testing.assert_array_equal(targets[:k, r], preds[j].points)
+        np.testing.assert_array_equal(ttg[:k, r], preds[j].time_to_go)
+        np.testing.assert_array_equal(valid[:k, r], preds[j].valid)
+        np.testing.assert_array_equal(cov[:k, r], preds[j].cov)
+        assert (targets[k:, r] == preds[j].points[-1]).all()  # past its end a throw repeats its last tick,
+        assert not valid[k:, r].any()  # without target
+    assert sizes[0] != sizes[1]

@@ -137,3 +137,60 @@ def test_subsampled_samples_equal_subsampling_all_samples(rng, n):
     lazy = subsampled_training_samples(ds, n, r2, cfg, ekf)
     assert np.array_equal(full[0], lazy[0]) and np.array_equal(full[1], lazy[1])
     assert r1.bit_generator.state == r2.bit_generator.state
+
+
+def test_blocked_kernel_does_not_depend_on_the_block_size(drag_model, monkeypatch):
+    from oipp_est.baselines import svr
+
+    model, obs = drag_model
+    states = np.concatenate([o.states[:, :6] for o in obs])[:-3]
+    full = model.acceleration(states)
+    m = model.field.support.shape[0]
+    assert states.shape[0] % 7 and states.shape[0] > 7  # 7 rows: several blocks and a partial one
+    for entries in (1, m * 7, 10**9):  # blocks of one row, of 7 rows, one block
+        monkeypatch.setattr(svr, "BLOCK_ENTRIES", entries)
+        np.testing.assert_allclose(model.acceleration(states), full, rtol=0, atol=1e-12)
+    assert model.acceleration(np.zeros((0, 6))).shape == (0, 3)
+
+
+def _fit_data(rng):
+    data = _throws(0.3, rng, n_throws=8)
+    return Dataset(tuple(tr for tr, _ in data[:6])), Dataset(tuple(tr for tr, _ in data[6:]))
+
+
+def test_a_saved_fit_is_the_fit_to_the_bit(rng, tmp_path):
+    from oipp_est.baselines.svr import SVRPredictor, fit_key
+
+    train, val = _fit_data(rng)
+    model = SVRPredictor.fit(train, val, SMALL)
+    assert model.key == fit_key(train, val, SMALL, None)
+    back = SVRPredictor.load(model.save(tmp_path / "fit.json"))
+    assert back.key == model.key and back.config == model.config
+    for a, b in zip(model.axes, back.axes, strict=True):
+        assert np.array_equal(a.support, b.support) and np.array_equal(a.alpha, b.alpha)
+        assert (a.intercept, a.gamma, a.C) == (b.intercept, b.gamma, b.C)
+    states = np.concatenate([observe(tr).states[:, :6] for tr in val])
+    assert np.array_equal(back.acceleration(states), model.acceleration(states))
+    assert np.array_equal(back.x_scaler.transform(states), model.x_scaler.transform(states))
+
+
+def test_a_known_fit_is_read_instead_of_fitted_only_for_its_own_inputs(rng, tmp_path, monkeypatch):
+    from oipp_est.baselines import svr
+
+    train, val = _fit_data(rng)
+    model = svr.SVRPredictor.fit(train, val, SMALL)
+    monkeypatch.setattr(svr, "KNOWN_FITS", [model.save(tmp_path / "fit.json")])
+
+    def no_fit(*args, **kwargs):
+        raise AssertionError("fitted although the fit is known")
+
+    monkeypatch.setattr(svr.SVR, "fit", no_fit)
+    again = svr.SVRPredictor.fit(train, val, SMALL)
+    assert again.key == model.key and np.array_equal(again.field.alpha, model.field.alpha)
+    # any other input is another key: fitted (here: refused by the stand-in)
+    moved = Dataset(tuple(tr if i else replace(tr, p=tr.p + 1e-9) for i, tr in enumerate(train)))
+    for args in ((moved, val, SMALL), (train, None, SMALL), (train, val, replace(SMALL, seed=1)),
+                 (train, val, SMALL, EKFConfig(pos_std=0.003))):
+        assert svr.fit_key(*args[:3], args[3] if len(args) > 3 else None) != model.key
+        with pytest.raises(AssertionError, match="fitted although"):
+            svr.SVRPredictor.fit(*args)
