@@ -110,36 +110,36 @@ class ThrowReplay:
     """Faults injected into this throw."""
 
 
+def _wait(endpoint: SourceEndpoint, until: float, got: dict[float, CommandMsg],
+          pick: Callable[[dict[float, CommandMsg]], CommandMsg | None]) -> CommandMsg | None:
+    """Poll commands into ``got`` (by stamp) until ``pick(got)`` finds one or ``until`` (perf_counter) passed."""
+    while (found := pick(got)) is None:
+        left = until - time.perf_counter()
+        if left <= 0:
+            return None
+        for msg in endpoint.poll(min(left, 0.002)):
+            if isinstance(msg, CommandMsg):
+                got[msg.stamp] = msg
+    return found
+
+
 def _wait_command(endpoint: SourceEndpoint, stamp: float, until: float,
                   got: dict[float, CommandMsg]) -> CommandMsg | None:
-    """Poll until the command answering the sample stamped ``stamp`` arrived or ``until`` (perf_counter) passed.
+    """The command answering the sample stamped ``stamp``, once it arrived (None after ``until``).
 
     Commands are paired with samples by stamp: every transport echoes it (ROS 2 carries no
     sequence number), and the replayed stamps are exactly representable on the wire.
     """
-    while stamp not in got:
-        left = until - time.perf_counter()
-        if left <= 0:
-            return None
-        for msg in endpoint.poll(min(left, 0.002)):
-            if isinstance(msg, CommandMsg):
-                got[msg.stamp] = msg
-    return got[stamp]
+    return _wait(endpoint, until, got, lambda g: g.get(stamp))
 
 
 def _wait_newer(endpoint: SourceEndpoint, after: float, until: float,
                 got: dict[float, CommandMsg]) -> CommandMsg | None:
-    """Poll until a command stamped later than ``after`` arrived (the newest one) or ``until`` passed."""
-    while True:
-        newer = [s for s in got if s > after]
-        if newer:
-            return got[max(newer)]
-        left = until - time.perf_counter()
-        if left <= 0:
-            return None
-        for msg in endpoint.poll(min(left, 0.002)):
-            if isinstance(msg, CommandMsg):
-                got[msg.stamp] = msg
+    """The newest command stamped later than ``after``, once one arrived (None after ``until``)."""
+    def newest(g: dict[float, CommandMsg]) -> CommandMsg | None:
+        newer = [s for s in g if s > after]
+        return g[max(newer)] if newer else None
+    return _wait(endpoint, until, got, newest)
 
 
 def replay_throw(endpoint: SourceEndpoint, traj: Trajectory, case: ThrowCase, start: np.ndarray,
