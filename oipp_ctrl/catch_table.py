@@ -171,11 +171,12 @@ FILTER_BATCH = 64
 its longest throw (the 550 test throws of the main job at once peaked at about 330 MB)."""
 
 
-def in_batches(filter_many, items: Sequence, config) -> list:
-    """``filter_many(items, config)`` (``observe_many`` / ``refilter``) over batches of
+def in_batches(filter_many, items: Sequence, config, **kwargs) -> list:
+    """``filter_many(items, config, **kwargs)`` (``observe_many`` / ``refilter``) over batches of
     :data:`FILTER_BATCH` items: the filter runs per throw, so the result is the same to the bit."""
     items = list(items)
-    return [o for lo in range(0, len(items), FILTER_BATCH) for o in filter_many(items[lo : lo + FILTER_BATCH], config)]
+    return [o for lo in range(0, len(items), FILTER_BATCH)
+            for o in filter_many(items[lo : lo + FILTER_BATCH], config, **kwargs)]
 
 
 _NO_TRAINING_DATA = frozenset({"newton", "ekf-physics"})
@@ -221,7 +222,8 @@ def _schedule(names, controllers, cases, observations, starts, config: CatchConf
         key = repr(cfg)
         if key not in own_obs:
             own = list(observations)
-            for i, o in zip(foreign, in_batches(refilter, [observations[i] for i in foreign], cfg), strict=True):
+            redone = in_batches(refilter, [observations[i] for i in foreign], cfg, covariances=False)
+            for i, o in zip(foreign, redone, strict=True):
                 own[i] = o
             own_obs[key] = [ex.put(own[sl]) for sl in parts]
         return own_obs[key]
@@ -269,7 +271,10 @@ def _schedule(names, controllers, cases, observations, starts, config: CatchConf
                 release_freed_memory()
 
         # training throws only to the builds that read them (a copy is pickled with each task);
-        # checkpoint loads stay in the worker processes (ByName), the driver never loads torch
+        # checkpoint loads stay in the worker processes (ByName): the driver loads no model, it only imports torch
+        if any(n not in prebuilt and n != "oracle" and _loaded_by_name(n, kwargs.get("checkpoints") or {})
+               for n in names):
+            ex.preload(["oipp_learn.predictor"])  # torch, shared by the workers that load the models
         token = uuid.uuid4().hex
         no_data = {k: v for k, v in kwargs.items() if k not in ("train", "val")}
         refs = {"data": ex.put(kwargs), "none": ex.put({**no_data, "train": None, "val": None})}
@@ -392,6 +397,8 @@ def catch_benchmark(ds: Dataset, split: Split, groups: Mapping[str, Sequence[str
         Where the tasks run (a local pool or Ray, :func:`oipp_ctrl.parallel.open_executor`);
         results do not depend on it. Predictors named here are built by name in a worker: a
         name registered at run time must be known there too (or be passed in ``predictors``).
+        The observations they are given carry the filter's states without covariances
+        (``state_cov`` None: no predictor of this package reads them).
     throws_per_task : int
         Throws per prediction and per closed-loop task (:data:`THROWS_PER_TASK`; 0: one task per
         predictor and pair). Results depend on it only in the last bits of batch-dependent
@@ -409,7 +416,7 @@ def catch_benchmark(ds: Dataset, split: Split, groups: Mapping[str, Sequence[str
     cases, trajs, starts = catch_cases(ds, split, groups, config)
     if not cases:
         raise NoCatchCasesError("no usable test throws for catching")
-    observations = in_batches(observe_many, trajs, ekf)
+    observations = in_batches(observe_many, trajs, ekf, covariances=False)  # no predictor reads state_cov
     checkpoints = dict(checkpoints or {})
     predictors = dict(predictors or {})
     kwargs = {"train": None, "val": None, "checkpoints": checkpoints, "seed": seed, "ekf": ekf}

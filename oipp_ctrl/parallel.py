@@ -35,6 +35,9 @@ from __future__ import annotations
 
 import abc
 import contextlib
+import gc
+import importlib
+import multiprocessing
 import os
 import signal
 import sys
@@ -225,6 +228,10 @@ class Executor:
         """``obj`` itself (the object store of Ray is the only one)."""
         return obj
 
+    def preload(self, modules: Sequence[str]) -> None:
+        """Import ``modules`` where the workers can share them (a forking pool: in this process
+        before the workers fork); elsewhere nothing (a task imports what it needs)."""
+
     def map(self, fn: Callable, arglists: Sequence[Sequence], tasks: Sequence[Mapping] | None = None, *,
             desc: str = "tasks", progress: bool = True) -> list:
         """``[fn(*args) for args in arglists]`` as tasks, with a progress bar; results in input order."""
@@ -284,10 +291,28 @@ class ProcessExecutor(_Wrapped):
     def __init__(self, jobs: int) -> None:
         super().__init__()
         self.workers = int(jobs)
-        self._pool = ProcessPoolExecutor(self.workers, initializer=_pool_worker)
+        self._context = multiprocessing.get_context()  # the platform's default start method
+        self._pool = ProcessPoolExecutor(self.workers, mp_context=self._context, initializer=_pool_worker)
+        self._forked = False
+
+    def preload(self, modules: Sequence[str]) -> None:
+        """Import ``modules`` here before the workers fork, so that they share the pages (torch's
+        import alone is about 125 MB of private memory per process) instead of importing each."""
+        if not self._forked and self._context.get_start_method() == "fork":
+            for name in modules:
+                importlib.import_module(name)
 
     def _start(self, fn, args):
-        return self._pool.submit(_pool_task, fn, *args)
+        if self._forked:
+            return self._pool.submit(_pool_task, fn, *args)
+        # the first submit forks the workers: the objects of this process are frozen for it, so
+        # that the workers' garbage collector never writes to them (no copy of the pages they share)
+        gc.freeze()
+        try:
+            return self._pool.submit(_pool_task, fn, *args)
+        finally:
+            self._forked = True
+            gc.unfreeze()
 
     def close(self, error: bool = False) -> None:
         if error:  # do not wait for running tasks (a training can take minutes): stop the workers

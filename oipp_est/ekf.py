@@ -279,8 +279,9 @@ def run_filter(
     return FilterRun(**out)
 
 
-def _to_observation(t: np.ndarray, p: np.ndarray, name: str, run: FilterRun, config: EKFConfig) -> Observation:
-    states, cov = run.outputs()
+def _to_observation(t: np.ndarray, p: np.ndarray, name: str, run: FilterRun, config: EKFConfig,
+                    covariances: bool = True) -> Observation:
+    states, cov = run.outputs() if covariances else (run.states(), None)
     return Observation(t, p, states, cov, name, config)
 
 
@@ -290,14 +291,23 @@ def observe(traj: Trajectory, config: EKFConfig | None = None) -> Observation:
     return _to_observation(traj.t, traj.p, traj.object_name, run_filter(traj.t, traj.p, config), config)
 
 
-def observe_many(trajs: Sequence[Trajectory], config: EKFConfig | None = None) -> list[Observation]:
-    """:func:`observe` of many throws at once, vectorised over throws (equal to the online filter)."""
+def observe_many(trajs: Sequence[Trajectory], config: EKFConfig | None = None,
+                 covariances: bool = True) -> list[Observation]:
+    """:func:`observe` of many throws at once, vectorised over throws (equal to the online filter).
+
+    ``covariances=False`` leaves ``state_cov`` None (the same states; no predictor of this
+    package reads it, and it is 9 times the size of the states).
+    """
     trajs = list(trajs)
-    return refilter([Observation(tr.t, tr.p, np.empty((tr.n, 0)), None, tr.object_name) for tr in trajs], config)
+    return refilter([Observation(tr.t, tr.p, np.empty((tr.n, 0)), None, tr.object_name) for tr in trajs], config,
+                    covariances)
 
 
-def refilter(observations: Sequence[Observation], config: EKFConfig | None = None) -> list[Observation]:
-    """The same measurements ``t, p`` filtered again with ``config``, vectorised over throws."""
+def refilter(observations: Sequence[Observation], config: EKFConfig | None = None,
+             covariances: bool = True) -> list[Observation]:
+    """The same measurements ``t, p`` filtered again with ``config``, vectorised over throws
+    (``covariances`` as in :func:`observe_many`)."""
     config = config or EKFConfig()
     runs = run_batch([o.t for o in observations], [o.p for o in observations], config)
-    return [_to_observation(o.t, o.p, o.object_name, run, config) for o, run in zip(observations, runs, strict=True)]
+    return [_to_observation(o.t, o.p, o.object_name, run, config, covariances)
+            for o, run in zip(observations, runs, strict=True)]

@@ -415,6 +415,10 @@ class FilterRun:
         s, J = dyn.output_state(self.x)
         return s, J @ self.P @ np.swapaxes(J, -1, -2)
 
+    def states(self) -> np.ndarray:
+        """States s = [p, v, a] (N, 9), those of :meth:`outputs`."""
+        return dyn.output_state(self.x)[0]
+
 
 def check_inputs(t: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Time stamps (N,) s and measurements (N, 3) m of one throw as float arrays, or ``DataError``.

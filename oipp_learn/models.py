@@ -36,6 +36,10 @@ from oipp_learn.physics import AeroModel
 from oipp_learn.specs import ENCODERS, HEADS, MODEL_SPECS, ModelSpec  # noqa: F401 (re-exported)
 from oipp_learn.windows import Normalizer
 
+MIN_ROLLOUT_ROWS = 128
+"""Smallest batch a rollout with a plane shrinks to (smaller batches take another path in the
+matrix products, whose last bits differ: measured at 64 rows, not at 128 to 1024)."""
+
 
 class PositionalEncoding(nn.Module):
     """Sinusoidal positional encoding (Vaswani et al. 2017), added to ``(B, L, d)``."""
@@ -165,7 +169,10 @@ class ImpactNet(nn.Module):
 
         The future steps run the core LSTM's own weights through ``torch.lstm_cell`` (the same
         equations as ``nn.LSTM``, without its per-call overhead, which dominates a step-by-step
-        rollout on a CPU).
+        rollout on a CPU). With a plane, rows whose path has crossed it leave the batch
+        (:func:`_rows_to_keep`) and repeat their last state up to the end: the first crossing of
+        every row is the one of the full batch (to the bit above :data:`MIN_ROLLOUT_ROWS` rows),
+        at the cost of the steps each row needs.
         """
         weights = [
             tuple(getattr(self.core, f"{kind}_l{layer}") for kind in ("weight_ih", "weight_hh", "bias_ih", "bias_hh"))
@@ -174,21 +181,42 @@ class ImpactNet(nn.Module):
         hs, cs = list(state[0].unbind(0)), list(state[1].unbind(0))  # per layer (B, H)
         h = out[:, -1, :]  # (B, H): h_{t+1}
         z = self.decoder(h)  # (B, 9): s_hat_{t+1}, normalised
-        preds = [z]
-        below = torch.zeros(out.shape[0], dtype=torch.bool, device=out.device)
-        for _ in range(steps - 1):
+        batch = out.shape[0]
+        preds = z.new_empty(batch, steps, z.shape[1])  # (B, steps, 9)
+        preds[:, 0] = z
+        rows = torch.arange(batch)  # the query of each row still rolled out
+        last = torch.full((batch,), steps - 1)  # last step written per query
+        below = torch.zeros(batch, dtype=torch.bool, device=out.device)
+        crossed = torch.zeros_like(below)
+        height = torch.zeros_like(plane) if plane is not None else None  # path height, 0 at the last sample
+        done = 1
+        for i in range(1, steps):
             if plane is not None:
-                below |= self.denorm(z)[:, 2] <= plane
+                previous, height = height, self.denorm(z)[:, 2]
+                under = height <= plane
+                below |= under
                 if bool(below.all()):
                     break
+                # the first descending crossing, as :func:`oipp_learn.losses.plane_crossing` finds it
+                crossed |= (previous > plane) & under & (height < previous)
+                if i == 1:
+                    crossed |= (previous <= plane) & (height < previous)
+                keep = _rows_to_keep(crossed)
+                if keep is not None:  # fewer rows from here on; the others keep their last state
+                    last[rows[~keep]] = i - 1
+                    rows, h, z, plane, below, crossed = (x[keep] for x in (rows, h, z, plane, below, crossed))
+                    height = height[keep]
+                    hs, cs = [x[keep] for x in hs], [x[keep] for x in cs]
             inp = self.encoder(z[:, None, :])[:, 0] if self.spec.head == "nae" else h  # (B, H)
             for layer, w in enumerate(weights):
                 hs[layer], cs[layer] = torch.lstm_cell(inp, (hs[layer], cs[layer]), *w)
                 inp = hs[layer]
             h = inp
             z = self.decoder(h)
-            preds.append(z)
-        return self.denorm(torch.stack(preds, dim=1))  # (B, steps', 9)
+            preds[rows, i] = z
+            done = i + 1
+        at = torch.minimum(torch.arange(done)[None, :], last[:, None])  # (B, steps'): held after a row left
+        return self.denorm(torch.gather(preds[:, :done], 1, at[..., None].expand(-1, -1, preds.shape[2])))
 
     def _physics_rollout(self, hist: torch.Tensor, steps: int, plane: torch.Tensor | None) -> torch.Tensor:
         """Drag-plus-lift rollout with the learned residual (semi-implicit Euler, step DT)."""
@@ -225,3 +253,20 @@ def build_model(name: str, normalizer: Normalizer, spec: ModelSpec | None = None
             raise ValueError(f"unknown model {name!r}; known: {sorted(MODEL_SPECS)}")
         spec = MODEL_SPECS[name]
     return ImpactNet(spec, normalizer)
+
+
+def _rows_to_keep(crossed: torch.Tensor) -> torch.Tensor | None:
+    """Rows of a rollout batch to go on with once many have crossed their plane, or None (all).
+
+    The batch shrinks when at most three quarters of its rows have not crossed yet, to those
+    rows, topped up with crossed ones up to :data:`MIN_ROLLOUT_ROWS` (the later steps of a
+    crossed row do not change its first crossing). Rows are independent, and above that size
+    the matrix products give each row the same bits whatever the batch.
+    """
+    size, going = crossed.numel(), int((~crossed).sum())
+    if size <= MIN_ROLLOUT_ROWS or 4 * going > 3 * size:
+        return None
+    keep = ~crossed
+    if going < MIN_ROLLOUT_ROWS:
+        keep |= crossed & (torch.cumsum(crossed, 0) <= MIN_ROLLOUT_ROWS - going)
+    return keep

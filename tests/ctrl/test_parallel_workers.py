@@ -1,9 +1,11 @@
 """Pool workers: one math thread each, also in the libraries loaded before the fork; freed heap
-handed back after a task that grew them."""
+handed back after a task that grew them; forked from frozen objects, with the preloaded modules."""
 
 from __future__ import annotations
 
+import gc
 import os
+import sys
 
 import pytest
 
@@ -48,3 +50,22 @@ def test_a_task_in_the_pool_still_raises_its_own_error():
         fut = ex.submit(int, "x", task={"what": "bad"})
         with pytest.raises(parallel.TaskError, match=r"task int\(what=bad\) failed: ValueError"):
             fut.result()
+
+
+def _frozen_and_loaded(module: str) -> tuple[int, bool]:
+    return gc.get_freeze_count(), module in sys.modules
+
+
+def test_workers_fork_from_frozen_objects_with_the_preloaded_modules(monkeypatch):
+    monkeypatch.delitem(sys.modules, "colorsys", raising=False)
+    monkeypatch.delitem(sys.modules, "tabnanny", raising=False)
+    with parallel.open_executor(2) as ex:
+        if ex._context.get_start_method() != "fork":
+            pytest.skip("the workers do not fork from this process here")
+        ex.preload(["colorsys"])
+        assert "colorsys" in sys.modules
+        frozen, loaded = ex.submit(_frozen_and_loaded, "colorsys").result()
+        assert frozen > 0 and loaded  # the worker's collector leaves the parent's objects alone
+        assert gc.get_freeze_count() == 0  # the parent collects its objects again after the fork
+        ex.preload(["tabnanny"])
+        assert "tabnanny" not in sys.modules  # too late: the workers exist

@@ -9,7 +9,7 @@ import pytest
 from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import KalmanFilter
 
-from oipp_est.ekf import EKFConfig, observe, observe_many, run_filter
+from oipp_est.ekf import EKFConfig, observe, observe_many, refilter, run_filter
 from oipp_est.ekf_batch import run_filter_batch
 from oipp_est.types import DT, GRAVITY, DataError, Trajectory
 from tests.synth import drag_throw
@@ -98,6 +98,17 @@ def test_observe_is_causal_and_shapes(rng):
     assert np.allclose(many[0].states, full.states, atol=1e-9)
     cov = full.state_cov[-1]
     assert np.allclose(cov, cov.T) and np.linalg.eigvalsh(cov).min() > -1e-12
+
+
+def test_observations_without_covariances_have_the_same_states(rng):
+    trajs = [Trajectory(*drag_throw(0.2, n, scheme="taylor").noisy(0.002, rng), "obj", i)
+             for i, n in enumerate((90, 60))]
+    full, light = observe_many(trajs), observe_many(trajs, covariances=False)
+    again = refilter(light, EKFConfig(pos_std=0.004), covariances=False)
+    for a, b, c in zip(full, light, again, strict=True):
+        assert b.state_cov is None and c.state_cov is None and a.state_cov.shape == (a.t.size, 9, 9)
+        assert np.array_equal(a.states, b.states)
+        assert not np.array_equal(c.states, b.states) and c.filter_config == EKFConfig(pos_std=0.004)
 
 
 def test_estimates_converge_on_a_drag_throw(rng):

@@ -7,6 +7,7 @@ import pytest
 import torch
 
 from oipp_est.types import DT, GRAVITY
+from oipp_learn.losses import plane_crossing
 from oipp_learn.models import MODEL_SPECS, ModelSpec, build_model
 from oipp_learn.physics import AeroModel
 from oipp_learn.windows import Normalizer
@@ -57,6 +58,44 @@ def test_rollout_stops_once_every_path_is_below_the_plane():
     h = history()
     assert model.rollout(h, 50, plane=torch.full((B,), 1e6)).shape[1] == 1
     assert model.rollout(h, 50, plane=torch.full((B,), -1e6)).shape[1] == 50
+
+
+@pytest.mark.parametrize("name", ["nae", "oipp-nae"])
+def test_rollout_with_a_plane_drops_crossed_rows_and_keeps_every_crossing(name):
+    """Rows leave the batch once their path has crossed its plane (each at another step) and
+    repeat their last state; every row's crossing is the one of the full-batch rollout."""
+    torch.manual_seed(1)
+    model = build_model(name, unit_normalizer())
+    batch, steps = 600, 40
+    g = torch.Generator().manual_seed(2)
+    h = torch.randn(batch, L, 9, generator=g)
+    h[:, :, :3] -= h[:, -1:, :3].clone()
+    rows = torch.arange(batch)
+    with torch.no_grad():
+        ref = model.rollout(h, steps)  # no plane: every row runs every step
+        height = torch.cat([torch.zeros(batch, 1), ref[..., 2]], dim=1)  # 0: the last sample
+        k = torch.randint(1, steps - 5, (batch,), generator=g)
+        plane = 0.5 * (height[rows, k - 1] + height[rows, k])  # a crossing at step k where it descends
+        out = model.rollout(h, steps, plane=plane)
+
+    def crossing(path):
+        return plane_crossing(torch.cat([torch.zeros(batch, 1, 3), path[..., :3]], dim=1), plane)
+
+    point, at, found = crossing(out)
+    point_ref, at_ref, found_ref = crossing(ref[:, : out.shape[1]])  # the full batch up to the same step
+    assert found.sum() > batch // 2 and torch.equal(found, found_ref)
+    torch.testing.assert_close(point, point_ref, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(at, at_ref, atol=1e-4, rtol=0)
+    for b in range(batch):
+        j = int(torch.ceil(at_ref[b]))
+        torch.testing.assert_close(out[b, :j], ref[b, :j], atol=1e-5, rtol=1e-5)
+        # the full batch's states up to the step the row left, then that state held
+        same = torch.isclose(out[b], ref[b, : out.shape[1]], atol=1e-5, rtol=1e-5).all(dim=1)
+        left = int(same.to(torch.int8).argmin()) if not same.all() else out.shape[1]
+        assert same[:left].all() and (out[b, left:] == out[b, left - 1]).all()
+    held = (out[:, -1] == out[:, -2]).all(dim=1) & (ref[:, out.shape[1] - 1] != ref[:, out.shape[1] - 2]).any(dim=1)
+    assert held.sum() > batch // 2  # most rows left the batch before its end
+    assert not held[~found].any()  # a row that has not crossed is never dropped
 
 
 def test_transformer_encoder_is_causal():
