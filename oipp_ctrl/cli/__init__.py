@@ -67,6 +67,7 @@ USAGE_ERRORS = (
     "oipp_ctrl.registry.UnknownPredictorError",
     "oipp_ctrl.registry.UnknownControllerError",
     "oipp_ctrl.runtime.transport.TransportError",
+    "oipp_ctrl.runtime.realtime.RealtimeError",
     "oipp_ctrl.parallel.ExecutorError",
 )
 """The project's own exceptions for a bad flag value, by ``module.Class``: exit :data:`EXIT_USAGE_ERROR`

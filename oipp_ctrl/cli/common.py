@@ -43,6 +43,14 @@ def positive_float(text: str) -> float:
     return value
 
 
+def rt_priority(text: str) -> int:
+    """An argparse type: a SCHED_FIFO priority, an integer in 1..99."""
+    value = int(text)
+    if not 1 <= value <= 99:
+        raise argparse.ArgumentTypeError(f"expected a real-time priority in 1..99, got {text!r}")
+    return value
+
+
 def count(text: str) -> int:
     """An argparse type: an integer >= 0."""
     value = int(text)

@@ -29,7 +29,7 @@ from oipp_ctrl.cli.catcher_args import (
     svr_training,
     transport_config,
 )
-from oipp_ctrl.cli.common import positive_float
+from oipp_ctrl.cli.common import positive_float, rt_priority
 from oipp_est.data.formats import ekf_config, plane_height
 from oipp_est.outputs import write_json
 
@@ -52,6 +52,11 @@ def register(subparsers) -> None:
     p.add_argument("--connect", action="store_true", help="use a catcher already serving instead of starting one")
     p.add_argument("--serve-cpu", type=int, default=None,
                    help="pin the catcher it starts to this CPU core (default: not pinned)")
+    p.add_argument("--serve-priority", type=rt_priority, default=None,
+                   help="real-time priority of the catcher it starts (serve's --priority) (default: none)")
+    p.add_argument("--priority", type=rt_priority, default=None,
+                   help="run the replay itself (the simulated motion capture and base) under SCHED_FIFO at this "
+                        "priority with locked memory (default: the normal time-sharing priority)")
     p.add_argument("--json", default="out/replay.json", help="result file (default: %(default)s)")
     p.set_defaults(func=run_replay)
 
@@ -68,6 +73,8 @@ def _serve_argv(args, stats: Path) -> list[str]:
         argv.append("--network")
     if args.serve_cpu is not None:
         argv += ["--cpu", str(args.serve_cpu)]
+    if args.serve_priority is not None:
+        argv += ["--priority", str(args.serve_priority)]
     if args.frame_timeout is not None:
         argv += ["--frame-timeout", str(args.frame_timeout)]
     return argv
@@ -118,6 +125,7 @@ def run_replay(args) -> int:
     """The ``replay`` command."""
     from oipp_ctrl.catching import prepare_case
     from oipp_ctrl.protocol import catch_config, load_protocol, robot_config
+    from oipp_ctrl.runtime.realtime import realtime_scheduling
     from oipp_ctrl.runtime.replay import Faults, back_to_back, replay
     from oipp_ctrl.runtime.transport import open_source
 
@@ -147,7 +155,7 @@ def run_replay(args) -> int:
             server.kill()
             raise SystemExit(f"replay: the catcher did not start (said {line!r})")
     try:
-        with open_source(transport_config(args)) as endpoint:
+        with realtime_scheduling(args.priority), open_source(transport_config(args)) as endpoint:
             t0 = time.perf_counter()
             runs = replay(endpoint, trajs, cases, starts, robot, rate=args.rate, faults=faults, seed=args.seed)
             wall = time.perf_counter() - t0

@@ -7,11 +7,10 @@ Example::
 
 from __future__ import annotations
 
-import os
 import signal
 
 from oipp_ctrl.cli.catcher_args import add_catcher_flags, add_transport_flags, build_catcher, transport_config
-from oipp_ctrl.cli.common import positive_float
+from oipp_ctrl.cli.common import positive_float, rt_priority
 from oipp_est.outputs import write_json
 
 
@@ -29,18 +28,21 @@ def register(subparsers) -> None:
     p.add_argument("--idle-exit", type=float, default=None, help="stop after this many seconds without a message")
     p.add_argument("--stats", default=None, help="write the run's statistics (JSON) here on exit")
     p.add_argument("--cpu", type=int, default=None, help="pin the catcher to this CPU core (default: not pinned)")
+    p.add_argument("--priority", type=rt_priority, default=None,
+                   help="run under SCHED_FIFO at this real-time priority (1-99) with locked memory, as a robot's "
+                        "control process does; needs the right to (default: the normal time-sharing priority)")
     p.set_defaults(func=run_serve)
 
 
 def run_serve(args) -> int:
     """The ``serve`` command."""
+    from oipp_ctrl.runtime.realtime import make_realtime
     from oipp_ctrl.runtime.serve import serve
     from oipp_ctrl.runtime.transport import open_catcher
 
-    if args.cpu is not None:
-        os.sched_setaffinity(0, {args.cpu})  # a core of its own: no migration, no sharing with the source
     catcher = build_catcher(args)
     catcher.warm_up()
+    make_realtime(args.priority, args.cpu)  # after the warm-up: its memory is locked as the ticks will use it
     stopping = []
     signal.signal(signal.SIGTERM, lambda *_: stopping.append(True))
     with open_catcher(transport_config(args)) as endpoint:

@@ -21,8 +21,13 @@ commanded as missing in a clean replay of 100 throws, 565 of them arriving later
 r = 0.10 fell to 0.40 from 0.46). Ask for it on a robot computer whose catcher has a core.
 
 Python's garbage collector is off while it serves and runs only after ``IDLE_COLLECT`` s
-without a message. It runs until ``stop()`` returns True, a ``duration`` has passed or
-nothing arrived for ``idle_exit`` s, and returns its statistics.
+without a message, over the objects made since the start only (the catcher, its models and the
+imports are frozen out of it: a full collection of a catcher process takes 35-50 ms, one after
+the freeze a fraction of a millisecond), so that a sample that comes during a collection (a
+recording's timing glitch is a pause within a throw) waits little. It runs until ``stop()``
+returns True, a ``duration`` has passed or nothing arrived for ``idle_exit`` s, and returns its
+statistics. ``oipp serve --priority N`` runs it under real-time scheduling
+(:mod:`oipp_ctrl.runtime.realtime`).
 """
 
 from __future__ import annotations
@@ -75,9 +80,11 @@ def serve(catcher: Catcher, endpoint: CatcherEndpoint, *, measured_base: bool = 
     stats = ServeStats()
     gc_was_enabled = gc.isenabled()
     gc.disable()  # a collection can take tens of ms: collect only while idle (between throws)
+    gc.freeze()  # and never over what exists now (the catcher, its models, the imports): ~0.1 ms, not ~40
     try:
         return _loop(catcher, endpoint, stats, measured_base, base_wait, frame_timeout, duration, idle_exit, stop)
     finally:
+        gc.unfreeze()
         if gc_was_enabled:
             gc.enable()
 

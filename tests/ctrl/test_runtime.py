@@ -375,6 +375,35 @@ class ScheduledEndpoint:
         pass
 
 
+class CollectorWatch(ScheduledEndpoint):
+    """Records, at every poll, whether the collector runs and how many objects are frozen out of it."""
+
+    def __init__(self, samples) -> None:
+        super().__init__(samples)
+        self.seen = []
+
+    def poll(self, timeout):
+        import gc
+
+        self.seen.append((gc.isenabled(), gc.get_freeze_count()))
+        return super().poll(timeout)
+
+
+def test_serve_keeps_the_collector_off_the_objects_it_started_with(sim_throws):
+    import gc
+
+    from oipp_ctrl.runtime.serve import serve
+
+    traj = sim_throws[0]
+    catcher = Catcher.from_names("newton", "pid", "quadruped", ekf=EKFConfig.preset("sim"))
+    catcher.reset(base_position=traj.p[-1, :2])
+    endpoint = CollectorWatch([(traj.t[k], traj.p[k]) for k in range(20)])
+    before = gc.isenabled(), gc.get_freeze_count()
+    serve(catcher, endpoint, measured_base=False, idle_exit=0.2)
+    assert all(not enabled and frozen > 1000 for enabled, frozen in endpoint.seen)
+    assert (gc.isenabled(), gc.get_freeze_count()) == before  # as it was, after
+
+
 @pytest.mark.parametrize("watchdog", [True, False])
 def test_serve_watchdog_commands_the_frames_that_did_not_come(sim_throws, watchdog):
     """Frames 40 and 41 never arrive: with the watchdog each gets a command stamped one period

@@ -1,0 +1,65 @@
+"""Real-time scheduling of a catcher process: taken and given back, or a clear error."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+
+import pytest
+
+from oipp_ctrl.cli import main
+from oipp_ctrl.runtime import realtime
+from oipp_ctrl.runtime.realtime import RealtimeError, make_realtime
+
+CHILD = """
+import os
+from oipp_ctrl.runtime.realtime import RealtimeError, realtime_scheduling
+before = os.sched_getscheduler(0)
+try:
+    with realtime_scheduling(10, cpu=0):
+        inside = os.sched_getscheduler(0), os.sched_getparam(0).sched_priority, os.sched_getaffinity(0)
+        locked = [line for line in open("/proc/self/status") if line.startswith("VmLck")][0].split()[1]
+except RealtimeError as exc:
+    print("refused", exc)
+else:
+    print(inside[0] == os.SCHED_FIFO, inside[1], sorted(inside[2]), int(locked) > 0,
+          os.sched_getscheduler(0) == before, len(os.sched_getaffinity(0)) == os.cpu_count())
+"""
+
+
+def test_a_process_runs_fifo_with_locked_memory_inside_the_block_and_as_before_after():
+    """In a child process (the test process keeps its scheduling): where the rights are missing
+    the block is refused with the error that says which."""
+    out = subprocess.run([sys.executable, "-c", CHILD], capture_output=True, text=True, check=True).stdout.split()
+    if out[0] == "refused":
+        assert "CAP_SYS_NICE" in " ".join(out) or "CAP_IPC_LOCK" in " ".join(out)
+    else:
+        assert out == ["True", "10", "[0]", "True", "True", "True"]
+
+
+def test_nothing_asked_changes_nothing():
+    before = os.sched_getscheduler(0), os.sched_getaffinity(0)
+    make_realtime(None, None)
+    assert (os.sched_getscheduler(0), os.sched_getaffinity(0)) == before
+
+
+def test_missing_rights_and_bad_values_are_refused_with_the_reason(monkeypatch):
+    def denied(*_):
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(realtime.os, "sched_setscheduler", denied)
+    with pytest.raises(RealtimeError, match=r"SCHED_FIFO at priority 20 \(needs root, CAP_SYS_NICE"):
+        make_realtime(20)
+    with pytest.raises(RealtimeError, match="priority 100 outside 1..99"):
+        make_realtime(100)
+    with pytest.raises(RealtimeError, match="cannot pin the process to core 4096"):
+        make_realtime(None, cpu=4096)
+
+
+@pytest.mark.parametrize("argv", [["serve", "--priority", "0"], ["replay", "--serve-priority", "100"]])
+def test_a_priority_outside_the_range_is_a_usage_error(argv, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2
+    assert "expected a real-time priority in 1..99" in capsys.readouterr().err
