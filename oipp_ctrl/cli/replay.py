@@ -56,7 +56,7 @@ def register(subparsers) -> None:
                    help="real-time priority of the catcher it starts (serve's --priority) (default: none)")
     p.add_argument("--priority", type=rt_priority, default=None,
                    help="run the replay itself (the simulated motion capture and base) under SCHED_FIFO at this "
-                        "priority with locked memory (default: the normal time-sharing priority)")
+                        "priority (default: the normal time-sharing priority)")
     p.add_argument("--json", default="out/replay.json", help="result file (default: %(default)s)")
     p.set_defaults(func=run_replay)
 

@@ -29,8 +29,8 @@ def register(subparsers) -> None:
     p.add_argument("--stats", default=None, help="write the run's statistics (JSON) here on exit")
     p.add_argument("--cpu", type=int, default=None, help="pin the catcher to this CPU core (default: not pinned)")
     p.add_argument("--priority", type=rt_priority, default=None,
-                   help="run under SCHED_FIFO at this real-time priority (1-99) with locked memory, as a robot's "
-                        "control process does; needs the right to (default: the normal time-sharing priority)")
+                   help="run under SCHED_FIFO at this real-time priority (1-99), as a robot's control "
+                        "process does; needs the right to (default: the normal time-sharing priority)")
     p.set_defaults(func=run_serve)
 
 
@@ -42,7 +42,7 @@ def run_serve(args) -> int:
 
     catcher = build_catcher(args)
     catcher.warm_up()
-    make_realtime(args.priority, args.cpu)  # after the warm-up: its memory is locked as the ticks will use it
+    make_realtime(args.priority, args.cpu)
     stopping = []
     signal.signal(signal.SIGTERM, lambda *_: stopping.append(True))
     with open_catcher(transport_config(args)) as endpoint:

@@ -19,23 +19,22 @@ before = os.sched_getscheduler(0)
 try:
     with realtime_scheduling(10, cpu=0):
         inside = os.sched_getscheduler(0), os.sched_getparam(0).sched_priority, os.sched_getaffinity(0)
-        locked = [line for line in open("/proc/self/status") if line.startswith("VmLck")][0].split()[1]
 except RealtimeError as exc:
     print("refused", exc)
 else:
-    print(inside[0] == os.SCHED_FIFO, inside[1], sorted(inside[2]), int(locked) > 0,
+    print(inside[0] == os.SCHED_FIFO, inside[1], sorted(inside[2]),
           os.sched_getscheduler(0) == before, len(os.sched_getaffinity(0)) == os.cpu_count())
 """
 
 
-def test_a_process_runs_fifo_with_locked_memory_inside_the_block_and_as_before_after():
+def test_a_process_runs_fifo_on_its_core_inside_the_block_and_as_before_after():
     """In a child process (the test process keeps its scheduling): where the rights are missing
     the block is refused with the error that says which."""
     out = subprocess.run([sys.executable, "-c", CHILD], capture_output=True, text=True, check=True).stdout.split()
     if out[0] == "refused":
-        assert "CAP_SYS_NICE" in " ".join(out) or "CAP_IPC_LOCK" in " ".join(out)
+        assert "CAP_SYS_NICE" in " ".join(out)
     else:
-        assert out == ["True", "10", "[0]", "True", "True", "True"]
+        assert out == ["True", "10", "[0]", "True", "True"]
 
 
 def test_nothing_asked_changes_nothing():
