@@ -22,6 +22,7 @@ import contextlib
 import os
 from collections.abc import Iterator
 
+
 class RealtimeError(RuntimeError):
     """The process may not take the real-time scheduling it was asked for."""
 
