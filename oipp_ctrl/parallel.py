@@ -296,8 +296,8 @@ class ProcessExecutor(_Wrapped):
         self._forked = False
 
     def preload(self, modules: Sequence[str]) -> None:
-        """Import ``modules`` here before the workers fork, so that they share the pages (torch's
-        import alone is about 125 MB of private memory per process) instead of importing each."""
+        """Import ``modules`` here before the workers fork, so that they share the pages (importing
+        torch makes about 125 MB of private memory in a process) instead of importing each."""
         if not self._forked and self._context.get_start_method() == "fork":
             for name in modules:
                 importlib.import_module(name)

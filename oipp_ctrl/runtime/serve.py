@@ -18,7 +18,8 @@ default: on a loaded machine a sample that is merely late (its sender or this pr
 descheduled) is then taken for missing, and arrives as a ``late_sample`` that is ignored
 (measured at real time with two other busy processes on this 2-core machine: 571 frames
 commanded as missing in a clean replay of 100 throws, 565 of them arriving later; success at
-r = 0.10 fell to 0.40 from 0.46). Ask for it on a robot computer whose catcher has a core.
+r = 0.10 fell to 0.40 from 0.46). Ask for it with real-time scheduling (``oipp serve --priority``):
+there a clean replay of the same 100 throws had 4 such samples and the offline loop's outcomes.
 
 Python's garbage collector is off while it serves and runs only after ``IDLE_COLLECT`` s
 without a message, over the objects made since the start only (the catcher, its models and the
