@@ -272,8 +272,9 @@ def _schedule(names, controllers, cases, observations, starts, config: CatchConf
 
         # training throws only to the builds that read them (a copy is pickled with each task);
         # checkpoint loads stay in the worker processes (ByName): the driver loads no model, it only imports torch
-        if any(n not in prebuilt and n != "oracle" and _loaded_by_name(n, kwargs.get("checkpoints") or {})
-               for n in names):
+        loaded = {n for n in names if n not in prebuilt and n != "oracle"
+                  and _loaded_by_name(n, kwargs.get("checkpoints") or {})}
+        if loaded:
             ex.preload(["oipp_learn.predictor"])  # torch, shared by the workers that load the models
         token = uuid.uuid4().hex
         no_data = {k: v for k, v in kwargs.items() if k not in ("train", "val")}
@@ -285,11 +286,10 @@ def _schedule(names, controllers, cases, observations, starts, config: CatchConf
             elif name == "oracle":
                 ready(name, None, None)
             else:
-                loaded = _loaded_by_name(name, kwargs.get("checkpoints") or {})
-                data = "none" if loaded or name in _NO_TRAINING_DATA else "data"
+                data = "none" if name in loaded or name in _NO_TRAINING_DATA else "data"
                 if data == "data":
                     reading.add(name)
-                pipe.submit(build_predictor, name, refs[data], token if loaded else None,
+                pipe.submit(build_predictor, name, refs[data], token if name in loaded else None,
                             task={"predictor": name, "build": "by name"}, then=built(name))
         if not reading:
             let_go()

@@ -204,8 +204,8 @@ class ImpactNet(nn.Module):
                 keep = _rows_to_keep(crossed)
                 if keep is not None:  # fewer rows from here on; the others keep their last state
                     last[rows[~keep]] = i - 1
-                    rows, h, z, plane, below, crossed = (x[keep] for x in (rows, h, z, plane, below, crossed))
-                    height = height[keep]
+                    kept = (x[keep] for x in (rows, h, z, plane, height, below, crossed))
+                    rows, h, z, plane, height, below, crossed = kept
                     hs, cs = [x[keep] for x in hs], [x[keep] for x in cs]
             inp = self.encoder(z[:, None, :])[:, 0] if self.spec.head == "nae" else h  # (B, H)
             for layer, w in enumerate(weights):
