@@ -15,7 +15,7 @@ through this process; the training throws go only to the builds that read them (
 and are let go of when those are done; observations that a predictor re-filters with its own
 filter (the learned models) are re-filtered here once per filter, not in each of its tasks; the
 SVR of the built-in simulated dataset is read from its shipped fit (:func:`know_shipped_fits`).
-Filters run over batches of :data:`FILTER_BATCH` throws (memory).
+Observations carry no covariances (no predictor reads them).
 """
 
 from __future__ import annotations
@@ -166,19 +166,6 @@ def _merge_outputs(parts: Sequence[dict]) -> dict:
             "seconds": sum(part["seconds"] for part in parts)}
 
 
-FILTER_BATCH = 64
-"""Throws filtered together: the batch filter keeps every sample's covariances of the batch, padded to
-its longest throw (the 550 test throws of the main job at once peaked at about 330 MB)."""
-
-
-def in_batches(filter_many, items: Sequence, config, **kwargs) -> list:
-    """``filter_many(items, config, **kwargs)`` (``observe_many`` / ``refilter``) over batches of
-    :data:`FILTER_BATCH` items: the filter runs per throw, so the result is the same to the bit."""
-    items = list(items)
-    return [o for lo in range(0, len(items), FILTER_BATCH)
-            for o in filter_many(items[lo : lo + FILTER_BATCH], config, **kwargs)]
-
-
 _NO_TRAINING_DATA = frozenset({"newton", "ekf-physics"})
 """Built-in predictors whose builders read no training throws (the SVR's fit does)."""
 
@@ -222,7 +209,7 @@ def _schedule(names, controllers, cases, observations, starts, config: CatchConf
         key = repr(cfg)
         if key not in own_obs:
             own = list(observations)
-            redone = in_batches(refilter, [observations[i] for i in foreign], cfg, covariances=False)
+            redone = refilter([observations[i] for i in foreign], cfg, covariances=False)
             for i, o in zip(foreign, redone, strict=True):
                 own[i] = o
             own_obs[key] = [ex.put(own[sl]) for sl in parts]
@@ -416,7 +403,7 @@ def catch_benchmark(ds: Dataset, split: Split, groups: Mapping[str, Sequence[str
     cases, trajs, starts = catch_cases(ds, split, groups, config)
     if not cases:
         raise NoCatchCasesError("no usable test throws for catching")
-    observations = in_batches(observe_many, trajs, ekf, covariances=False)  # no predictor reads state_cov
+    observations = observe_many(trajs, ekf, covariances=False)  # no predictor reads state_cov
     checkpoints = dict(checkpoints or {})
     predictors = dict(predictors or {})
     kwargs = {"train": None, "val": None, "checkpoints": checkpoints, "seed": seed, "ekf": ekf}

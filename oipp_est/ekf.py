@@ -303,11 +303,22 @@ def observe_many(trajs: Sequence[Trajectory], config: EKFConfig | None = None,
                     covariances)
 
 
+FILTER_BATCH = 64
+"""Throws filtered together by :func:`refilter` (and :func:`observe_many`): the batch filter keeps
+every sample's covariances of its batch, padded to its longest throw (1,300 throws at once peaked
+at 1 GB). The filter runs per throw, so the states do not depend on the batch."""
+
+
 def refilter(observations: Sequence[Observation], config: EKFConfig | None = None,
              covariances: bool = True) -> list[Observation]:
-    """The same measurements ``t, p`` filtered again with ``config``, vectorised over throws
-    (``covariances`` as in :func:`observe_many`)."""
+    """The same measurements ``t, p`` filtered again with ``config``, vectorised over throws in
+    batches of :data:`FILTER_BATCH` (``covariances`` as in :func:`observe_many`)."""
     config = config or EKFConfig()
-    runs = run_batch([o.t for o in observations], [o.p for o in observations], config)
-    return [_to_observation(o.t, o.p, o.object_name, run, config, covariances)
-            for o, run in zip(observations, runs, strict=True)]
+    observations = list(observations)
+    out = []
+    for lo in range(0, len(observations), FILTER_BATCH):
+        part = observations[lo : lo + FILTER_BATCH]
+        runs = run_batch([o.t for o in part], [o.p for o in part], config)
+        out += [_to_observation(o.t, o.p, o.object_name, run, config, covariances)
+                for o, run in zip(part, runs, strict=True)]
+    return out

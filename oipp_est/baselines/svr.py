@@ -144,17 +144,9 @@ def _usable(ds: Dataset, config: SVRConfig) -> list:
     return trajs
 
 
-FILTER_BATCH = 64
-"""Training throws filtered together (the batch filter keeps every sample's covariances of the
-batch, padded to its longest throw: 1,300 throws at once peaked at 1 GB). The filter runs per
-throw, so the states do not depend on the batch."""
-
-
 def _samples_of(trajs, config: SVRConfig, ekf: EKFConfig | None) -> tuple[list[np.ndarray], list[np.ndarray]]:
     xs, ys = [], []
-    observed = [o for lo in range(0, len(trajs), FILTER_BATCH)
-                for o in observe_many(trajs[lo : lo + FILTER_BATCH], ekf)]
-    for tr, obs in zip(trajs, observed, strict=True):
+    for tr, obs in zip(trajs, observe_many(trajs, ekf, covariances=False), strict=True):
         dt = float(np.median(np.diff(tr.t)))
         xs.append(obs.states[:, :6])
         ys.append(savgol_filter(tr.p, config.savgol_window, config.savgol_order, deriv=2, delta=dt, axis=0))

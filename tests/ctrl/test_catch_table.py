@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from oipp_ctrl import catch_table
-from oipp_ctrl.catch_table import ByName, build_predictor, catch_benchmark, in_batches
+from oipp_ctrl.catch_table import ByName, build_predictor, catch_benchmark
 from oipp_ctrl.catching import CatchConfig
 from oipp_ctrl.protocol import load_protocol, robot_config
 from oipp_est.data.split import make_split
@@ -101,15 +101,6 @@ def test_training_throws_go_only_to_the_builds_that_read_them(monkeypatch):
     _benchmark(["newton", "svr", "my-fit"])
     assert got["newton"] is None
     assert len(got["svr"]) > 0 and got["my-fit"] is got["svr"]
-
-
-def test_filtering_in_batches_is_filtering_all_at_once(monkeypatch):
-    trajs = list(_throws(4))
-    assert len({tr.n for tr in trajs}) > 1
-    monkeypatch.setattr(catch_table, "FILTER_BATCH", 3)
-    cfg = EKFConfig(pos_std=0.002)
-    for a, b in zip(in_batches(observe_many, trajs, cfg), observe_many(trajs, cfg), strict=True):
-        assert np.array_equal(a.states, b.states) and np.array_equal(a.state_cov, b.state_cov)
 
 
 @pytest.mark.slow

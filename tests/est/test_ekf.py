@@ -9,6 +9,7 @@ import pytest
 from filterpy.common import Q_discrete_white_noise
 from filterpy.kalman import KalmanFilter
 
+from oipp_est import ekf
 from oipp_est.ekf import EKFConfig, observe, observe_many, refilter, run_filter
 from oipp_est.ekf_batch import run_filter_batch
 from oipp_est.types import DT, GRAVITY, DataError, Trajectory
@@ -109,6 +110,16 @@ def test_observations_without_covariances_have_the_same_states(rng):
         assert b.state_cov is None and c.state_cov is None and a.state_cov.shape == (a.t.size, 9, 9)
         assert np.array_equal(a.states, b.states)
         assert not np.array_equal(c.states, b.states) and c.filter_config == EKFConfig(pos_std=0.004)
+
+
+def test_filtering_in_batches_is_filtering_all_at_once(rng, monkeypatch):
+    trajs = [Trajectory(*drag_throw(0.2, n, scheme="taylor").noisy(0.002, rng), "obj", i)
+             for i, n in enumerate((90, 60, 75, 40))]
+    cfg = EKFConfig(pos_std=0.002)
+    whole = observe_many(trajs, cfg)
+    monkeypatch.setattr(ekf, "FILTER_BATCH", 3)
+    for a, b in zip(observe_many(trajs, cfg), whole, strict=True):
+        assert np.array_equal(a.states, b.states) and np.array_equal(a.state_cov, b.state_cov)
 
 
 def test_estimates_converge_on_a_drag_throw(rng):
