@@ -524,3 +524,13 @@ def test_a_trial_after_others_is_solved_as_by_a_fresh_controller(robot):
     start, target = rng.uniform(-1, 1, 2), rng.uniform(-1, 1, 2)
     np.testing.assert_array_equal(approach(used, start, target, 0.7),
                                   approach(MPCController(MPCConfig(), robot), start, target, 0.7))
+
+
+def test_the_protocols_mpc_horizons():
+    # the paper protocol plans 0.40 s ahead, the quadruped 0.73 s (it must see its braking)
+    from oipp_ctrl.protocol import load_protocol
+    from oipp_ctrl.registry import make_controller
+
+    ends = {name: make_controller("mpc", RobotConfig(), load_protocol(name)).node_times[-1]
+            for name in ("paper", "quadruped")}
+    assert ends == pytest.approx({"paper": 48 / 120, "quadruped": 88 / 120})

@@ -307,6 +307,10 @@ def test_the_packaged_tuning_sweeps_load():
     ekf = load_sweep("tune_ekf")
     assert ekf.settings.score == "ie" and [p.section for p in ekf.parameters] == ["ekf", "ekf"]
     assert len(ekf.points()) == 25
+    horizon = load_sweep("mpc_horizon")
+    assert [p.name for p in horizon.parameters] == ["mpc.coarse_stages"]
+    assert [pt["mpc"]["coarse_stages"] for pt in horizon.points()] == [0, 2, 4, 8, 12, 16]
+    assert (horizon.settings.protocol, horizon.settings.controller, horizon.settings.split) == ("paper", "mpc", "train")
 
 
 def test_train_needs_a_path_per_run(tmp_path, capsys, monkeypatch):

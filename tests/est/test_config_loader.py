@@ -199,7 +199,7 @@ def test_every_shipped_toml_is_packaged_and_known():
     assert names == {"oipp_est/configs/ekf.toml", "oipp_est/configs/world.toml", "oipp_learn/configs/train_cpu.toml",
                      "oipp_learn/configs/train_paper.toml", "oipp_ctrl/configs/catch_paper.toml",
                      "oipp_ctrl/configs/catch_quadruped.toml", "oipp_ctrl/configs/sweeps/tune_ekf.toml",
-                     "oipp_ctrl/configs/sweeps/tune_pid.toml"}
+                     "oipp_ctrl/configs/sweeps/tune_pid.toml", "oipp_ctrl/configs/sweeps/mpc_horizon.toml"}
     assert not list(ROOT.glob("configs/*.toml"))  # no config outside the packages
     package_data = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]
     for path in shipped_tomls():
