@@ -13,6 +13,10 @@ exact Jacobian and the output map use the single-state fast paths
 :func:`oipp_est.dynamics.rk4_step_jacobian_single` and
 :func:`oipp_est.dynamics.output_state_single` (equal to the vectorised ones to round-off),
 and the core caches the NIS threshold and the process noise per substep length.
+
+:meth:`OnlineEKF.revise` takes the last step back and does it again with another sample: a
+frame first stepped as missing (NaN) whose sample came late then gives the posterior it would
+have given on time, to the bit.
 """
 
 from __future__ import annotations
@@ -101,6 +105,7 @@ class OnlineEKF:
         self.steps = 0
         """Samples seen since the last reset."""
         self._t = 0.0
+        self._before: tuple | None = None  # (x, P, rejects, t) before the last step (its arrays are never written)
 
     def step(self, t: float, z: np.ndarray) -> Posterior:
         """Predict to time ``t`` and update with the measured position ``z``.
@@ -120,14 +125,15 @@ class OnlineEKF:
         z = np.asarray(z, dtype=float)
         if z.shape != (3,):
             raise DataError(f"online EKF step {self.steps}: z of shape (3,) expected, got {z.shape}")
+        if self.steps == 0 and not np.isfinite(z).all():
+            raise DataError("online EKF step 0: the first measurement must be present (finite)")
+        if self.steps and not t > self._t:
+            raise DataError(f"online EKF step {self.steps}: time {t} s is not after the previous {self._t} s")
+        self._before = (self.x, self.P, self.rejects, self._t)
         if self.steps == 0:
-            if not np.isfinite(z).all():
-                raise DataError("online EKF step 0: the first measurement must be present (finite)")
             x0, P0 = self._prior if self._prior is not None else initial_prior(z, self.config)
             self.x, self.P, self.F = np.array(x0, dtype=float), np.array(P0, dtype=float), _EYE
         else:
-            if not t > self._t:
-                raise DataError(f"online EKF step {self.steps}: time {t} s is not after the previous {self._t} s")
             self.x, self.P, self.F = self.core.predict(self.x, self.P, t - self._t, dyn.rk4_step_jacobian_single)
         self.x_prior, self.P_prior = self.x, self.P
         upd = self.core.update(self.x, self.P, z, self.rejects)
@@ -136,6 +142,27 @@ class OnlineEKF:
         self.steps += 1
         s, J = dyn.output_state_single(self.x)
         return Posterior(t, s, J @ self.P @ J.T, self.x, self.P, upd.y, upd.S, float(upd.nis), bool(upd.accepted))
+
+    def revise(self, t: float, z: np.ndarray) -> Posterior:
+        """Take the last step back and step to ``t`` with ``z`` instead (a late sample of a frame
+        stepped as missing): the same posterior as a :meth:`step` with them in the first place.
+
+        Raises
+        ------
+        DataError
+            Before a second step (the first one has nothing before it to return to), or on the
+            inputs :meth:`step` rejects.
+        """
+        if self.steps < 2:
+            raise DataError(f"online EKF revise at step {self.steps}: only a step after the first can be revised")
+        t, z = float(t), np.asarray(z, dtype=float)
+        previous = self._before[3]
+        if z.shape != (3,) or not t > previous:
+            raise DataError(f"online EKF revise of step {self.steps - 1}: a (3,) sample after {previous} s expected, "
+                            f"got shape {z.shape} at {t} s")
+        self.x, self.P, self.rejects, self._t = self._before
+        self.steps -= 1
+        return self.step(t, z)
 
 
 def run_online(

@@ -16,6 +16,11 @@ batch filters agree to 1e-9).
   and its covariance forward to the plane (EKF-physics);
 - :class:`SVROnline` integrates the learned acceleration field from the current ``[p, v]``.
 
+Each form also has ``revise(t, z, post)``, which replaces the last sample by another (a late
+sample of a frame first fed as missing, with the filter's revised posterior,
+:meth:`oipp_est.ekf_online.OnlineEKF.revise`): the form is then as if that sample had come
+in its place. A user's form without it still works; the catcher then ignores late samples.
+
 :func:`online_form` picks the form of a predictor: its own ``online()`` method where it has
 one (the learned predictors), else one of the above.
 """
@@ -39,7 +44,8 @@ class OnlinePredictor(Protocol):
 
     ``filter_config`` is the filter configuration whose posteriors :meth:`update` expects
     (None: any, the form reads measurements only). ``update`` is called once per sample of
-    the throw, missing frames included (``z`` NaN), ``predict`` at any tick after one.
+    the throw, missing frames included (``z`` NaN), ``predict`` at any tick after one. An
+    optional ``revise(t, z, post)`` replaces the last sample (see the module docstring).
     """
 
     name: str
@@ -90,6 +96,13 @@ class History:
         self.t[i], self.p[i], self.states[i], self.cov[i] = t, z, post.s, post.cov
         self.n += 1
 
+    def replace_last(self, t: float, z: np.ndarray, post: Posterior) -> None:
+        """Store this sample in place of the last one."""
+        if self.n == 0:
+            raise ValueError("History.replace_last: no sample stored")
+        self.n -= 1
+        self.append(t, z, post)
+
     def observation(self, filter_config: EKFConfig | None, object_name: str = "") -> Observation:
         """The throw so far as an :class:`Observation` (views of the buffers, no copy)."""
         n = self.n
@@ -121,6 +134,10 @@ class HistoryOnline:
         """Append one sample and its posterior."""
         self.history.append(t, z, post)
 
+    def revise(self, t: float, z: np.ndarray, post: Posterior) -> None:
+        """Replace the last sample and its posterior."""
+        self.history.replace_last(t, z, post)
+
     def predict(self, plane_height: float) -> ImpactEstimate:
         """The wrapped predictor's estimate at the last sample."""
         obs = self.history.observation(self.filter_config)
@@ -142,6 +159,10 @@ class PhysicsOnline:
 
     def update(self, t: float, z: np.ndarray, post: Posterior) -> None:
         """Keep the latest augmented posterior."""
+        self._post = post
+
+    def revise(self, t: float, z: np.ndarray, post: Posterior) -> None:
+        """Keep the revised posterior in place of the last one."""
         self._post = post
 
     def predict(self, plane_height: float) -> ImpactEstimate:
@@ -167,6 +188,10 @@ class SVROnline:
 
     def update(self, t: float, z: np.ndarray, post: Posterior) -> None:
         """Keep the latest filtered position and velocity."""
+        self._s = post.s[:6]
+
+    def revise(self, t: float, z: np.ndarray, post: Posterior) -> None:
+        """Keep the revised position and velocity in place of the last ones."""
         self._s = post.s[:6]
 
     def predict(self, plane_height: float) -> ImpactEstimate:

@@ -263,6 +263,11 @@ class FusionOnline:
         self.net.update(t, z, post)
         self.physics.update(t, z, post)
 
+    def revise(self, t: float, z: np.ndarray, post) -> None:
+        """Replace the last sample in both members."""
+        self.net.revise(t, z, post)
+        self.physics.revise(t, z, post)
+
     def predict(self, plane_height: float) -> ImpactEstimate:
         """The blend of the members' current estimates."""
         a, b = self.net.predict(plane_height), self.physics.predict(plane_height)

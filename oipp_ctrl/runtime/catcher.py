@@ -33,7 +33,11 @@ missing ticks, as a robot that gets no new command does),
 ``missed_frame`` (``step(t, None)``: a frame that did not come in time, e.g. told by a
 watchdog on the frame clock: the filter predicts through it and the tick is commanded as
 usual, so the robot is not left holding the previous command; a sample of that frame that
-arrives afterwards is ``late_sample`` and ignored),
+arrives afterwards is ``late_sample``: while that frame is still the throw's latest, it
+becomes the frame's measurement after all (``late_update``: the filter and the predictor are
+revised to what they would be had it come in time, :meth:`OnlineEKF.revise`, so the next
+ticks' estimates are those of the offline loop again; the frame's command is not taken back), else, or
+with a predictor whose online form cannot revise, it is ignored),
 ``bad_base`` (a non-finite or malformed measured base state: the last good one is used),
 ``stale_stamp`` (a stamp not after the previous one: the sample is ignored and
 the last command repeated), ``gap`` (a stamp more than ``max_gap`` s after the previous one:
@@ -290,7 +294,10 @@ class Catcher:
         z = np.full(3, np.nan) if missed else np.asarray(xyz, dtype=float).reshape(-1)
         if not missed and abs(t - self._t_missed) < 0.5 * self.robot.dt:
             events.append("late_sample")  # its frame was already commanded as missed
-            return self._finish(t, self._last_command, events, t0, 0, 0, 0, advance=False)
+            t1 = time.perf_counter_ns()
+            self._late_update(t, z, events)
+            return self._finish(t, self._last_command, events, t0, time.perf_counter_ns() - t1, 0, 0,
+                                advance=False)
         if not math.isfinite(t) or (self._t is not None and t <= self._t):
             events.append("stale_stamp")
             return self._finish(t, self._last_command, events, t0, 0, 0, 0, advance=False)
@@ -323,14 +330,8 @@ class Catcher:
         if post is None:
             return self._finish(t, self._zero, events, t0, t2 - t1, 0, 0)
         self._n += 1
-        if valid and not post.accepted:
-            events.append("gated")
-        h = self.config.plane_height
-        if post.accepted and z[2] <= h < self._z_last:
-            self._end_throw(DONE)
+        if self._crossed(post, z, valid, events):
             return self._finish(t, self._zero, events, t0, t2 - t1, 0, 0)
-        if post.accepted:
-            self._z_last = float(z[2])
         if self._n < self.config.history:
             return self._finish(t, self._zero, events, t0, t2 - t1, 0, 0)
         self.status = CATCHING
@@ -349,9 +350,36 @@ class Catcher:
             if self._sim is not None:
                 self._sim.step(self._last_command[None])
 
-    def _filter(self, t: float, z: np.ndarray, events: list[str]) -> Posterior | None:
+    def _crossed(self, post: Posterior, z: np.ndarray, valid: bool, events: list[str]) -> bool:
+        """Whether an accepted sample ends the throw at the plane (then ended); counts a gated one."""
+        if valid and not post.accepted:
+            events.append("gated")
+        if post.accepted and z[2] <= self.config.plane_height < self._z_last:
+            self._end_throw(DONE)
+            return True
+        if post.accepted:
+            self._z_last = float(z[2])
+        return False
+
+    def _late_update(self, t: float, z: np.ndarray, events: list[str]) -> None:
+        """The late sample of the frame last commanded as missed, as that frame's measurement,
+        while the frame is the throw's latest and the predictor's online form can revise."""
+        if (self.status not in (TRACKING, CATCHING) or self._t != self._t_missed
+                or not callable(getattr(self.online, "revise", None)) or z.shape != (3,)
+                or not np.isfinite(z).all() or float(np.abs(z).max()) > self.config.max_position):
+            return
+        self._t_missed = -math.inf  # one revision per missed frame
+        post = self._filter(t, z, events, revise=True)
+        if post is None:
+            return
+        self._t = t
+        events.append("late_update")
+        self._crossed(post, z, True, events)
+
+    def _filter(self, t: float, z: np.ndarray, events: list[str], revise: bool = False) -> Posterior | None:
+        """Filter and predictor fed one sample (``revise``: in place of the last one)."""
         try:
-            post = self.ekf.step(t, z)
+            post = self.ekf.revise(t, z) if revise else self.ekf.step(t, z)
             ok = bool(np.isfinite(post.x).all() and np.isfinite(post.P).all())
         except (ValueError, ArithmeticError, np.linalg.LinAlgError):
             ok = False
@@ -360,7 +388,10 @@ class Catcher:
             self._end_throw(IDLE)
             return None
         try:
-            self.online.update(t, z, post)
+            if revise:
+                self.online.revise(t, z, post)
+            else:
+                self.online.update(t, z, post)
         except Exception:  # a user predictor's fault must not stop the catcher
             events.append("predictor_fault")
         return post

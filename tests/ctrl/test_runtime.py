@@ -315,36 +315,99 @@ def test_missing_frames_are_held_and_jitter_is_not_a_gap(sim_throws):
     assert jittered.events["frame_gap"] == 0
 
 
-def test_a_missed_frame_is_commanded_from_the_prediction_and_its_late_sample_ignored(sim_throws):
-    """``step(t, None)``: the frame did not come; the tick is commanded (not held), the filter
-    predicts through it, and the sample of that frame arriving afterwards changes nothing."""
+def test_a_missed_frame_is_commanded_from_the_prediction_and_its_late_sample_revises_it(sim_throws):
+    """``step(t, None)``: the frame did not come; the tick is commanded (not held) and the filter
+    predicts through it. Its sample arriving afterwards does not take the command back, but
+    becomes the frame's measurement: the estimates from then on are those of a catcher that got
+    it in time, to the bit."""
     traj = sim_throws[0]
     protocol = load_protocol("quadruped")
     robot = robot_config(protocol)
     ekf = EKFConfig.preset("sim")
     catchers = [Catcher(make_predictor("ekf-physics", ekf=ekf), make_controller("mpc", robot, protocol), robot,
-                        CatcherConfig(ekf=ekf)) for _ in range(2)]
+                        CatcherConfig(ekf=ekf)) for _ in range(3)]
     start = traj.p[-1, :2] + 0.5
     for c in catchers:
         c.reset(base_position=start)
-    missed, nan = catchers
+    missed, nan, on_time = catchers
     cmd = None
     for k in range(traj.n):
         if k == 40:
-            a = missed.step(traj.t[k], None)
-            b = nan.step(traj.t[k], np.full(3, np.nan))  # the same as a sample that carries no position
+            a = missed.step(traj.t[k] + 0.2 * DT, None)  # the watchdog's stamp is the frame's due time
+            b = nan.step(traj.t[k] + 0.2 * DT, np.full(3, np.nan))  # the same as a sample without position
             assert a.status == CATCHING and "missed_frame" in a.events and "bad_sample" in b.events
             np.testing.assert_array_equal(a.velocity, b.velocity)
             assert np.linalg.norm(a.velocity - cmd.velocity) > 0  # a new command, not the held one
             late = missed.step(traj.t[k], traj.p[k])  # the frame's own sample, too late
-            assert late.events == ("late_sample",) and np.array_equal(late.velocity, a.velocity)
+            assert late.events == ("late_sample", "late_update") and np.array_equal(late.velocity, a.velocity)
+            assert missed.step(traj.t[k], traj.p[k]).events == ("stale_stamp",)  # once only
+            on_time.step(traj.t[k], traj.p[k])
             continue
         cmd = missed.step(traj.t[k], traj.p[k])
-        np.testing.assert_array_equal(cmd.velocity, nan.step(traj.t[k], traj.p[k]).velocity)
+        ref = on_time.step(traj.t[k], traj.p[k])
+        assert nan.step(traj.t[k], traj.p[k]).status == cmd.status
         if cmd.status == DONE:
             break
-    assert missed.events["missed_frame"] == 1 and missed.events["late_sample"] == 1
-    assert "frame_gap" not in missed.events
+        if k > 40:
+            np.testing.assert_array_equal(cmd.impact, ref.impact)
+            np.testing.assert_array_equal(cmd.cov, ref.cov)
+    assert k > 60 and ref.status == DONE
+    assert missed.events["missed_frame"] == 1 and missed.events["late_update"] == 1
+    assert "frame_gap" not in missed.events and "late_sample" not in nan.events
+
+
+class _NoRevise:
+    """An online form without ``revise`` (a user's): its late samples are ignored."""
+
+    def __init__(self, inner) -> None:
+        self.inner, self.name, self.filter_config = inner, inner.name, inner.filter_config
+
+    def reset(self) -> None:
+        self.inner.reset()
+
+    def update(self, t, z, post) -> None:
+        self.inner.update(t, z, post)
+
+    def predict(self, plane_height):
+        return self.inner.predict(plane_height)
+
+
+@pytest.mark.parametrize("name", ["newton", "oipp-nae", "recommended", "no-revise"])
+def test_a_late_sample_revises_every_online_form(sim_throws, name):
+    """Newton's and the networks' growing history, the fusion's two members; a late sample after the
+    next frame came, or for a form that cannot revise, is ignored."""
+    from oipp_est.online import online_form
+
+    traj = sim_throws[1]
+    protocol = load_protocol("quadruped")
+    robot = robot_config(protocol)
+    ekf = EKFConfig.preset("sim")
+    predictor = make_predictor("ekf-physics" if name == "no-revise" else name, ekf=ekf)
+
+    def form():  # each catcher its own online form
+        return _NoRevise(online_form(predictor)) if name == "no-revise" else predictor
+
+    late, on_time, too_late = (Catcher(form(), make_controller("pid", robot, protocol), robot,
+                                       CatcherConfig(ekf=ekf)) for _ in range(3))
+    for c in (late, on_time, too_late):
+        c.reset(base_position=traj.p[-1, :2] + 0.5)
+    for k in range(50):
+        if k == 30:
+            late.step(traj.t[k], None)
+            events = late.step(traj.t[k], traj.p[k]).events
+            assert events == (("late_sample",) if name == "no-revise" else ("late_sample", "late_update"))
+            too_late.step(traj.t[k], None)
+            on_time.step(traj.t[k], traj.p[k])
+            continue
+        got, ref, too = (c.step(traj.t[k], traj.p[k]) for c in (late, on_time, too_late))
+        if k == 31:
+            assert too_late.step(traj.t[30], traj.p[30]).events == ("late_sample",)  # frame 31 came before it
+        if k > 31:
+            assert got.status == ref.status == CATCHING
+            same, other = (too, ref) if name == "no-revise" else (ref, too)
+            np.testing.assert_array_equal(got.impact, same.impact)
+            if k < 35:  # (Newton's window forgets the sample later)
+                assert not np.array_equal(got.impact, other.impact)
 
 
 class ScheduledEndpoint:

@@ -126,3 +126,43 @@ def test_bad_input_raises():
         kf.step(DT, np.zeros(3))
     with pytest.raises(DataError, match="strictly increasing"):
         run_online(np.array([0.0, DT, DT]), np.zeros((3, 3)))
+
+
+def test_revise_gives_the_posterior_of_the_sample_in_the_first_place(rng):
+    """A frame stepped as missing (at another stamp), then revised with its sample: every posterior
+    from then on is that of the filter that had the sample in time, to the bit (an outlier and a
+    re-lock included)."""
+    for name in ("outliers", "relock"):
+        t, z = _throws(rng)[name]
+        ref, kf = OnlineEKF(), OnlineEKF()
+        revised = {}
+        for k in range(t.size):
+            expected = ref.step(t[k], z[k])
+            if k in (3, 30, 31, 52, 70):
+                kf.step(t[k] + 0.2 * DT, np.full(3, np.nan))
+                got = revised[k] = kf.revise(t[k], z[k])
+            else:
+                got = kf.step(t[k], z[k])
+            for field in ("s", "cov", "x", "P", "innovation", "S"):
+                np.testing.assert_array_equal(getattr(got, field), getattr(expected, field), err_msg=f"{name} {k}")
+            assert (got.accepted, got.t) == (expected.accepted, expected.t)
+            assert got.nis == expected.nis or (np.isnan(got.nis) and np.isnan(expected.nis))
+            assert (kf.steps, kf.rejects) == (ref.steps, ref.rejects)
+        gated = {"outliers": 30, "relock": 52}[name]  # the outlier / the jump, rejected by the gate
+        assert not revised[gated].accepted and revised[70].accepted
+
+
+def test_revise_refuses_what_it_cannot_revise(rng):
+    t, z = _throws(rng)["plain"]
+    kf = OnlineEKF()
+    kf.step(t[0], z[0])
+    with pytest.raises(DataError, match="only a step after the first"):
+        kf.revise(t[0], z[0])
+    kf.step(t[1], z[1])
+    before = kf.x.copy()
+    with pytest.raises(DataError, match=r"after .* s expected"):
+        kf.revise(t[0], z[1])  # not after the step before the last
+    with pytest.raises(DataError, match="shape"):
+        kf.revise(t[1], z[1, :2])
+    np.testing.assert_array_equal(kf.x, before)  # unchanged
+    assert kf.steps == 2
