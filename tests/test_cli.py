@@ -263,6 +263,12 @@ def test_loop_prints_margins_with_their_meaning_and_both_plots(tmp_path, capsys)
     assert "oipp loop: error: PIDConfig.kp must be two gains >= 0" in capsys.readouterr().err
 
 
+def test_loop_without_a_plot_prints_the_margins_only(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(["loop"]) == 0
+    assert "axis y: gain margin" in capsys.readouterr().out and not list(tmp_path.iterdir())
+
+
 def test_existing_outputs_are_never_overwritten_without_force(tmp_path, capsys):
     out = tmp_path / "loop.png"
     out.write_bytes(b"keep me")

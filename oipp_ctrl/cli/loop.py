@@ -21,8 +21,9 @@ def register(subparsers) -> None:
                    help=f"derivative gain per axis, on the measurement (default: {d.kd[0]:g} {d.kd[1]:g})")
     p.add_argument("--latency", type=float, default=0.0,
                    help="actuation delay, s, rounded to whole 120 Hz ticks")
-    p.add_argument("--plot", type=Path, required=True,
-                   help="output PNG of axis x (Bode plot of L, step of T); axis y goes beside it as NAME_y.png")
+    p.add_argument("--plot", type=Path, default=None,
+                   help="output PNG of axis x (Bode plot of L, step of T); axis y goes beside it as NAME_y.png "
+                        "(default: none, the margins are printed only)")
     p.set_defaults(func=_run_loop)
 
 
@@ -36,7 +37,8 @@ def _run_loop(args) -> int:
         rep = analyse(pid, robot, axis)
         print(f"axis {name}: {rep.describe()}, rise {rep.step['RiseTime']:.3f} s, "
               f"settling {rep.step['SettlingTime']:.3f} s, overshoot {rep.step['Overshoot']:.1f} %")
-        out = args.plot if axis == 0 else args.plot.with_name(f"{args.plot.stem}_{name}{args.plot.suffix}")
-        plot_loop(pid, robot, out, axis)
+        if args.plot is not None:
+            out = args.plot if axis == 0 else args.plot.with_name(f"{args.plot.stem}_{name}{args.plot.suffix}")
+            plot_loop(pid, robot, out, axis)
     print(GAIN_MARGIN_NOTE)
     return 0
