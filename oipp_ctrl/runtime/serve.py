@@ -15,11 +15,13 @@ that tick of acceleration for good under an acceleration limit; with the watchdo
 command every frame (measured on 100 real throws with 10 % of the frames dropped: docs/runtime.md).
 Missing frames are bridged so for at most the catcher's ``max_gap``. The watchdog is off by
 default: on a loaded machine a sample that is merely late (its sender or this process
-descheduled) is then taken for missing, and arrives as a ``late_sample`` that is ignored
-(measured at real time with two other busy processes on this 2-core machine: 571 frames
-commanded as missing in a clean replay of 100 throws, 565 of them arriving later; success at
-r = 0.10 fell to 0.40 from 0.46). Ask for it with real-time scheduling (``oipp serve --priority``):
-there a clean replay of the same 100 throws had 4 such samples and the offline loop's outcomes.
+descheduled) is then taken for missing. It arrives as a ``late_sample``, which the catcher uses
+as that frame's measurement after all (``late_update``), but the frame's command is gone and
+each frame taken for missing costs a tick more (measured at real time with two other busy
+processes on this 2-core machine, a clean replay of 100 throws: 607 frames taken for missing,
+462 late updates, success at r = 0.10 0.39 against 0.44 without the watchdog and 0.46
+offline). Ask for it with real-time scheduling (``oipp serve --priority``) where the catcher is
+not short of CPU: there a clean replay of the same 100 throws had the offline loop's outcomes.
 
 Python's garbage collector is off while it serves and runs only after ``IDLE_COLLECT`` s
 without a message, over the objects made since the start only (the catcher, its models and the
