@@ -121,6 +121,18 @@ def _offline_misses(args, trajs, cases, starts, robot, protocol, config) -> np.n
     return np.array(misses)
 
 
+def _steal_summary(runs, deadline_ms: float) -> dict | None:
+    """CPU time the host took while the throws streamed, in all and split by whether a throw had a
+    deadline miss: on a virtual machine the misses go with the host's preemptions (None: not reported)."""
+    if not runs or any(r.steal_s is None for r in runs):
+        return None
+    missed = np.array([r.unanswered > 0 or any(x > deadline_ms for x in r.latency_ms) for r in runs])
+    steal = np.array([r.steal_s for r in runs])
+    return {"seconds": float(steal.sum()), "throws_with_misses": int(missed.sum()),
+            "mean_s_throws_with_misses": float(steal[missed].mean()) if missed.any() else None,
+            "mean_s_other_throws": float(steal[~missed].mean()) if (~missed).any() else None}
+
+
 def run_replay(args) -> int:
     """The ``replay`` command."""
     from oipp_ctrl.catching import prepare_case
@@ -178,6 +190,7 @@ def run_replay(args) -> int:
         "latency_ms": {"median": float(np.median(lat)), "p99": float(np.percentile(lat, 99)), "max": float(lat.max())}
         if lat.size else None,
         "deadline_misses": int((lat > deadline_ms).sum() + sum(r.unanswered for r in runs)),
+        "host_steal": _steal_summary(runs, deadline_ms),
         "late_ticks": int(sum(r.late for r in runs)),
         "dropped": int(sum(r.unanswered for r in runs)),
         "faults": {k: int(sum(r.injected[k] for r in runs)) for k in ("dropped", "outliers", "jittered")},

@@ -62,3 +62,18 @@ def make_realtime(priority: int | None = None, cpu: int | None = None) -> None:
     except OSError as exc:
         raise RealtimeError(f"cannot run under SCHED_FIFO at priority {priority} (needs root, CAP_SYS_NICE "
                             f"or an rtprio limit in /etc/security/limits.conf): {exc}") from exc
+
+
+def host_steal_seconds(stat: str = "/proc/stat") -> float | None:
+    """CPU time the host of this (virtual) machine has taken from it since boot, s: the ``steal``
+    column of ``stat`` (``/proc/stat``) over all cores; None where the kernel does not report it.
+
+    Two readings bracket a run: a catcher on a virtual machine is descheduled by its host while
+    the host runs other guests, which no priority inside the guest prevents.
+    """
+    try:
+        with open(stat) as f:
+            fields = f.readline().split()
+        return int(fields[8]) / os.sysconf("SC_CLK_TCK") if fields[0] == "cpu" and len(fields) > 8 else None
+    except (OSError, ValueError):
+        return None

@@ -22,6 +22,7 @@ bursts), outliers of 1-5 m, jittered stamps.
 
 from __future__ import annotations
 
+import dataclasses
 import gc
 import math
 import time
@@ -32,6 +33,7 @@ import numpy as np
 
 from oipp_ctrl.catching import ThrowCase
 from oipp_ctrl.robot import Robot, RobotConfig
+from oipp_ctrl.runtime.realtime import host_steal_seconds
 from oipp_ctrl.runtime.transport import CommandMsg, SourceEndpoint
 from oipp_est.progress import progress
 from oipp_est.types import Trajectory
@@ -108,6 +110,8 @@ class ThrowReplay:
     """Samples sent that got no command."""
     injected: dict
     """Faults injected into this throw."""
+    steal_s: float | None = None
+    """CPU time the host took from this machine while the throw streamed, s (None: not reported)."""
 
 
 def _wait(endpoint: SourceEndpoint, until: float, got: dict[float, CommandMsg],
@@ -229,7 +233,10 @@ def replay(endpoint: SourceEndpoint, trajs: list[Trajectory], cases: list[ThrowC
     try:
         for traj, case, start in progress(list(zip(trajs, cases, starts, strict=True)), desc="replay", unit="throw"):
             gc.disable()  # no collection pauses inside a throw: the replay's clock is the robot's
-            out.append(replay_throw(endpoint, traj, case, start, robot, rate=rate, seq0=seq, faults=faults, rng=rng))
+            steal0 = host_steal_seconds()
+            run = replay_throw(endpoint, traj, case, start, robot, rate=rate, seq0=seq, faults=faults, rng=rng)
+            steal1 = host_steal_seconds()
+            out.append(run if steal0 is None or steal1 is None else dataclasses.replace(run, steal_s=steal1 - steal0))
             seq += traj.n
             gc.collect()
             if rate > 0:

@@ -62,3 +62,14 @@ def test_a_priority_outside_the_range_is_a_usage_error(argv, capsys):
         main(argv)
     assert exc.value.code == 2
     assert "expected a real-time priority in 1..99" in capsys.readouterr().err
+
+
+def test_host_steal_is_the_steal_column_of_proc_stat(tmp_path):
+    stat = tmp_path / "stat"
+    stat.write_text("cpu  100 0 50 1000 10 0 5 300 0 0\ncpu0 50 0 25 500 5 0 2 150 0 0\n")
+    assert realtime.host_steal_seconds(str(stat)) == 300 / os.sysconf("SC_CLK_TCK")
+    stat.write_text("cpu  100 0 50 1000 10 0 5\n")  # a kernel without the column
+    assert realtime.host_steal_seconds(str(stat)) is None
+    assert realtime.host_steal_seconds(str(tmp_path / "none")) is None
+    here = realtime.host_steal_seconds()
+    assert here is None or here >= 0
