@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import resource
 import signal
 import subprocess
 import sys
@@ -168,9 +169,9 @@ def run_replay(args) -> int:
             raise SystemExit(f"replay: the catcher did not start (said {line!r})")
     try:
         with realtime_scheduling(args.priority), open_source(transport_config(args)) as endpoint:
-            t0 = time.perf_counter()
+            t0, faults0 = time.perf_counter(), resource.getrusage(resource.RUSAGE_SELF).ru_majflt
             runs = replay(endpoint, trajs, cases, starts, robot, rate=args.rate, faults=faults, seed=args.seed)
-            wall = time.perf_counter() - t0
+            wall, major_faults = time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_SELF).ru_majflt - faults0
     finally:
         serve_stats = None
         if server is not None:
@@ -191,6 +192,7 @@ def run_replay(args) -> int:
         if lat.size else None,
         "deadline_misses": int((lat > deadline_ms).sum() + sum(r.unanswered for r in runs)),
         "host_steal": _steal_summary(runs, deadline_ms),
+        "replay_major_faults": int(major_faults),
         "late_ticks": int(sum(r.late for r in runs)),
         "dropped": int(sum(r.unanswered for r in runs)),
         "faults": {k: int(sum(r.injected[k] for r in runs)) for k in ("dropped", "outliers", "jittered")},

@@ -36,6 +36,7 @@ statistics. ``oipp serve --priority N`` runs it under real-time scheduling
 from __future__ import annotations
 
 import gc
+import resource
 import time
 from collections import deque
 from collections.abc import Callable
@@ -65,12 +66,16 @@ class ServeStats:
     """Per sample: reception to command published, ms."""
     missed_frames: int = 0
     """Frames that did not come in time, commanded by the watchdog."""
+    major_faults: int = 0
+    """Page faults of this process while serving that had to read from disk (a page of code or
+    data the kernel had evicted): each one stalls a tick by the read."""
 
     def to_dict(self, catcher: Catcher) -> dict:
         """JSON-ready summary with the catcher's event counters."""
         ms = np.asarray(self.handling_ms) if self.handling_ms else np.zeros(1)
         return {"samples": self.samples, "overruns": self.overruns, "missed_frames": self.missed_frames,
-                "throws": catcher.throws, "events": dict(sorted(catcher.events.items())),
+                "major_faults": self.major_faults, "throws": catcher.throws,
+                "events": dict(sorted(catcher.events.items())),
                 "handling_ms": {"median": float(np.median(ms)), "p99": float(np.percentile(ms, 99)),
                                 "max": float(ms.max())}}
 
@@ -84,9 +89,11 @@ def serve(catcher: Catcher, endpoint: CatcherEndpoint, *, measured_base: bool = 
     gc_was_enabled = gc.isenabled()
     gc.disable()  # a collection can take tens of ms: collect only while idle (between throws)
     gc.freeze()  # and never over what exists now (the catcher, its models, the imports): ~0.1 ms, not ~40
+    faults0 = resource.getrusage(resource.RUSAGE_SELF).ru_majflt
     try:
         return _loop(catcher, endpoint, stats, measured_base, base_wait, frame_timeout, duration, idle_exit, stop)
     finally:
+        stats.major_faults = resource.getrusage(resource.RUSAGE_SELF).ru_majflt - faults0
         gc.unfreeze()
         if gc_was_enabled:
             gc.enable()

@@ -15,8 +15,8 @@ from oipp_est.data.store import save_dataset
 from oipp_est.types import Dataset
 from oipp_est.world.builtin import generate
 
-KEYS = {"throws", "trials", "success", "offline_success", "latency_ms", "deadline_misses", "host_steal", "dropped",
-        "faults", "catcher", "config"}
+KEYS = {"throws", "trials", "success", "offline_success", "latency_ms", "deadline_misses", "host_steal",
+        "replay_major_faults", "dropped", "faults", "catcher", "config"}
 RADII = ["0.05", "0.10", "0.15", "0.20"]
 
 
@@ -58,6 +58,7 @@ def test_udp_replay_matches_the_offline_loop(sim_folder, tmp_path):
     assert set(res["latency_ms"]) == {"median", "p99", "max"}
     assert res["catcher"]["throws"] == 4 and res["catcher"]["samples"] > 4 * 15
     assert res["config"]["transport"]["host"] == "127.0.0.1"
+    assert res["replay_major_faults"] >= 0 and res["catcher"]["major_faults"] >= 0
     steal = res["host_steal"]  # None where the kernel does not report the host's share
     assert steal is None or (steal["seconds"] >= 0 and 0 <= steal["throws_with_misses"] <= 4)
 
