@@ -13,7 +13,7 @@ _NAMES = {
     "Catcher": "catcher", "CatcherConfig": "catcher", "Command": "catcher", "TickTiming": "catcher",
     "TransportConfig": "transport", "open_catcher": "transport", "open_source": "transport",
     "serve": "serve", "replay": "replay", "Faults": "replay",
-    "make_realtime": "realtime", "realtime_scheduling": "realtime",
+    "make_realtime": "realtime", "realtime_scheduling": "realtime", "host_steal_seconds": "realtime",
 }
 
 __getattr__, __dir__, __all__ = lazy_exports(__name__, _NAMES)
