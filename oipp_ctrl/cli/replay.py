@@ -124,7 +124,7 @@ def _offline_misses(args, trajs, cases, starts, robot, protocol, config) -> np.n
 
 def _steal_summary(runs, deadline_ms: float) -> dict | None:
     """CPU time the host took while the throws streamed, in all and split by whether a throw had a
-    deadline miss: on a virtual machine the misses go with the host's preemptions (None: not reported)."""
+    deadline miss: whether the misses go with the host's preemptions (None: not reported)."""
     if not runs or any(r.steal_s is None for r in runs):
         return None
     missed = np.array([r.unanswered > 0 or any(x > deadline_ms for x in r.latency_ms) for r in runs])
