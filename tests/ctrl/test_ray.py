@@ -49,7 +49,7 @@ def _fail_once(marker: str, value):
 def _node(_):
     import ray
 
-    time.sleep(0.3)
+    time.sleep(1.0)  # long enough that the second node's worker has started before the head ran them all
     return ray.get_runtime_context().get_node_id()
 
 
