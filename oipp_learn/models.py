@@ -184,8 +184,8 @@ class ImpactNet(nn.Module):
         batch = out.shape[0]
         preds = z.new_empty(batch, steps, z.shape[1])  # (B, steps, 9)
         preds[:, 0] = z
-        rows = torch.arange(batch)  # the query of each row still rolled out
-        last = torch.full((batch,), steps - 1)  # last step written per query
+        rows = torch.arange(batch, device=out.device)  # the query of each row still rolled out
+        last = torch.full((batch,), steps - 1, device=out.device)  # last step written per query
         below = torch.zeros(batch, dtype=torch.bool, device=out.device)
         crossed = torch.zeros_like(below)
         height = torch.zeros_like(plane) if plane is not None else None  # path height, 0 at the last sample
@@ -215,8 +215,11 @@ class ImpactNet(nn.Module):
             z = self.decoder(h)
             preds[rows, i] = z
             done = i + 1
-        at = torch.minimum(torch.arange(done)[None, :], last[:, None])  # (B, steps'): held after a row left
-        return self.denorm(torch.gather(preds[:, :done], 1, at[..., None].expand(-1, -1, preds.shape[2])))
+        path = preds[:, :done]
+        if rows.numel() < batch:  # rows left the batch: each repeats its last state from then on
+            at = torch.minimum(torch.arange(done, device=out.device)[None, :], last[:, None])  # (B, steps')
+            path = torch.gather(path, 1, at[..., None].expand(-1, -1, preds.shape[2]))
+        return self.denorm(path)
 
     def _physics_rollout(self, hist: torch.Tensor, steps: int, plane: torch.Tensor | None) -> torch.Tensor:
         """Drag-plus-lift rollout with the learned residual (semi-implicit Euler, step DT)."""
