@@ -122,12 +122,17 @@ def _offline_misses(args, trajs, cases, starts, robot, protocol, config) -> np.n
     return np.array(misses)
 
 
+def _deadline_misses(run, deadline_ms: float) -> int:
+    """Samples of one replayed throw answered later than ``deadline_ms`` or never."""
+    return int(sum(x > deadline_ms for x in run.latency_ms)) + run.unanswered
+
+
 def _steal_summary(runs, deadline_ms: float) -> dict | None:
     """CPU time the host took while the throws streamed, in all and split by whether a throw had a
     deadline miss: whether the misses go with the host's preemptions (None: not reported)."""
     if not runs or any(r.steal_s is None for r in runs):
         return None
-    missed = np.array([r.unanswered > 0 or any(x > deadline_ms for x in r.latency_ms) for r in runs])
+    missed = np.array([_deadline_misses(r, deadline_ms) > 0 for r in runs])
     steal = np.array([r.steal_s for r in runs])
     return {"seconds": float(steal.sum()), "throws_with_misses": int(missed.sum()),
             "mean_s_throws_with_misses": float(steal[missed].mean()) if missed.any() else None,
@@ -190,7 +195,7 @@ def run_replay(args) -> int:
         "max_miss_difference_m": float(np.max(np.abs(misses - offline))),
         "latency_ms": {"median": float(np.median(lat)), "p99": float(np.percentile(lat, 99)), "max": float(lat.max())}
         if lat.size else None,
-        "deadline_misses": int((lat > deadline_ms).sum() + sum(r.unanswered for r in runs)),
+        "deadline_misses": sum(_deadline_misses(r, deadline_ms) for r in runs),
         "host_steal": _steal_summary(runs, deadline_ms),
         "replay_major_faults": int(major_faults),
         "late_ticks": int(sum(r.late for r in runs)),
