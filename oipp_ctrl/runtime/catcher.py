@@ -304,7 +304,7 @@ class Catcher:
         if missed:
             events.append("missed_frame")
             self._t_missed = t
-        elif z.shape != (3,) or not np.isfinite(z).all() or float(np.abs(z).max()) > self.config.max_position:
+        elif not self._plausible(z):
             events.append("bad_sample")
             z = np.full(3, np.nan)
         if self.status in (TRACKING, CATCHING) and self._t is not None:
@@ -350,6 +350,10 @@ class Catcher:
             if self._sim is not None:
                 self._sim.step(self._last_command[None])
 
+    def _plausible(self, z: np.ndarray) -> bool:
+        """Whether a sample is a finite position (3,) within ``max_position`` of the origin."""
+        return z.shape == (3,) and bool(np.isfinite(z).all()) and float(np.abs(z).max()) <= self.config.max_position
+
     def _crossed(self, post: Posterior, z: np.ndarray, valid: bool, events: list[str]) -> bool:
         """Whether an accepted sample ends the throw at the plane (then ended); counts a gated one."""
         if valid and not post.accepted:
@@ -365,8 +369,7 @@ class Catcher:
         """The late sample of the frame last commanded as missed, as that frame's measurement,
         while the frame is the throw's latest and the predictor's online form can revise."""
         if (self.status not in (TRACKING, CATCHING) or self._t != self._t_missed
-                or not callable(getattr(self.online, "revise", None)) or z.shape != (3,)
-                or not np.isfinite(z).all() or float(np.abs(z).max()) > self.config.max_position):
+                or not callable(getattr(self.online, "revise", None)) or not self._plausible(z)):
             return
         self._t_missed = -math.inf  # one revision per missed frame
         post = self._filter(t, z, events, revise=True)
