@@ -67,7 +67,10 @@ per ADMM iteration on the quadruped's QP): a solve stopped there gives its last 
 which is used as a solution (projected like every command; counted in ``inexact``), since
 after ``max_iter`` iterations it is a better plan than the previous one shifted (measured on
 300 real throws under the quadruped protocol: the same catches as with 1000 iterations,
-docs/control.md). On any other status than solved, the controller falls back to its previous
+docs/control.md). A robot may also bound each solve's wall-clock time (``time_limit``; off by
+default, so that commands never depend on the machine's speed or load): a solve stopped there
+gives its iterate the same way (counted in ``inexact`` and ``time_limited``).
+On any other status than solved, the controller falls back to its previous
 plan shifted by one tick (on the first tick, which has none, to the unconverged iterate) and
 counts the fallback.
 
@@ -168,9 +171,12 @@ class MPCConfig:
     """OSQP relative tolerance."""
     max_iter: int = 400
     """OSQP iteration limit, which bounds the tick time (~4 ms on the quadruped's QP)."""
+    time_limit: float | None = None
+    """Wall-clock limit of one solve, s (OSQP's ``time_limit``), for a robot whose tick has a
+    deadline; None: no limit (the commands do not depend on the machine's speed)."""
     accept_max_iter: bool = True
-    """Use the last iterate of a solve stopped at ``max_iter`` (counted in ``inexact``);
-    False: such a solve is a failure (counted fallback, previous plan shifted)."""
+    """Use the last iterate of a solve stopped at ``max_iter`` or ``time_limit`` (counted in
+    ``inexact``); False: such a solve is a failure (counted fallback, previous plan shifted)."""
     scaling: int = 0
     """OSQP Ruiz scaling iterations (0: measured fewer fallbacks on the accel-limited QP)."""
     check_termination: int = 5
@@ -199,6 +205,8 @@ class MPCConfig:
             raise ValueError(f"MPCConfig polygons need >= 3 sides, got {self.n_sides}, {self.accel_sides}")
         if not 0 <= self.speed_margin < 1:
             raise ValueError(f"MPCConfig.speed_margin must be in [0, 1), got {self.speed_margin}")
+        if self.time_limit is not None and not self.time_limit > 0:
+            raise ValueError(f"MPCConfig.time_limit must be > 0 s (or None: no limit), got {self.time_limit}")
 
 
 _SETUP_WEIGHT = np.array([[1.0, 0.5], [0.5, 1.0]])
@@ -208,8 +216,13 @@ _EYE = np.eye(2)
 """The weight without (or with an invalid) covariance."""
 
 _SOLVED = int(osqp.SolverStatus.OSQP_SOLVED)
-_AT_MAX_ITER = (int(osqp.SolverStatus.OSQP_MAX_ITER_REACHED), int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE))
-"""Statuses of a solve stopped at ``max_iter`` (OSQP says "inaccurate" when it meets ten times the tolerances)."""
+_TIME_LIMITED = int(osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED)
+_AT_MAX_ITER = (int(osqp.SolverStatus.OSQP_MAX_ITER_REACHED), int(osqp.SolverStatus.OSQP_SOLVED_INACCURATE),
+                _TIME_LIMITED)
+"""Statuses of a solve stopped at ``max_iter`` or ``time_limit`` (OSQP says "inaccurate" when it
+meets ten times the tolerances)."""
+_NO_TIME_LIMIT = 1e10
+"""OSQP's own default ``time_limit`` (it takes no "none"), s."""
 _INTERRUPTED = int(osqp.SolverStatus.OSQP_SIGINT)
 
 _NODE_BISECT_LIMIT = 1e3
@@ -345,7 +358,9 @@ class MPCController:
         self.solves = 0
         """QP solves attempted."""
         self.inexact = 0
-        """Solves stopped at ``max_iter`` whose last iterate was used (``accept_max_iter``)."""
+        """Solves stopped at ``max_iter`` or ``time_limit`` whose last iterate was used (``accept_max_iter``)."""
+        self.time_limited = 0
+        """Solves stopped at ``time_limit``."""
         self.faults = 0
         """Trial ticks with a bad input (non-finite state, target or time to go; invalid covariance)."""
         self.tau = config.stage_ticks * robot.dt
@@ -450,7 +465,7 @@ class MPCController:
         self._solver.setup(
             self._P_setup, np.zeros(self.n_var), self._A, self._lower, self._upper,
             verbose=False, eps_abs=cfg.eps_abs, eps_rel=cfg.eps_rel, max_iter=cfg.max_iter,
-            polishing=False, warm_starting=True, check_termination=cfg.check_termination,
+            time_limit=_NO_TIME_LIMIT if cfg.time_limit is None else cfg.time_limit, polishing=False, warm_starting=True, check_termination=cfg.check_termination,
             scaling=cfg.scaling, rho=cfg.rho, sigma=cfg.sigma, alpha=cfg.alpha,
             adaptive_rho_interval=cfg.adaptive_rho_interval,
         )
@@ -579,6 +594,7 @@ class MPCController:
         if not finite:
             self._setup_solver()
         solved = finite and status == _SOLVED
+        self.time_limited += status == _TIME_LIMITED
         if finite and status in _AT_MAX_ITER and self.config.accept_max_iter:
             solved = True
             self.inexact += 1

@@ -1,8 +1,10 @@
-"""``oipp bench tick``: the online catcher's per-tick cost against a naive reference.
+"""``oipp bench tick``: the online catcher's per-tick cost against a naive reference;
+``oipp bench stalls``: how late a process that does nothing wakes up on this machine.
 
 Example::
 
     oipp bench tick --predictors newton,ekf-physics,oipp-nae --controller mpc --protocol quadruped --json out/tick.json
+    oipp bench stalls --seconds 60 --priority 60 --json out/stalls.json
 """
 
 from __future__ import annotations
@@ -12,7 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from oipp_ctrl.cli.catcher_args import add_catcher_flags, load_data, svr_training
+from oipp_ctrl.cli.catcher_args import add_catcher_flags, catcher_protocol, load_data, svr_training
+from oipp_ctrl.cli.common import positive_float, rt_priority
 from oipp_est.data.formats import ekf_config, plane_height
 from oipp_est.outputs import write_json
 
@@ -28,6 +31,35 @@ def register(subparsers) -> None:
     b.add_argument("--naive-throws", type=int, default=1, help="throws of the naive reference (default: %(default)s)")
     b.add_argument("--json", default=None, help="result file; its config goes beside it")
     b.set_defaults(func=run_bench_tick)
+    s = sub.add_parser("stalls", help="late wake-ups of a sleeping process on every core: the machine's floor")
+    s.add_argument("--seconds", type=positive_float, default=60.0, help="how long to probe (default: %(default)s)")
+    s.add_argument("--priority", type=rt_priority, default=None,
+                   help="real-time priority of the probes (default: the normal priority, where any busy process "
+                        "of a core shows up as a stall)")
+    s.add_argument("--period", type=positive_float, default=None, help="the probe's sleep, s (default: 0.005)")
+    s.add_argument("--late", type=positive_float, default=None,
+                   help="a wake-up this much later than due is a stall, s (default: 0.002)")
+    s.add_argument("--json", default=None, help="result file")
+    s.set_defaults(func=run_bench_stalls)
+
+
+def run_bench_stalls(args) -> int:
+    """The ``bench stalls`` command."""
+    import json
+    import time
+
+    from oipp_ctrl.runtime import stalls
+
+    period = stalls.PERIOD if args.period is None else args.period
+    late = stalls.LATE if args.late is None else args.late
+    with stalls.stall_probes(args.priority, period=period, late=late) as record:
+        time.sleep(args.seconds)
+    result = {**record.summary(), "per_minute": len(record.all()) * 60.0 / record.seconds,
+              "config": {"priority": args.priority, "period": period, "late": late}}
+    print(json.dumps(result, indent=2))
+    if args.json:
+        write_json(args.json, result)
+    return 0
 
 
 def run_bench_tick(args) -> int:
@@ -35,14 +67,14 @@ def run_bench_tick(args) -> int:
     import torch
 
     from oipp_ctrl.cli.common import parse_checkpoints
-    from oipp_ctrl.protocol import catch_config, load_protocol, robot_config
+    from oipp_ctrl.protocol import catch_config, robot_config
     from oipp_ctrl.registry import make_controller, make_predictor
     from oipp_ctrl.runtime.bench import bench_predictor, machine
     from oipp_ctrl.runtime.catcher import CatcherConfig
     from oipp_est.data.split import make_split, subset
 
     torch.set_num_threads(1)
-    protocol = load_protocol(args.protocol)
+    protocol = catcher_protocol(args)
     robot = robot_config(protocol)
     h = plane_height(args.format, args.plane_height)
     catch, _ = catch_config(protocol, h, args.seed)

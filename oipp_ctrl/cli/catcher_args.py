@@ -26,6 +26,10 @@ def add_catcher_flags(p: argparse.ArgumentParser) -> None:
                    help="dataset folder: the throws replayed, the SVR's training throws (unused for --format sim)")
     p.add_argument("--plane-height", type=float, default=None, help="catching plane, m (default: per format)")
     p.add_argument("--seed", type=int, default=0, help="seed of the split and the predictors (default: 0)")
+    p.add_argument("--solve-time-limit", type=float, default=None, metavar="S",
+                   help="wall-clock limit of each MPC solve, s (its iterate at the limit is used): keeps a slow "
+                        "solve within the tick's deadline on a robot, at the price of commands that depend on the "
+                        "machine's speed (default: none, the offline loop's commands)")
 
 
 def add_transport_flags(p: argparse.ArgumentParser) -> None:
@@ -55,7 +59,7 @@ def add_transport_flags(p: argparse.ArgumentParser) -> None:
 
 TRANSPORT_FLAGS = ("transport", "host", "catcher_port", "source_port", "domain_id", "object_topic", "object_type",
                     "base_topic", "command_topic", "command_type", "impact_topic", "frame_id")
-CATCHER_FLAGS = ("protocol", "predictor", "controller", "format", "data", "plane_height", "seed")
+CATCHER_FLAGS = ("protocol", "predictor", "controller", "format", "data", "plane_height", "seed", "solve_time_limit")
 
 
 def transport_config(args):
@@ -83,6 +87,22 @@ def svr_training(args):
     return augment(subset(ds, split, "train", "seen"), rng=args.seed), subset(ds, split, "val", "seen")
 
 
+def catcher_protocol(args) -> dict:
+    """The protocol of ``--protocol``, with ``--solve-time-limit`` as its MPCs' ``time_limit``."""
+    from oipp_ctrl.protocol import check_protocol, load_protocol
+
+    protocol = load_protocol(args.protocol)
+    if args.solve_time_limit is None:
+        return protocol
+    if args.controller not in ("mpc", "mpc-hedge"):
+        raise SystemExit(f"--solve-time-limit applies to the MPC controllers (mpc, mpc-hedge), not {args.controller!r}")
+    if not args.solve_time_limit > 0:
+        raise SystemExit(f"--solve-time-limit must be > 0 s, got {args.solve_time_limit}")
+    protocol = {**protocol, "mpc": {**protocol.get("mpc", {}), "time_limit": args.solve_time_limit}}
+    check_protocol(protocol, f"{args.protocol} with --solve-time-limit")
+    return protocol
+
+
 def build_catcher(args):
     """The catcher the flags describe."""
     from oipp_ctrl.cli.common import parse_checkpoints
@@ -91,7 +111,7 @@ def build_catcher(args):
     train = val = None
     if args.predictor == "svr":
         train, val = svr_training(args)
-    return Catcher.from_names(args.predictor, args.controller, args.protocol,
+    return Catcher.from_names(args.predictor, args.controller, catcher_protocol(args),
                               plane_height=plane_height(args.format, args.plane_height),
                               checkpoints=parse_checkpoints(args.checkpoint), ekf=ekf_config(args.format),
                               train=train, val=val, seed=args.seed)

@@ -8,6 +8,7 @@ Example::
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import resource
@@ -58,6 +59,10 @@ def register(subparsers) -> None:
     p.add_argument("--priority", type=rt_priority, default=None,
                    help="run the replay itself (the simulated motion capture and base) under SCHED_FIFO at this "
                         "priority (default: the normal time-sharing priority)")
+    p.add_argument("--stall-probe", type=rt_priority, default=None, metavar="PRIORITY",
+                   help="run a probe on every core at this real-time priority (above the catcher's and the "
+                        "replay's) that records when a sleeping process woke late, and count the deadline "
+                        "misses that came during such a platform stall (default: no probe)")
     p.add_argument("--json", default="out/replay.json", help="result file (default: %(default)s)")
     p.set_defaults(func=run_replay)
 
@@ -127,6 +132,18 @@ def _deadline_misses(run, deadline_ms: float) -> int:
     return int(sum(x > deadline_ms for x in run.latency_ms)) + run.unanswered
 
 
+def _stall_summary(runs, stalls, deadline_ms: float) -> dict | None:
+    """The probe's platform stalls, and how many deadline misses (runs of consecutive ones, and
+    samples) came while one lasted: from the first late sample's due time to the last one's
+    answer (None: no probe)."""
+    if stalls is None:
+        return None
+    late = [run for r in runs for run in r.late_runs(deadline_ms * 1e-3)]
+    during = [n for start, end, n in late if stalls.overlapping(start, end)]
+    return {**stalls.summary(), "miss_runs": len(late), "miss_runs_during_stalls": len(during),
+            "deadline_misses_during_stalls": int(sum(during))}
+
+
 def _steal_summary(runs, deadline_ms: float) -> dict | None:
     """CPU time the host took while the throws streamed, in all and split by whether a throw had a
     deadline miss: whether the misses go with the host's preemptions (None: not reported)."""
@@ -145,6 +162,7 @@ def run_replay(args) -> int:
     from oipp_ctrl.protocol import catch_config, load_protocol, robot_config
     from oipp_ctrl.runtime.realtime import realtime_scheduling
     from oipp_ctrl.runtime.replay import Faults, back_to_back, replay
+    from oipp_ctrl.runtime.stalls import stall_probes
     from oipp_ctrl.runtime.transport import open_source
 
     try:
@@ -172,8 +190,9 @@ def run_replay(args) -> int:
         if not line.startswith("ready"):
             server.kill()
             raise SystemExit(f"replay: the catcher did not start (said {line!r})")
+    probes = stall_probes(args.stall_probe) if args.stall_probe is not None else contextlib.nullcontext()
     try:
-        with realtime_scheduling(args.priority), open_source(transport_config(args)) as endpoint:
+        with probes as stalls, realtime_scheduling(args.priority), open_source(transport_config(args)) as endpoint:
             t0, faults0 = time.perf_counter(), resource.getrusage(resource.RUSAGE_SELF).ru_majflt
             runs = replay(endpoint, trajs, cases, starts, robot, rate=args.rate, faults=faults, seed=args.seed)
             wall, major_faults = time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_SELF).ru_majflt - faults0
@@ -197,6 +216,7 @@ def run_replay(args) -> int:
         if lat.size else None,
         "deadline_misses": sum(_deadline_misses(r, deadline_ms) for r in runs),
         "host_steal": _steal_summary(runs, deadline_ms),
+        "platform_stalls": _stall_summary(runs, stalls, deadline_ms),
         "replay_major_faults": int(major_faults),
         "late_ticks": int(sum(r.late for r in runs)),
         "dropped": int(sum(r.unanswered for r in runs)),
@@ -206,6 +226,7 @@ def run_replay(args) -> int:
         "config": {"data": args.data, "format": args.format, "objects": args.objects, "rate": args.rate,
                    "seed": args.seed, "faults": dataclasses.asdict(faults), "protocol": args.protocol,
                    "predictor": args.predictor, "controller": args.controller, "checkpoints": args.checkpoint,
+                   "solve_time_limit": args.solve_time_limit, "stall_probe": args.stall_probe,
                    "transport": dataclasses.asdict(transport_config(args)), "plane_height": config.plane_height,
                    "robot": dataclasses.asdict(robot), "labels": [c.label for c in cases]},
     }

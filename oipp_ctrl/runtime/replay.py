@@ -101,17 +101,42 @@ class ThrowReplay:
 
     miss: float
     """Distance from the base to the true impact at the impact instant, m."""
-    latency_ms: list[float]
-    """Per answered sample: published -> command received, ms."""
+    timeline: list[tuple[float, float, float]]
+    """Per sample sent, in order: when it was due, published and answered (command received),
+    ``perf_counter`` s (NaN: never answered)."""
     late: int
     """Control ticks whose command (for a dropped frame: any newer command) had not come when the
     next sample was due (the base held the previous one)."""
-    unanswered: int
-    """Samples sent that got no command."""
     injected: dict
     """Faults injected into this throw."""
     steal_s: float | None = None
     """CPU time the host took from this machine while the throw streamed, s (None: not reported)."""
+
+    @property
+    def latency_ms(self) -> list[float]:
+        """Per answered sample: published -> command received, ms."""
+        return [(got - sent) * 1e3 for _, sent, got in self.timeline if not math.isnan(got)]
+
+    @property
+    def unanswered(self) -> int:
+        """Samples sent that got no command."""
+        return sum(math.isnan(got) for _, _, got in self.timeline)
+
+    def late_runs(self, deadline: float) -> list[tuple[float, float, int]]:
+        """Runs of consecutive samples answered later than ``deadline`` s after publication (or
+        never): (first one's due time, last one's answer or publication + ``deadline``, samples)."""
+        runs: list[tuple[float, float, int]] = []
+        previous = -2  # index of the last late sample
+        for i, (due, sent, got) in enumerate(self.timeline):
+            if got - sent <= deadline:  # False for NaN: never answered is late too
+                continue
+            end = sent + deadline if math.isnan(got) else got
+            if previous == i - 1:
+                runs[-1] = (runs[-1][0], end, runs[-1][2] + 1)
+            else:
+                runs.append((due, end, 1))
+            previous = i
+        return runs
 
 
 def _wait(endpoint: SourceEndpoint, until: float, got: dict[float, CommandMsg],
@@ -158,6 +183,7 @@ def replay_throw(endpoint: SourceEndpoint, traj: Trajectory, case: ThrowCase, st
     u = np.zeros((1, 2))
     got: dict[float, CommandMsg] = {}
     published: dict[float, float] = {}
+    due_at: dict[float, float] = {}
     late, t_wall0 = 0, time.perf_counter()
     applied = -math.inf  # stamp of the command the base applies
     for k in range(traj.n):
@@ -173,6 +199,7 @@ def replay_throw(endpoint: SourceEndpoint, traj: Trajectory, case: ThrowCase, st
         if sent[k]:
             endpoint.publish_base(stamps[k], base.position[0], base.velocity[0])
             published[stamps[k]] = time.perf_counter()
+            due_at[stamps[k]] = due if rate > 0 else published[stamps[k]]
             endpoint.publish_sample(stamps[k], pos[k], seq)
             until = due_next if due_next is not None else time.perf_counter() + timeout
             msg = _wait_command(endpoint, stamps[k], until, got)
@@ -196,11 +223,10 @@ def replay_throw(endpoint: SourceEndpoint, traj: Trajectory, case: ThrowCase, st
     for stamp in published:  # the answers to the samples past the last tick
         if _wait_command(endpoint, stamp, time.perf_counter() + 0.05, got) is None:
             break
-    latency = [(got[s].received - published[s]) * 1e3 for s in published if s in got]
+    timeline = [(due_at[s], published[s], got[s].received if s in got else math.nan) for s in published]
     frac = np.clip((case.t_impact - case.t_ticks[-1]) / robot.dt, 0.0, 1.0)
     at_impact = path[-2] + frac * (path[-1] - path[-2])
-    return ThrowReplay(float(np.linalg.norm(at_impact - case.impact)), latency, late,
-                       sum(s not in got for s in published), injected)
+    return ThrowReplay(float(np.linalg.norm(at_impact - case.impact)), timeline, late, injected)
 
 
 def back_to_back(trajs: list[Trajectory], pause: float = 0.5,

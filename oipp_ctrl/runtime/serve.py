@@ -36,6 +36,7 @@ statistics. ``oipp serve --priority N`` runs it under real-time scheduling
 from __future__ import annotations
 
 import gc
+import heapq
 import resource
 import time
 from collections import deque
@@ -44,7 +45,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from oipp_ctrl.runtime.catcher import CATCHING, TRACKING, Catcher
+from oipp_ctrl.runtime.catcher import CATCHING, TRACKING, Catcher, Command
 from oipp_ctrl.runtime.transport import BaseState, CatcherEndpoint, Sample
 
 IDLE_COLLECT = 0.05
@@ -52,6 +53,10 @@ IDLE_COLLECT = 0.05
 FRAME_TIMEOUT = 0.003
 """A watchdog delay that leaves a fast tick time to answer before the next frame, s (the watchdog
 is off unless asked for: under CPU load it also fires for samples that are merely late)."""
+SLOWEST = 10
+"""How many of the slowest samples the statistics describe tick by tick."""
+CONTROLLER_COUNTERS = ("solves", "inexact", "time_limited", "fallbacks", "faults")
+"""The controller's counters reported where it has them (the MPCs': see :mod:`oipp_ctrl.mpc`)."""
 
 
 @dataclass
@@ -69,6 +74,28 @@ class ServeStats:
     major_faults: int = 0
     """Page faults of this process while serving that had to read from disk (a page of code or
     data the kernel had evicted): each one stalls a tick by the read."""
+    controller: dict[str, int] = field(default_factory=dict)
+    """What the controller counted while serving (of :data:`CONTROLLER_COUNTERS`, those it has)."""
+    slowest: list[tuple[float, int, dict]] = field(default_factory=list)
+    """The ``SLOWEST`` samples of longest handling: a heap of (handling ms, sample number, where
+    the time went)."""
+
+    def record(self, cmd: Command, handled_ms: float, queued_ms: float, publish_ms: float,
+               deadline_ms: float) -> None:
+        """Count one answered sample: its handling (reception -> command published), ms, split
+        into waiting before the step, the step's filter / predictor / controller and the publishing."""
+        self.samples += 1
+        self.handling_ms.append(handled_ms)
+        self.overruns += handled_ms > deadline_ms
+        split = {"handling_ms": handled_ms, "queued_ms": queued_ms, "filter_ms": cmd.timing.filter_ms,
+                 "predict_ms": cmd.timing.predict_ms, "control_ms": cmd.timing.control_ms,
+                 "step_ms": cmd.timing.total_ms, "publish_ms": publish_ms, "status": cmd.status,
+                 "tick": cmd.tick, "events": list(cmd.events)}
+        item = (handled_ms, self.samples, split)
+        if len(self.slowest) < SLOWEST:
+            heapq.heappush(self.slowest, item)
+        elif handled_ms > self.slowest[0][0]:
+            heapq.heapreplace(self.slowest, item)
 
     def to_dict(self, catcher: Catcher) -> dict:
         """JSON-ready summary with the catcher's event counters."""
@@ -77,7 +104,9 @@ class ServeStats:
                 "major_faults": self.major_faults, "throws": catcher.throws,
                 "events": dict(sorted(catcher.events.items())),
                 "handling_ms": {"median": float(np.median(ms)), "p99": float(np.percentile(ms, 99)),
-                                "max": float(ms.max())}}
+                                "max": float(ms.max())},
+                "slowest": [split for _, _, split in sorted(self.slowest, reverse=True)],
+                "controller": self.controller}
 
 
 def serve(catcher: Catcher, endpoint: CatcherEndpoint, *, measured_base: bool = True, base_wait: float = 0.002,
@@ -90,13 +119,19 @@ def serve(catcher: Catcher, endpoint: CatcherEndpoint, *, measured_base: bool = 
     gc.disable()  # a collection can take tens of ms: collect only while idle (between throws)
     gc.freeze()  # and never over what exists now (the catcher, its models, the imports): ~0.1 ms, not ~40
     faults0 = resource.getrusage(resource.RUSAGE_SELF).ru_majflt
+    counters0 = _controller_counters(catcher)
     try:
         return _loop(catcher, endpoint, stats, measured_base, base_wait, frame_timeout, duration, idle_exit, stop)
     finally:
         stats.major_faults = resource.getrusage(resource.RUSAGE_SELF).ru_majflt - faults0
+        stats.controller = {k: v - counters0[k] for k, v in _controller_counters(catcher).items()}
         gc.unfreeze()
         if gc_was_enabled:
             gc.enable()
+
+
+def _controller_counters(catcher: Catcher) -> dict[str, int]:
+    return {k: int(getattr(catcher.controller, k)) for k in CONTROLLER_COUNTERS if hasattr(catcher.controller, k)}
 
 
 def _loop(catcher, endpoint, stats, measured_base, base_wait, frame_timeout, duration, idle_exit, stop) -> ServeStats:
@@ -112,17 +147,18 @@ def _loop(catcher, endpoint, stats, measured_base, base_wait, frame_timeout, dur
     def handle(stamp: float, position, received: float, seq: int) -> None:
         nonlocal clock
         args = (base.position, base.velocity) if (measured_base and base is not None) else ()
+        t_step = time.perf_counter()
         cmd = catcher.step(stamp, position, *args)
+        t_publish = time.perf_counter()
         endpoint.publish_command(stamp, cmd.velocity, seq)
         if cmd.impact is not None:
             endpoint.publish_impact(stamp, cmd.impact, cmd.time_to_impact)
         if position is None:
             stats.missed_frames += 1
         else:
-            handled = (time.perf_counter() - received) * 1e3
-            stats.samples += 1
-            stats.handling_ms.append(handled)
-            stats.overruns += handled > deadline_ms
+            t_done = time.perf_counter()
+            stats.record(cmd, (t_done - received) * 1e3, (t_step - received) * 1e3, (t_done - t_publish) * 1e3,
+                         deadline_ms)
         # the next frame is expected one period after this one arrived, and not before this
         # command went out (a slow tick must not make its successor look missing)
         expected = max(received + period, time.perf_counter())

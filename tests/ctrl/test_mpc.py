@@ -144,6 +144,29 @@ def test_solve_stopped_at_the_iteration_limit_gives_its_iterate():
     assert np.linalg.norm(robot.velocity[0]) > 0.5  # it moves on the iterates, it does not stand
 
 
+def test_a_solve_stopped_at_the_time_limit_gives_its_iterate_and_no_limit_changes_nothing():
+    """A robot's wall-clock bound per solve: the iterate where it stopped is the plan (counted
+    inexact and time_limited), within the limits; without a limit the commands are the default's."""
+    robot = Robot(QUADRUPED, np.zeros((1, 2)))
+    limited = MPCController(MPCConfig(time_limit=1e-9, max_iter=10**5), QUADRUPED)
+    free, default = (MPCController(MPCConfig(time_limit=None), QUADRUPED), MPCController(MPCConfig(), QUADRUPED))
+    target = np.array([0.8, -0.4])
+    for ctrl in (limited, free, default):
+        ctrl.reset(1)
+    for k in range(10):
+        v0 = robot.preview_velocities()[-1, 0]
+        inp = _inp(robot, target, 0.6 - k * QUADRUPED.dt)
+        u = limited.command(inp)
+        assert limited.last_info.status_val == osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED
+        assert np.isfinite(u).all() and np.linalg.norm(u[0] - v0) <= QUADRUPED.max_dv * (1 + 1e-12)
+        np.testing.assert_array_equal(free.command(inp), default.command(inp))
+        robot.step(u)
+    assert (limited.time_limited, limited.inexact, limited.fallbacks, limited.solves) == (10, 10, 0, 10)
+    assert free.time_limited == 0
+    with pytest.raises(ValueError, match="time_limit must be > 0"):
+        MPCConfig(time_limit=0.0)
+
+
 @pytest.mark.parametrize("has_plan", [False, True])
 def test_non_finite_solution_never_reaches_the_warm_start(has_plan):
     ctrl = _controller(True)

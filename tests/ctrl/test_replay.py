@@ -16,7 +16,7 @@ from oipp_est.types import Dataset
 from oipp_est.world.builtin import generate
 
 KEYS = {"throws", "trials", "success", "offline_success", "latency_ms", "deadline_misses", "host_steal",
-        "replay_major_faults", "dropped", "faults", "catcher", "config"}
+        "platform_stalls", "replay_major_faults", "dropped", "faults", "catcher", "config"}
 RADII = ["0.05", "0.10", "0.15", "0.20"]
 
 
@@ -61,6 +61,15 @@ def test_udp_replay_matches_the_offline_loop(sim_folder, tmp_path):
     assert res["replay_major_faults"] >= 0 and res["catcher"]["major_faults"] >= 0
     steal = res["host_steal"]  # None where the kernel does not report the host's share
     assert steal is None or (steal["seconds"] >= 0 and 0 <= steal["throws_with_misses"] <= 4)
+    assert res["platform_stalls"] is None  # no probe asked for
+    assert set(res["catcher"]["controller"]) == {"faults"}  # the PID counts its bad inputs only
+    slowest = res["catcher"]["slowest"]  # the slowest samples, slowest first, with where their time went
+    assert len(slowest) == 10
+    assert slowest[0]["handling_ms"] == res["catcher"]["handling_ms"]["max"]
+    assert [s["handling_ms"] for s in slowest] == sorted((s["handling_ms"] for s in slowest), reverse=True)
+    for s in slowest:
+        parts = s["queued_ms"] + s["step_ms"] + s["publish_ms"]
+        assert s["handling_ms"] >= parts - 1e-9 and s["step_ms"] >= s["filter_ms"] + s["predict_ms"] + s["control_ms"]
 
 
 def test_ros2_replay_matches_the_offline_loop(sim_folder, tmp_path):
@@ -122,3 +131,21 @@ def test_bench_tick_writes_the_documented_json(sim_folder, tmp_path):
         assert {"median_ms", "p99_ms", "filter_ms", "predict_ms", "control_ms", "reference", "ratio"} <= set(stats)
         assert stats["ticks"] > 0 and stats["median_ms"] > 0 and stats["ratio"] > 0
     assert "machine" in json.loads(out.with_suffix(".config.json").read_text())
+
+
+def test_the_solve_time_limit_reaches_the_mpc_and_nothing_else():
+    import argparse
+
+    from oipp_ctrl.cli.catcher_args import catcher_protocol
+    from oipp_ctrl.protocol import controller_config
+
+    args = argparse.Namespace(protocol="quadruped", controller="mpc", solve_time_limit=0.004)
+    protocol = catcher_protocol(args)
+    assert controller_config("mpc", protocol).time_limit == 0.004
+    assert controller_config("mpc-hedge", protocol).time_limit == 0.004
+    assert controller_config("mpc", catcher_protocol(argparse.Namespace(**{**vars(args), "solve_time_limit": None}))
+                             ).time_limit is None
+    for bad, match in (({"controller": "pid"}, "applies to the MPC controllers"),
+                       ({"solve_time_limit": -1.0}, "must be > 0 s")):
+        with pytest.raises(SystemExit, match=match):
+            catcher_protocol(argparse.Namespace(**{**vars(args), **bad}))
