@@ -465,7 +465,8 @@ class MPCController:
         self._solver.setup(
             self._P_setup, np.zeros(self.n_var), self._A, self._lower, self._upper,
             verbose=False, eps_abs=cfg.eps_abs, eps_rel=cfg.eps_rel, max_iter=cfg.max_iter,
-            time_limit=_NO_TIME_LIMIT if cfg.time_limit is None else cfg.time_limit, polishing=False, warm_starting=True, check_termination=cfg.check_termination,
+            time_limit=_NO_TIME_LIMIT if cfg.time_limit is None else cfg.time_limit,
+            polishing=False, warm_starting=True, check_termination=cfg.check_termination,
             scaling=cfg.scaling, rho=cfg.rho, sigma=cfg.sigma, alpha=cfg.alpha,
             adaptive_rho_interval=cfg.adaptive_rho_interval,
         )

@@ -116,7 +116,8 @@ def stall_probes(priority: int | None, cores: list[int] | None = None, period: f
         for c, p in procs.items():  # each says "ready" once it runs at its priority on its core
             line = p.stdout.readline()
             if not line.startswith("ready"):
-                raise RealtimeError(f"the stall probe on core {c} did not start: {line.strip() or p.stderr.read().strip()}")
+                said = line.strip() or p.stderr.read().strip()
+                raise RealtimeError(f"the stall probe on core {c} did not start: {said}")
         yield record
     finally:
         record.seconds = time.perf_counter() - t0
