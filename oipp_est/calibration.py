@@ -5,8 +5,13 @@ A point predictor says where the object will cross the plane but not how sure it
 m) of held-out queries are binned by the predictor's *own* predicted time to impact (the
 only lead-time measure available online), and each bin keeps their second moment about
 zero (the mean residual is not removed, so a bias widens the ellipse instead of being
-forgotten). :class:`CalibratedPredictor` answers with the base predictor's points and times
-and the model's covariance at that time.
+forgotten), scaled so that its ``level`` ellipse holds that share of the bin's residuals
+(:data:`MATCHED_LEVEL`; ``level=None`` keeps the plain second moment). The scaling matters
+because the residuals are no Gaussian: pooled over objects of different error scales they
+are a scale mixture, whose second moment gives a 95 % ellipse that holds less than 95 % (on
+the real recordings, left-out objects, EKF-physics at k 31-60: 0.89 with the second moment,
+0.93 matched). :class:`CalibratedPredictor` answers with the base predictor's points and
+times and the model's covariance at that time.
 
 Coverage of the level-``alpha`` ellipse is the share of queries whose squared Mahalanobis
 distance ``r^T Sigma^-1 r`` is at most the chi-square(2) quantile, which has the closed form
@@ -29,6 +34,8 @@ CHI2_95_2D: float = 5.991464547107979
 
 TTI_EDGES: tuple[float, ...] = (0.0, 0.1, 0.2, 0.3, 0.45, 0.6, 0.8, float("inf"))
 """Bin edges of the predictor's own predicted time to impact, s."""
+MATCHED_LEVEL: float = 0.95
+"""Coverage the fitted ellipses are matched to on their fit rows."""
 
 
 def chi2_quantile_2d(level: float) -> float:
@@ -147,7 +154,7 @@ def _rows(name: str, values, q: int | None = None) -> np.ndarray:
 
 
 def fit_error_model(points, tti, truth, edges: Sequence[float] = TTI_EDGES, min_count: int = 10,
-                    floor: float = 1e-6) -> ErrorModel:
+                    floor: float = 1e-6, level: float | None = MATCHED_LEVEL) -> ErrorModel:
     """Fit an :class:`ErrorModel` to held-out predictions.
 
     Parameters
@@ -166,6 +173,10 @@ def fit_error_model(points, tti, truth, edges: Sequence[float] = TTI_EDGES, min_
         ``min_count`` (all rows if fewer exist).
     floor : float
         Added to every covariance as ``floor * I``, m^2, so that each is positive definite.
+    level : float or None
+        Each bin's second moment ``S`` is scaled to ``s S`` with ``s`` the ``level`` quantile of
+        its rows' ``r^T S^-1 r`` over the chi-square(2) quantile: the ``level`` ellipse then
+        holds that share of the bin's rows (None: ``s = 1``).
 
     Rows with a non-finite point, time or truth are ignored; ValueError when none is left.
     """
@@ -174,6 +185,8 @@ def fit_error_model(points, tti, truth, edges: Sequence[float] = TTI_EDGES, min_
         raise ValueError(f"min_count must be >= 1, got {min_count}")
     if not floor >= 0.0:
         raise ValueError(f"floor must be >= 0, got {floor}")
+    if level is not None:
+        chi2_quantile_2d(level)  # a level outside (0, 1) is refused here
     pts = _rows("points", points)
     tt = np.asarray(tti, dtype=float).reshape(-1)
     if tt.size != pts.shape[0]:
@@ -187,18 +200,17 @@ def fit_error_model(points, tti, truth, edges: Sequence[float] = TTI_EDGES, min_
     idx = _bin_index(edges, tt[ok])
     n = len(edges) - 1
     counts = np.bincount(idx, minlength=n)
-    sums = np.zeros((n, 2, 2))
-    np.add.at(sums, idx, outer)
     cov = np.empty((n, 2, 2))
     for b in range(n):
-        total, acc, dist = int(counts[b]), sums[b].copy(), 1
-        while total < min_count and dist < n:
-            for nb in (b - dist, b + dist):
-                if 0 <= nb < n:
-                    total += int(counts[nb])
-                    acc += sums[nb]
+        rows, dist = idx == b, 1
+        while rows.sum() < min_count and dist < n:
+            rows = rows | (idx == b - dist) | (idx == b + dist)
             dist += 1
-        cov[b] = acc / total + floor * np.eye(2)
+        moment = outer[rows].mean(axis=0)
+        if level is not None:
+            d2 = mahalanobis2(np.zeros((int(rows.sum()), 2)), moment + floor * np.eye(2), res[rows])
+            moment = moment * float(np.quantile(d2, level)) / chi2_quantile_2d(level)
+        cov[b] = moment + floor * np.eye(2)
     return ErrorModel(edges, cov, tuple(int(c) for c in counts))
 
 

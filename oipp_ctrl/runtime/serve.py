@@ -87,15 +87,14 @@ class ServeStats:
         self.samples += 1
         self.handling_ms.append(handled_ms)
         self.overruns += handled_ms > deadline_ms
+        full = len(self.slowest) >= SLOWEST
+        if full and handled_ms <= self.slowest[0][0]:
+            return  # not among the slowest: nothing built on a fast tick
         split = {"handling_ms": handled_ms, "queued_ms": queued_ms, "filter_ms": cmd.timing.filter_ms,
                  "predict_ms": cmd.timing.predict_ms, "control_ms": cmd.timing.control_ms,
                  "step_ms": cmd.timing.total_ms, "publish_ms": publish_ms, "status": cmd.status,
                  "tick": cmd.tick, "events": list(cmd.events)}
-        item = (handled_ms, self.samples, split)
-        if len(self.slowest) < SLOWEST:
-            heapq.heappush(self.slowest, item)
-        elif handled_ms > self.slowest[0][0]:
-            heapq.heapreplace(self.slowest, item)
+        (heapq.heapreplace if full else heapq.heappush)(self.slowest, (handled_ms, self.samples, split))
 
     def to_dict(self, catcher: Catcher) -> dict:
         """JSON-ready summary with the catcher's event counters."""

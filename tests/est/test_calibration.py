@@ -92,7 +92,7 @@ def test_mean_residual_is_kept_and_floor_added():
     bias = np.array([0.3, -0.1])
     points = np.zeros((20, 2))
     truth = np.tile(bias, (20, 1))
-    model = fit_error_model(points, np.full(20, 0.05), truth, floor=1e-4)
+    model = fit_error_model(points, np.full(20, 0.05), truth, floor=1e-4, level=None)
     np.testing.assert_allclose(model.cov[0], np.outer(bias, bias) + 1e-4 * np.eye(2))
 
 
@@ -101,16 +101,38 @@ def test_sparse_bin_borrows_its_nearest_neighbours(rng):
     n = np.array([30, 3, 30, 30])
     tti = np.concatenate([rng.uniform(b, b + 1, k) for b, k in enumerate(n)])
     res = rng.normal(0, 1, (tti.size, 2)) * np.repeat([1.0, 5.0, 2.0, 3.0], n)[:, None]
-    model = fit_error_model(np.zeros((tti.size, 2)), tti, res, edges, min_count=10, floor=0.0)
+    model = fit_error_model(np.zeros((tti.size, 2)), tti, res, edges, min_count=10, floor=0.0, level=None)
     assert model.counts == (30, 3, 30, 30)
     second = lambda r: r.T @ r / r.shape[0]  # noqa: E731
     own = [res[(tti >= b) & (tti < b + 1)] for b in range(4)]
     np.testing.assert_allclose(model.cov[0], second(own[0]))  # enough rows: its own
     np.testing.assert_allclose(model.cov[1], second(np.vstack(own[:3])))  # borrowed both neighbours
     # fewer rows than min_count in total: every bin uses all rows
-    few = fit_error_model(np.zeros((4, 2)), [0.5, 1.5, 2.5, 3.5], res[:4], edges, min_count=10, floor=0.0)
+    few = fit_error_model(np.zeros((4, 2)), [0.5, 1.5, 2.5, 3.5], res[:4], edges, min_count=10, floor=0.0,
+                          level=None)
     for b in range(4):
         np.testing.assert_allclose(few.cov[b], second(res[:4]))
+
+
+def test_matched_ellipses_cover_their_level_of_a_scale_mixture(rng):
+    """Residuals of objects with different error scales: the second moment's 95 % ellipse holds
+    too few of them, the matched one 95 % (on the fit rows exactly, on fresh draws to noise)."""
+    def draw(n):
+        scale = np.where(rng.uniform(size=n) < 0.7, 0.3, 2.0)  # most objects easy, some hard
+        return rng.normal(0, 1, (n, 2)) * scale[:, None], rng.uniform(0, 1, n)
+
+    res, tti = draw(20000)
+    zeros = np.zeros_like(res)
+    plain = fit_error_model(zeros, tti, res, level=None)
+    matched = fit_error_model(zeros, tti, res)
+    assert coverage(zeros, plain.covariance(tti), res) < 0.93
+    assert abs(coverage(zeros, matched.covariance(tti), res) - 0.95) < 1e-3
+    fresh, t_fresh = draw(20000)
+    assert abs(coverage(np.zeros_like(fresh), matched.covariance(t_fresh), fresh) - 0.95) < 0.01
+    assert abs(coverage(zeros, fit_error_model(zeros, tti, res, level=0.8).covariance(tti), res, level=0.8) - 0.8) \
+        < 1e-3
+    with pytest.raises(ValueError, match="coverage level must lie in"):
+        fit_error_model(zeros, tti, res, level=1.0)
 
 
 def test_fit_ignores_non_finite_rows_and_needs_one(rng):
