@@ -14,6 +14,7 @@ _NAMES = {
     "TransportConfig": "transport", "open_catcher": "transport", "open_source": "transport",
     "serve": "serve", "replay": "replay", "Faults": "replay",
     "make_realtime": "realtime", "realtime_scheduling": "realtime", "host_steal_seconds": "realtime",
+    "stall_probes": "stalls", "StallRecord": "stalls",
 }
 
 __getattr__, __dir__, __all__ = lazy_exports(__name__, _NAMES)

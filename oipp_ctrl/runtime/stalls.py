@@ -27,7 +27,7 @@ import signal
 import subprocess
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 
 from oipp_ctrl.runtime.realtime import RealtimeError, make_realtime
@@ -38,17 +38,14 @@ LATE = 0.002
 """A wake-up this much later than due is a stall, s."""
 
 
-def probe(period: float = PERIOD, late: float = LATE, *, duration: float | None = None,
-          stop=lambda: False) -> tuple[list[tuple[float, float]], int]:
-    """Sleep ``period`` s at a time until ``stop()`` or ``duration`` s passed; returns the stalls
-    as (start, end) ``perf_counter`` intervals (sleeps that ended more than ``late`` s after
-    ``period``) and the sleeps done."""
+def probe(stop: Callable[[], bool], period: float = PERIOD,
+          late: float = LATE) -> tuple[list[tuple[float, float]], int]:
+    """Sleep ``period`` s at a time until ``stop()``; returns the stalls as (start, end)
+    ``perf_counter`` intervals (sleeps that ended more than ``late`` s after ``period``) and
+    the sleeps done."""
     stalls, n = [], 0
-    t_end = None if duration is None else time.perf_counter() + duration
     while not stop():
         t0 = time.perf_counter()
-        if t_end is not None and t0 >= t_end:
-            break
         time.sleep(period)
         t1 = time.perf_counter()
         n += 1
@@ -146,7 +143,7 @@ def main(argv: list[str] | None = None) -> int:
         print(exc, flush=True)
         return 2
     print("ready", flush=True)
-    stalls, n = probe(args.period, args.late, stop=lambda: bool(stopped))
+    stalls, n = probe(lambda: bool(stopped), args.period, args.late)
     print(json.dumps({"stalls": stalls, "sleeps": n}), flush=True)
     return 0
 

@@ -24,7 +24,7 @@ def test_the_probe_records_exactly_the_sleeps_that_ended_late(monkeypatch):
         real_sleep(s + (0.03 if len(calls) == 4 else 0.0))
 
     monkeypatch.setattr(stalls.time, "sleep", sleep)
-    found, n = probe(period=0.002, late=0.01, stop=lambda: len(calls) >= 8)
+    found, n = probe(lambda: len(calls) >= 8, period=0.002, late=0.01)
     assert n == 8
     assert len(found) == 1
     start, end = found[0]
