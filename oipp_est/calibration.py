@@ -10,13 +10,16 @@ forgotten), scaled so that its ``level`` ellipse holds that share of the bin's r
 because the residuals are no Gaussian: pooled over objects of different error scales they
 are a scale mixture, whose second moment gives a 95 % ellipse that holds less than 95 % (on
 the real recordings, left-out objects, EKF-physics at k 31-60: 0.89 with the second moment,
-0.93 matched). :class:`CalibratedPredictor` answers with the base predictor's points and
-times and the model's covariance at that time.
+0.93 matched). Given the true times to impact too, each bin also keeps the variance of the
+time-to-impact residual, matched the same way to its ``level`` interval. :class:`CalibratedPredictor`
+answers with the base predictor's points and times and the model's covariance and time
+variance at that time.
 
 Coverage of the level-``alpha`` ellipse is the share of queries whose squared Mahalanobis
 distance ``r^T Sigma^-1 r`` is at most the chi-square(2) quantile, which has the closed form
 ``-2 ln(1 - alpha)`` (:data:`CHI2_95_2D` for 95 %). A calibrated predictor covers about
-``alpha``; an over-confident one (covariance too small) covers less.
+``alpha``; an over-confident one (covariance too small) covers less. The time to impact's
+interval ``tti +- z sqrt(var)`` is scored the same way (:func:`interval_coverage`).
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
+from scipy.special import erfinv
 
 from oipp_est.types import ImpactBatch, ImpactEstimate, Observation, Predictor, Query
 
@@ -44,6 +48,12 @@ def chi2_quantile_2d(level: float) -> float:
     if not 0.0 < level < 1.0:
         raise ValueError(f"coverage level must lie in (0, 1), got {level}")
     return -2.0 * math.log1p(-level)
+
+
+def chi2_quantile_1d(level: float) -> float:
+    """Quantile of chi-square(1) at ``level`` (0 < level < 1): ``2 erfinv(level)^2``."""
+    chi2_quantile_2d(level)  # the same check of the level
+    return 2.0 * float(erfinv(float(level))) ** 2
 
 
 def _check_edges(edges: Sequence[float], where: str) -> tuple[float, ...]:
@@ -80,11 +90,15 @@ class ErrorModel:
         residual is not removed), with the fit's floor added.
     counts : (n,) int
         Fit queries that fell into each bin (before any borrowing from neighbouring bins).
+    tti_var : (n,) float or None
+        Variance of the time-to-impact residual (true - predicted) per bin, s^2 (None: fitted
+        without the true times).
     """
 
     edges: tuple[float, ...]
     cov: np.ndarray
     counts: tuple[int, ...]
+    tti_var: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         edges = _check_edges(self.edges, "ErrorModel.edges")
@@ -97,6 +111,11 @@ class ErrorModel:
         counts = tuple(int(c) for c in self.counts)
         if len(counts) != n or min(counts) < 0:
             raise ValueError(f"ErrorModel.counts: expected {n} non-negative counts, got {self.counts!r}")
+        if self.tti_var is not None:
+            var = np.asarray(self.tti_var, dtype=float)
+            if var.shape != (n,) or not np.isfinite(var).all() or (var <= 0).any():
+                raise ValueError(f"ErrorModel.tti_var: expected {n} finite positive variances, got {self.tti_var!r}")
+            object.__setattr__(self, "tti_var", var)
         object.__setattr__(self, "edges", edges)
         object.__setattr__(self, "cov", cov)
         object.__setattr__(self, "counts", counts)
@@ -104,7 +123,10 @@ class ErrorModel:
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, ErrorModel):
             return NotImplemented
-        return self.edges == other.edges and self.counts == other.counts and np.array_equal(self.cov, other.cov)
+        same_var = (self.tti_var is None and other.tti_var is None) or (
+            self.tti_var is not None and other.tti_var is not None and np.array_equal(self.tti_var, other.tti_var))
+        return (self.edges == other.edges and self.counts == other.counts and np.array_equal(self.cov, other.cov)
+                and same_var)
 
     __hash__ = None  # mutable array inside
 
@@ -120,10 +142,20 @@ class ErrorModel:
         """
         return self.cov[_bin_index(self.edges, np.atleast_1d(tti))].copy()
 
+    def time_variance(self, tti: np.ndarray) -> np.ndarray | None:
+        """Time-to-impact variance ``(Q,)`` s^2 at predicted times ``tti (Q,)`` s (bins as
+        :meth:`covariance`); None for a model fitted without the true times."""
+        if self.tti_var is None:
+            return None
+        return self.tti_var[_bin_index(self.edges, np.atleast_1d(tti))].copy()
+
     def as_dict(self) -> dict:
         """JSON-able form (an infinite edge is written as the string ``"inf"``)."""
-        return {"edges": [e if math.isfinite(e) else ("inf" if e > 0 else "-inf") for e in self.edges],
-                "cov": self.cov.tolist(), "counts": list(self.counts)}
+        out = {"edges": [e if math.isfinite(e) else ("inf" if e > 0 else "-inf") for e in self.edges],
+               "cov": self.cov.tolist(), "counts": list(self.counts)}
+        if self.tti_var is not None:
+            out["tti_var"] = self.tti_var.tolist()
+        return out
 
     @classmethod
     def from_dict(cls, d: dict) -> ErrorModel:
@@ -141,7 +173,13 @@ class ErrorModel:
         counts = d["counts"]
         if not isinstance(counts, list | tuple) or not all(isinstance(c, int | np.integer) for c in counts):
             raise ValueError(f"ErrorModel.counts: expected a list of integers, got {counts!r}")
-        return cls(edges, cov, tuple(counts))
+        tti_var = d.get("tti_var")
+        if tti_var is not None:
+            try:
+                tti_var = np.asarray(tti_var, dtype=float)
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"ErrorModel.tti_var: not a numeric (n,) array ({exc})") from exc
+        return cls(edges, cov, tuple(counts), tti_var)
 
 
 def _rows(name: str, values, q: int | None = None) -> np.ndarray:
@@ -154,7 +192,7 @@ def _rows(name: str, values, q: int | None = None) -> np.ndarray:
 
 
 def fit_error_model(points, tti, truth, edges: Sequence[float] = TTI_EDGES, min_count: int = 10,
-                    floor: float = 1e-6, level: float | None = MATCHED_LEVEL) -> ErrorModel:
+                    floor: float = 1e-6, level: float | None = MATCHED_LEVEL, truth_tti=None) -> ErrorModel:
     """Fit an :class:`ErrorModel` to held-out predictions.
 
     Parameters
@@ -177,6 +215,10 @@ def fit_error_model(points, tti, truth, edges: Sequence[float] = TTI_EDGES, min_
         Each bin's second moment ``S`` is scaled to ``s S`` with ``s`` the ``level`` quantile of
         its rows' ``r^T S^-1 r`` over the chi-square(2) quantile: the ``level`` ellipse then
         holds that share of the bin's rows (None: ``s = 1``).
+    truth_tti : (Q,) float, optional
+        True times to impact, s: each bin then also keeps the second moment of ``truth_tti -
+        tti`` (over the same rows, those with a finite true time), scaled the same way with
+        the chi-square(1) quantile, plus ``floor`` s^2.
 
     Rows with a non-finite point, time or truth are ignored; ValueError when none is left.
     """
@@ -200,7 +242,15 @@ def fit_error_model(points, tti, truth, edges: Sequence[float] = TTI_EDGES, min_
     idx = _bin_index(edges, tt[ok])
     n = len(edges) - 1
     counts = np.bincount(idx, minlength=n)
-    cov = np.empty((n, 2, 2))
+    t_res = None
+    if truth_tti is not None:
+        true_t = np.asarray(truth_tti, dtype=float).reshape(-1)
+        if true_t.size != pts.shape[0]:
+            raise ValueError(f"truth_tti: {true_t.size} values for {pts.shape[0]} points")
+        t_res = true_t[ok] - tt[ok]
+        if not np.isfinite(t_res).any():
+            t_res = None
+    cov, t_var = np.empty((n, 2, 2)), np.empty(n)
     for b in range(n):
         rows, dist = idx == b, 1
         while rows.sum() < min_count and dist < n:
@@ -211,7 +261,14 @@ def fit_error_model(points, tti, truth, edges: Sequence[float] = TTI_EDGES, min_
             d2 = mahalanobis2(np.zeros((int(rows.sum()), 2)), moment + floor * np.eye(2), res[rows])
             moment = moment * float(np.quantile(d2, level)) / chi2_quantile_2d(level)
         cov[b] = moment + floor * np.eye(2)
-    return ErrorModel(edges, cov, tuple(int(c) for c in counts))
+        if t_res is not None:
+            r = t_res[rows][np.isfinite(t_res[rows])]
+            r = r if r.size else t_res[np.isfinite(t_res)]  # no true time in the bin: all of them
+            var = float(np.mean(r * r))
+            if level is not None and var > 0:
+                var *= float(np.quantile(r * r / var, level)) / chi2_quantile_1d(level)
+            t_var[b] = var + floor
+    return ErrorModel(edges, cov, tuple(int(c) for c in counts), None if t_res is None else t_var)
 
 
 def mahalanobis2(points, cov, truth) -> np.ndarray:
@@ -249,6 +306,19 @@ def coverage(points, cov, truth, level: float = 0.95) -> float:
     return float(np.mean(d2[ok] <= q))
 
 
+def interval_coverage(tti, var, truth_tti, level: float = 0.95) -> float:
+    """Share of the rows with a finite, positive variance whose true time to impact lies in
+    ``tti +- sqrt(q var)`` (``q`` the chi-square(1) quantile of ``level``: 3.841 for 95 %);
+    NaN when no row has one."""
+    tti, var, true_t = (np.asarray(a, dtype=float).reshape(-1) for a in (tti, var, truth_tti))
+    if not tti.size == var.size == true_t.size:
+        raise ValueError(f"interval_coverage: {tti.size} times, {var.size} variances, {true_t.size} true times")
+    ok = np.isfinite(tti) & np.isfinite(var) & (var > 0) & np.isfinite(true_t)
+    if not ok.any():
+        return float("nan")
+    return float(np.mean((true_t[ok] - tti[ok]) ** 2 <= chi2_quantile_1d(level) * var[ok]))
+
+
 def sigma_radius(cov) -> np.ndarray:
     """The 1-sigma radius ``sqrt(trace / 2)`` (m) of covariances ``(Q, 2, 2)``; NaN where non-finite."""
     c = np.asarray(cov, dtype=float)
@@ -280,12 +350,15 @@ class CalibratedPredictor:
         self.name = name or f"{getattr(base, 'name', type(base).__name__)}+cal"
 
     def predict_many(self, queries: Sequence[Query], plane_height: float) -> ImpactBatch:
-        """The base's points and times, the model's covariance at each time."""
+        """The base's points and times, the model's covariance and time variance at each time."""
         batch = self.base.predict_many(queries, plane_height)
         tti = np.asarray(batch.time_to_impact, dtype=float)
-        return ImpactBatch(batch.points, tti, self.model.covariance(tti).reshape(-1, 2, 2))
+        return ImpactBatch(batch.points, tti, self.model.covariance(tti).reshape(-1, 2, 2),
+                           self.model.time_variance(tti))
 
     def predict(self, obs: Observation, end: int, plane_height: float) -> ImpactEstimate:
-        """The base's estimate of one query with the model's covariance."""
+        """The base's estimate of one query with the model's covariance and time variance."""
         est = self.base.predict(obs, end, plane_height)
-        return replace(est, cov=self.model.covariance(np.array([est.time_to_impact]))[0])
+        tti = np.array([est.time_to_impact])
+        var = self.model.time_variance(tti)
+        return replace(est, cov=self.model.covariance(tti)[0], tti_var=None if var is None else float(var[0]))

@@ -15,7 +15,9 @@ throws, queried exactly like the test throws), each predictor gets an
 :class:`oipp_est.calibration.ErrorModel` fitted on its own validation predictions, and the
 share of test queries inside the 95 % ellipse of that covariance is reported per group and
 per band of k (:data:`K_BANDS`); where the predictor gives a covariance of its own, that
-one's coverage too.
+one's coverage too. The time to impact's 95 % interval is scored the same way, from the error
+model's time variance (fitted on the validation queries' true times) and from the
+predictor's own where it gives one.
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.stats import wilcoxon
 
-from oipp_est.calibration import ErrorModel, coverage, fit_error_model, sigma_radius
+from oipp_est.calibration import ErrorModel, coverage, fit_error_model, interval_coverage, sigma_radius
 from oipp_est.ekf import EKFConfig, observe_many
 from oipp_est.impact import trajectory_impact
 from oipp_est.types import Dataset, ImpactBatch, Predictor, Query, Split, Trajectory
@@ -75,6 +77,8 @@ class QuerySet:
         ``"seen"`` or ``"unseen"``.
     throw : (Q,) str or None
         Label (``object#throw.copy``) of the throw each query comes from.
+    truth_tti : (Q,) float or None
+        True time from each query's last sample to the impact, s.
     """
 
     queries: list[Query]
@@ -83,12 +87,13 @@ class QuerySet:
     obj: np.ndarray
     group: np.ndarray
     throw: np.ndarray | None = None
+    truth_tti: np.ndarray | None = None
 
 
 def build_queries(groups: Mapping[str, Sequence[Trajectory]], config: EvalConfig,
                   ekf: EKFConfig | None = None) -> QuerySet:
     """Filter every throw once and make its queries for each k in ``config.ks``."""
-    queries, truth, ks, objs, grp, throws = [], [], [], [], [], []
+    queries, truth, ks, objs, grp, throws, ttis = [], [], [], [], [], [], []
     for group, trajs in groups.items():
         trajs = list(trajs)
         for tr, obs in zip(trajs, observe_many(trajs, ekf), strict=True):
@@ -104,8 +109,9 @@ def build_queries(groups: Mapping[str, Sequence[Trajectory]], config: EvalConfig
                     objs.append(tr.object_name)
                     grp.append(group)
                     throws.append(tr.label)
+                    ttis.append(imp.time - tr.t[end])
     return QuerySet(queries, np.array(truth).reshape(-1, 3), np.array(ks, dtype=int), np.array(objs, dtype=str),
-                    np.array(grp, dtype=str), np.array(throws, dtype=str))
+                    np.array(grp, dtype=str), np.array(throws, dtype=str), np.array(ttis, dtype=float))
 
 
 def validation_queries(ds: Dataset, split: Split, config: EvalConfig, ekf: EKFConfig | None = None) -> QuerySet:
@@ -166,6 +172,24 @@ def band_coverage(points: np.ndarray, cov: np.ndarray, truth: np.ndarray, k: np.
     return cov_out, sig_out
 
 
+def band_tti_coverage(tti: np.ndarray, var: np.ndarray, truth_tti: np.ndarray, k: np.ndarray, mask: np.ndarray,
+                      level: float = 0.95) -> tuple[dict[str, float | None], dict[str, float | None]]:
+    """Coverage of the time to impact's ``level`` interval and its mean standard deviation (s)
+    per band of k among ``mask`` (as :func:`band_coverage`)."""
+    bands = k_band(k)
+    cov_out: dict[str, float | None] = {}
+    sd_out: dict[str, float | None] = {}
+    for name, _, _ in K_BANDS:
+        sel = mask & (bands == name)
+        if not sel.any():
+            continue
+        cov_out[name] = _finite_or_none(interval_coverage(tti[sel], var[sel], truth_tti[sel], level))
+        with np.errstate(invalid="ignore"):
+            sd = np.sqrt(var[sel])
+        sd_out[name] = _finite_or_none(np.nanmean(sd)) if np.isfinite(sd).any() else None
+    return cov_out, sd_out
+
+
 def coverage_summary(batch: ImpactBatch, qs: QuerySet, model: ErrorModel | None, level: float = 0.95) -> dict:
     """Coverage entries of one predictor on ``qs`` per group and band of k.
 
@@ -186,6 +210,19 @@ def coverage_summary(batch: ImpactBatch, qs: QuerySet, model: ErrorModel | None,
         for g in groups:
             cov_g[g], sig_g[g] = band_coverage(points, cov, qs.truth, qs.k, qs.group == g, level)
         out["coverage" + suffix], out["sigma" + suffix] = cov_g, sig_g
+    if qs.truth_tti is None:
+        return out
+    tti = np.asarray(batch.time_to_impact, dtype=float)
+    variances = {}
+    if model is not None and model.tti_var is not None:
+        variances[""] = model.time_variance(tti)
+    if batch.tti_var is not None:
+        variances["_native"] = np.asarray(batch.tti_var, dtype=float)
+    for suffix, var in variances.items():
+        cov_g, sd_g = {}, {}
+        for g in groups:
+            cov_g[g], sd_g[g] = band_tti_coverage(tti, var, qs.truth_tti, qs.k, qs.group == g, level)
+        out["tti_coverage" + suffix], out["tti_sigma" + suffix] = cov_g, sd_g
     return out
 
 
@@ -262,12 +299,13 @@ def _predict_chunk(predictor: Predictor, queries: Sequence[Query], plane_height:
 
 
 def concat_batches(parts: Sequence[ImpactBatch]) -> ImpactBatch:
-    """Consecutive batches as one, in order (the covariance only where every part has one)."""
+    """Consecutive batches as one, in order (a covariance or time variance only where every part has one)."""
     if len(parts) == 1:
         return parts[0]
     cov = None if any(b.cov is None for b in parts) else np.concatenate([np.asarray(b.cov) for b in parts])
+    tti_var = None if any(b.tti_var is None for b in parts) else np.concatenate([np.asarray(b.tti_var) for b in parts])
     return ImpactBatch(np.concatenate([np.asarray(b.points) for b in parts]),
-                       np.concatenate([np.asarray(b.time_to_impact) for b in parts]), cov)
+                       np.concatenate([np.asarray(b.time_to_impact) for b in parts]), cov, tti_var)
 
 
 def predict_all(predictors: Mapping[str, Predictor], sets: Mapping[str, QuerySet], plane_height: float,
@@ -343,7 +381,8 @@ def evaluate(predictors: Mapping[str, Predictor], groups: Mapping[str, Sequence[
         if "calibration" in answers:
             vb = answers["calibration"][name]
             try:
-                model = fit_error_model(vb.points, vb.time_to_impact, calibration.truth)
+                model = fit_error_model(vb.points, vb.time_to_impact, calibration.truth,
+                                        truth_tti=calibration.truth_tti)
             except ValueError:  # no finite validation answer: nothing to calibrate with
                 model = None
         entry = res["predictors"][name]

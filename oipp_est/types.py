@@ -193,12 +193,15 @@ class ImpactEstimate:
         Predicted future path up to the plane, m, where the predictor makes one.
     cov : (2, 2) float or None
         Covariance of the horizontal impact point (x, y), m^2, where available.
+    tti_var : float or None
+        Variance of the time to impact, s^2, where available.
     """
 
     point: np.ndarray
     time_to_impact: float
     path: np.ndarray | None = None
     cov: np.ndarray | None = None
+    tti_var: float | None = None
 
 
 @dataclass(frozen=True)
@@ -213,18 +216,22 @@ class ImpactBatch:
         Predicted times to impact from each query's last sample, s.
     cov : (B, 2, 2) float or None
         Horizontal covariance, m^2, where available.
+    tti_var : (B,) float or None
+        Variance of the time to impact, s^2, where available.
     """
 
     points: np.ndarray
     time_to_impact: np.ndarray
     cov: np.ndarray | None = None
+    tti_var: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.points.shape[0])
 
     def __getitem__(self, i: int) -> ImpactEstimate:
         cov = None if self.cov is None else self.cov[i]
-        return ImpactEstimate(self.points[i], float(self.time_to_impact[i]), None, cov)
+        tti_var = None if self.tti_var is None else float(self.tti_var[i])
+        return ImpactEstimate(self.points[i], float(self.time_to_impact[i]), None, cov, tti_var)
 
 
 Query = tuple[Observation, int]
@@ -252,7 +259,9 @@ def stack_estimates(estimates: Sequence[ImpactEstimate]) -> ImpactBatch:
     tti = np.array([e.time_to_impact for e in estimates], dtype=float)
     covs = [e.cov for e in estimates]
     cov = None if any(c is None for c in covs) or not covs else np.stack(covs)
-    return ImpactBatch(points, tti, cov)
+    tvs = [e.tti_var for e in estimates]
+    tti_var = None if any(v is None for v in tvs) or not tvs else np.array(tvs, dtype=float)
+    return ImpactBatch(points, tti, cov, tti_var)
 
 
 @dataclass(frozen=True)

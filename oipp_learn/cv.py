@@ -188,8 +188,10 @@ def ie_by_k(err: np.ndarray, k: np.ndarray, ks: Sequence[int], mask: np.ndarray 
 
 
 def cross_fit_error_models(points: np.ndarray, tti: np.ndarray, truth: np.ndarray, fold: np.ndarray,
-                           edges: Sequence[float] = TTI_EDGES, min_count: int = 10) -> dict[int, ErrorModel]:
-    """One :class:`ErrorModel` per fold, each fitted on the rows of the *other* folds only.
+                           edges: Sequence[float] = TTI_EDGES, min_count: int = 10,
+                           truth_tti: np.ndarray | None = None) -> dict[int, ErrorModel]:
+    """One :class:`ErrorModel` per fold, each fitted on the rows of the *other* folds only (with
+    their true times to impact, when given, for the time variance).
 
     A fold whose other folds have no finite row gets no model (missing key).
     """
@@ -197,8 +199,10 @@ def cross_fit_error_models(points: np.ndarray, tti: np.ndarray, truth: np.ndarra
     models: dict[int, ErrorModel] = {}
     for f in np.unique(fold):
         other = fold != f
+        true_t = None if truth_tti is None else np.asarray(truth_tti)[other]
         try:
-            models[int(f)] = fit_error_model(points[other], tti[other], truth[other], edges, min_count)
+            models[int(f)] = fit_error_model(points[other], tti[other], truth[other], edges, min_count,
+                                             truth_tti=true_t)
         except ValueError:
             continue
     return models
@@ -214,6 +218,19 @@ def cross_fitted_covariance(models: Mapping[int, ErrorModel], tti: np.ndarray, f
         if sel.any():
             cov[sel] = model.covariance(tti[sel])
     return cov
+
+
+def cross_fitted_time_variance(models: Mapping[int, ErrorModel], tti: np.ndarray, fold: np.ndarray) -> np.ndarray:
+    """Time-to-impact variance ``(Q,)`` s^2 of each row from its own fold's model (NaN without
+    a model or one fitted without true times)."""
+    tti = np.asarray(tti, dtype=float)
+    fold = np.asarray(fold)
+    var = np.full(tti.size, np.nan)
+    for f, model in models.items():
+        sel = fold == f
+        if sel.any() and model.tti_var is not None:
+            var[sel] = model.time_variance(tti[sel])
+    return var
 
 
 def best_per_k(ie: Mapping[str, Mapping[str, dict]]) -> dict:

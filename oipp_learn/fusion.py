@@ -14,8 +14,8 @@ the state is known well). The fusion answers every query with both and blends th
 the variance-minimising weight of two correlated estimates (Bates and Granger), fitted per
 bin of the physics rollout's predicted time to impact ``tau`` (:data:`FUSION_EDGES`) and
 interpolated linearly between bin centres; the time to impact is blended the same way with its own weights. The
-covariance of the blended point is the :class:`~oipp_est.calibration.ErrorModel` of the
-blended residuals, evaluated at ``tau``.
+covariance of the blended point and the variance of the blended time are the
+:class:`~oipp_est.calibration.ErrorModel` of the blended residuals, evaluated at ``tau``.
 
 Weights and covariances are fitted on *out-of-object* predictions, so that they describe
 objects the network has not seen: the seen objects are dealt into ``fusion_groups`` groups,
@@ -174,7 +174,11 @@ def fit_table(net: ImpactBatch, phys: ImpactBatch, truth: np.ndarray, truth_tti:
                         tuple(int((bins == b).sum()) for b in range(n_bins)))
     w_pt, _ = table.weights(tau)
     fused = w_pt[:, None] * net.points[ok, :2] + (1 - w_pt[:, None]) * phys.points[ok, :2]
-    error = fit_error_model(fused, tau, truth[ok], edges=edges)
+    # the model bins by tau and keeps truth_tti - tau: shifting the truth by tau - fused time makes
+    # that the residual of the blended time
+    w_t = table.weights(tau)[1]
+    fused_tti = w_t * net.time_to_impact[ok] + (1 - w_t) * phys.time_to_impact[ok]
+    error = fit_error_model(fused, tau, truth[ok], edges=edges, truth_tti=truth_tti[ok] - fused_tti + tau)
     return replace(table, error=error)
 
 
@@ -193,7 +197,7 @@ def combine(net: ImpactBatch, phys: ImpactBatch, table: FusionTable, plane_heigh
     points[dead], tti[dead] = np.nan, np.nan
     points[:, 2] = plane_height
     tau = np.where(phys_ok, phys.time_to_impact, tti)
-    return ImpactBatch(points, tti, table.error.covariance(tau))
+    return ImpactBatch(points, tti, table.error.covariance(tau), table.error.time_variance(tau))
 
 
 class FusionPredictor:

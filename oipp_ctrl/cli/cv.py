@@ -132,6 +132,17 @@ def markdown(result: dict) -> str:
         cells = [_fmt_ci(e["ie"].get(str(k))) for k in ks]
         cells += [f"{fmt(e.get('coverage', {}).get(b))} / {fmt(e.get('coverage_native', {}).get(b))}" for b in bands]
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    tti_bands = [b for b in bands if any(b in e.get("tti_coverage", {}) for e in result["predictors"].values())]
+    if tti_bands:
+        lines += ["", f"Time to impact: coverage of the {100 * result['coverage_level']:g} % interval "
+                  "(cross-fitted error model / own variance)", "",
+                  "| predictor | " + " | ".join(f"k {b}" for b in tti_bands) + " |",
+                  "|" + " --- |" * (1 + len(tti_bands))]
+        for name, e in result["predictors"].items():
+            cells = [f"{fmt(e.get('tti_coverage', {}).get(b))} / {fmt(e.get('tti_coverage_native', {}).get(b))}"
+                     for b in tti_bands]
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        lines.append("")
     for k in ks:
         b = result["best"].get(str(k))
         if b:
@@ -232,7 +243,14 @@ def _run(args: argparse.Namespace, executor) -> int:
     from oipp_ctrl.parallel import Pipeline
     from oipp_est.calibration import CalibratedPredictor
     from oipp_est.data.split import subset
-    from oipp_est.evaluation import DEFAULT_KS, EvalConfig, band_coverage, batch_errors, build_queries
+    from oipp_est.evaluation import (
+        DEFAULT_KS,
+        EvalConfig,
+        band_coverage,
+        band_tti_coverage,
+        batch_errors,
+        build_queries,
+    )
     from oipp_est.progress import progress
     from oipp_learn import cv
     from oipp_learn.train import TrainConfig, default_observe, split_to_dict
@@ -337,7 +355,7 @@ def _run(args: argparse.Namespace, executor) -> int:
                             task={"fold": f, "work": "prepare training data"}, then=prepared(f))
 
     # in fold and model order: the same arrays and JSON wherever the tasks ran
-    meta = {"fold": [], "k": [], "obj": [], "label": [], "truth": []}
+    meta = {"fold": [], "k": [], "obj": [], "label": [], "truth": [], "truth_tti": []}
     preds = {n: {"points": [], "tti": [], "cov": [], "err": []} for n in ie_names}
     fold_predictors: list[dict] = []
     fold_info, training = [], {}
@@ -355,6 +373,8 @@ def _run(args: argparse.Namespace, executor) -> int:
             preds[name]["tti"].append(np.asarray(batch.time_to_impact, dtype=float).reshape(q))
             preds[name]["cov"].append(np.full((q, 2, 2), np.nan) if batch.cov is None
                                       else np.asarray(batch.cov, dtype=float).reshape(q, 2, 2))
+            preds[name].setdefault("tti_var", []).append(np.full(q, np.nan) if batch.tti_var is None
+                                                         else np.asarray(batch.tti_var, dtype=float).reshape(q))
             preds[name]["err"].append(batch_errors(batch, qs))
             preds[name].setdefault("native", []).append(batch.cov is not None)
         meta["fold"].append(np.full(len(qs.queries), f))
@@ -362,6 +382,7 @@ def _run(args: argparse.Namespace, executor) -> int:
         meta["obj"].append(qs.obj)
         meta["label"].append(qs.throw)
         meta["truth"].append(qs.truth)
+        meta["truth_tti"].append(qs.truth_tti)
         fold_predictors.append(built)
         fold_info.append({"fold": f, "unseen": list(split.unseen), "seen": list(split.seen),
                           "unseen_throws": len(subset(ds, split, "test", "unseen")), "queries": len(qs.queries),
@@ -370,6 +391,7 @@ def _run(args: argparse.Namespace, executor) -> int:
     k = np.concatenate(meta["k"])
     obj = np.concatenate(meta["obj"])
     truth = np.concatenate(meta["truth"]).reshape(-1, 3)
+    truth_tti = np.concatenate(meta["truth_tti"])
     if fold.size == 0:
         raise SystemExit("no query (no unseen throw crosses the plane with enough history)")
 
@@ -382,15 +404,17 @@ def _run(args: argparse.Namespace, executor) -> int:
                     "predictors": {}}
     error_models: dict[str, dict[int, object]] = {}
     everywhere = np.ones(fold.size, dtype=bool)
-    arrays = {"fold": fold, "k": k, "obj": obj, "label": np.concatenate(meta["label"]), "truth": truth}
+    arrays = {"fold": fold, "k": k, "obj": obj, "label": np.concatenate(meta["label"]), "truth": truth,
+              "truth_tti": truth_tti}
     for name in ie_names:
         pts = np.concatenate(preds[name]["points"])
         tti = np.concatenate(preds[name]["tti"])
         cov_native = np.concatenate(preds[name]["cov"])
         err = np.concatenate(preds[name]["err"])
-        models = cv.cross_fit_error_models(pts, tti, truth, fold)
+        models = cv.cross_fit_error_models(pts, tti, truth, fold, truth_tti=truth_tti)
         error_models[name] = models
-        cov_cf = cv.cross_fitted_covariance(models, tti, fold)
+        cov_cf, var_cf = cv.cross_fitted_covariance(models, tti, fold), cv.cross_fitted_time_variance(models, tti, fold)
+        var_native = np.concatenate(preds[name]["tti_var"])
         entry = {"ie": cv.ie_by_k(err, k, eval_cfg.ks, None, level, resamples, args.seed),
                  "objects": {o: cv.ie_by_k(err, k, eval_cfg.ks, obj == o, level, resamples, args.seed, o)
                              for o in sorted(set(obj.tolist()))},
@@ -402,11 +426,17 @@ def _run(args: argparse.Namespace, executor) -> int:
         if all(preds[name]["native"]):
             entry["coverage_native"], entry["sigma_native"] = band_coverage(pts, cov_native, truth, k, everywhere,
                                                                             eval_cfg.level)
+        entry["tti_coverage"], entry["tti_sigma"] = band_tti_coverage(tti, var_cf, truth_tti, k, everywhere,
+                                                                      eval_cfg.level)
+        if np.isfinite(var_native).any():
+            entry["tti_coverage_native"], entry["tti_sigma_native"] = band_tti_coverage(
+                tti, var_native, truth_tti, k, everywhere, eval_cfg.level)
         entry["error_models"] = {str(f): m.as_dict() for f, m in models.items()}
         if name in training:
             entry["training"] = training[name]
         result["predictors"][name] = entry
-        arrays.update({f"{name}__points": pts, f"{name}__tti": tti, f"{name}__err": err, f"{name}__cov_cv": cov_cf})
+        arrays.update({f"{name}__points": pts, f"{name}__tti": tti, f"{name}__err": err, f"{name}__cov_cv": cov_cf,
+                       f"{name}__tti_var_cv": var_cf})
         if all(preds[name]["native"]):
             arrays[f"{name}__cov_native"] = cov_native
     result["best"] = cv.best_per_k({n: e["ie"] for n, e in result["predictors"].items()})

@@ -133,6 +133,8 @@ class Command:
         Faults of this tick (see the module docstring).
     timing : TickTiming
         Where the tick's time went.
+    tti_var : float or None
+        Variance of the time to impact, s^2, where the predictor gives one.
     """
 
     t: float
@@ -145,6 +147,7 @@ class Command:
     tick: int
     events: tuple[str, ...]
     timing: TickTiming
+    tti_var: float | None = None
 
 
 class Catcher:
@@ -240,10 +243,11 @@ class Catcher:
             self._forget_target()
 
     def _forget_target(self) -> None:
-        self._raw: tuple[np.ndarray, float, np.ndarray | None] | None = None
+        self._raw: tuple[np.ndarray, float, np.ndarray | None, float | None] | None = None
         self._target: np.ndarray | None = None
         self._instant = math.nan
         self._cov: np.ndarray | None = None
+        self._tti_var: float | None = None
         self._t_tick_prev = math.nan
 
     def _start_throw(self, t: float) -> None:
@@ -405,7 +409,8 @@ class Catcher:
             est = self.online.predict(self.config.plane_height)
             point, tti = np.asarray(est.point, dtype=float), float(est.time_to_impact)
             if np.isfinite(point).all() and math.isfinite(tti):
-                self._raw = (point, tti, None if est.cov is None else np.asarray(est.cov, dtype=float))
+                self._raw = (point, tti, None if est.cov is None else np.asarray(est.cov, dtype=float),
+                             getattr(est, "tti_var", None))
             else:
                 events.append("predictor_nan")
         except Exception:  # a user predictor's fault must not stop the catcher
@@ -413,7 +418,7 @@ class Catcher:
         t_prev, self._t_tick_prev = self._t_tick_prev, t
         if self._raw is None:
             return
-        point, tti, self._cov = self._raw
+        point, tti, self._cov, self._tti_var = self._raw
         instant = t + tti
         tau = self.config.target_smoothing
         if tau > 0 and self._target is not None:
@@ -471,4 +476,5 @@ class Catcher:
         tti = self._instant - t if self._target is not None else math.nan
         timing = TickTiming(f_ns * 1e-6, p_ns * 1e-6, c_ns * 1e-6, total * 1e-6)
         tick = self._n - 1 if self.status in (TRACKING, CATCHING) else -1
-        return Command(t, u.copy(), self.status, target, tti, self._cov, self.throws, tick, tuple(events), timing)
+        return Command(t, u.copy(), self.status, target, tti, self._cov, self.throws, tick, tuple(events), timing,
+                       self._tti_var)

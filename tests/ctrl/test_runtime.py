@@ -291,6 +291,21 @@ def test_timing_split_and_config_errors():
     assert cmd.status == CATCHING and cmd.timing.predict_ms > 0 and cmd.timing.control_ms > 0
     assert cmd.timing.total_ms >= cmd.timing.filter_ms + cmd.timing.predict_ms + cmd.timing.control_ms
     assert cmd.cov is not None and cmd.cov.shape == (2, 2)
+    assert cmd.tti_var is None  # EKF-physics gives no time variance of its own
+
+
+def test_the_command_carries_the_predictors_time_variance(sim_throws):
+    """The shipped recommended predictor's error model gives the time to impact a variance: the
+    catcher passes on the one of the estimate it plans with."""
+    catcher = Catcher.from_names("recommended", "mpc", "quadruped")
+    traj = sim_throws[0]
+    catcher.reset(base_position=traj.p[-1, :2])
+    cmds = [catcher.step(tk, pk) for tk, pk in zip(traj.t, traj.p, strict=True)]
+    catching = [c for c in cmds if c.status == CATCHING]
+    assert catching and all(c.tti_var is not None and c.tti_var > 0 for c in catching)
+    table = catcher.online.table.error
+    assert {c.tti_var for c in catching} <= set(table.tti_var.tolist())
+    assert all(c.tti_var is None for c in cmds if c.status not in (CATCHING, DONE))
 
 
 def test_missing_frames_are_held_and_jitter_is_not_a_gap(sim_throws):

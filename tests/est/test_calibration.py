@@ -13,9 +13,11 @@ from oipp_est.calibration import (
     TTI_EDGES,
     CalibratedPredictor,
     ErrorModel,
+    chi2_quantile_1d,
     chi2_quantile_2d,
     coverage,
     fit_error_model,
+    interval_coverage,
     mahalanobis2,
     sigma_radius,
 )
@@ -207,3 +209,48 @@ def test_calibrated_predictor_uses_the_model_at_the_bases_tti():
     assert one.time_to_impact == 0.7 and cal.name == "fixed+cal"
     assert CalibratedPredictor(base, model, name="x").name == "x"
     np.testing.assert_allclose(sigma_radius(batch.cov), np.sqrt(batch.cov[:, 0, 0]))
+    assert batch.tti_var is None and one.tti_var is None  # a model fitted without true times
+    timed = ErrorModel(TTI_EDGES, model.cov, model.counts, np.arange(1.0, 8.0) * 1e-4)
+    batch = CalibratedPredictor(base, timed).predict_many(queries, 0.63)
+    np.testing.assert_allclose(batch.tti_var, [1e-4, 3e-4, 6e-4, 7e-4, 1e-4])
+    assert CalibratedPredictor(base, timed).predict(obs, 2, 0.63).tti_var == pytest.approx(6e-4)
+    assert batch[1].tti_var == pytest.approx(3e-4)
+
+
+def test_time_variance_is_fitted_per_bin_and_its_interval_covers_its_level(rng):
+    """Gaussian time residuals of two known spreads: the fitted variances recover them, their
+    95 % intervals cover 95 % of fresh draws, a quarter of the variance (over-confident) far less."""
+    edges = (0.0, 0.3, float("inf"))
+    n = 20000
+    tti = np.concatenate([rng.uniform(0.0, 0.3, n), rng.uniform(0.3, 1.0, n)])
+    sd = np.repeat([0.01, 0.05], n)
+
+    def draw():
+        return tti + rng.normal(0, 1, 2 * n) * sd
+
+    points, truth = _gaussian(rng, 2 * n, TRUE_COV)
+    model = fit_error_model(points, tti, truth, edges, truth_tti=draw())
+    np.testing.assert_allclose(model.tti_var, [0.01**2, 0.05**2], rtol=0.05)
+    var = model.time_variance(tti)
+    assert abs(interval_coverage(tti, var, draw()) - 0.95) < 0.01
+    assert interval_coverage(tti, var / 4, draw()) < 0.7
+    assert chi2_quantile_1d(0.95) == pytest.approx(1.959963984540054**2, rel=1e-12)
+    assert fit_error_model(points, tti, truth, edges).tti_var is None
+    assert model.time_variance(np.array([0.1]))[0] == model.tti_var[0]
+    assert math.isnan(interval_coverage([0.1], [np.nan], [0.1]))
+    with pytest.raises(ValueError, match="truth_tti: 3 values"):
+        fit_error_model(points, tti, truth, edges, truth_tti=[0.1, 0.2, 0.3])
+
+
+def test_time_variance_round_trips_and_is_checked():
+    cov = np.stack([np.eye(2) * 1e-3] * 2)
+    model = ErrorModel((0.0, 0.3, float("inf")), cov, (5, 5), np.array([1e-4, 4e-4]))
+    back = ErrorModel.from_dict(json.loads(json.dumps(model.as_dict(), allow_nan=False)))
+    assert back == model and back != ErrorModel(model.edges, cov, (5, 5))
+    old = {k: v for k, v in model.as_dict().items() if k != "tti_var"}  # written before time variances
+    assert ErrorModel.from_dict(old).tti_var is None
+    for bad in ([1e-4], [1e-4, -1.0], [1e-4, float("nan")]):
+        with pytest.raises(ValueError, match="ErrorModel.tti_var"):
+            ErrorModel(model.edges, cov, (5, 5), np.array(bad))
+    with pytest.raises(ValueError, match="ErrorModel.tti_var: not a numeric"):
+        ErrorModel.from_dict({**model.as_dict(), "tti_var": [[1e-4], "x"]})

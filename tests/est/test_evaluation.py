@@ -127,7 +127,7 @@ def test_evaluate_reports_coverage_per_group_and_band(rng):
 
 
 def test_evaluate_coverage_is_the_share_inside_the_ellipse(rng):
-    from oipp_est.calibration import coverage, fit_error_model
+    from oipp_est.calibration import coverage, fit_error_model, interval_coverage
 
     ds = _dataset(rng, n=6)
     cfg = EvalConfig(plane_height=PLANE, ks=(60, 30, 10))
@@ -142,6 +142,14 @@ def test_evaluate_coverage_is_the_share_inside_the_ellipse(rng):
     sel = (qs.k >= 11) & (qs.k <= 30)
     expect = coverage(tb.points[sel], model.covariance(tb.time_to_impact[sel]), qs.truth[sel])
     assert res["predictors"]["newton"]["coverage"]["unseen"]["11-30"] == pytest.approx(expect)
+    # the time to impact's interval, from the model's variance fitted on the validation throws' true times
+    timed = fit_error_model(vb.points, vb.time_to_impact, calib.truth, truth_tti=calib.truth_tti)
+    expect = interval_coverage(tb.time_to_impact[sel], timed.time_variance(tb.time_to_impact[sel]), qs.truth_tti[sel])
+    assert res["predictors"]["newton"]["tti_coverage"]["unseen"]["11-30"] == pytest.approx(expect)
+    assert "tti_coverage_native" not in res["predictors"]["newton"]
+    # the impact lies between the k-1 th and the k th sample after the query's last one
+    dt = np.array([obs.t[end + 1] - obs.t[end] for obs, end in qs.queries])
+    assert np.all((qs.truth_tti >= (qs.k - 1) * dt - 1e-9) & (qs.truth_tti <= qs.k * dt + 1e-9))
 
 
 def test_evaluate_command_outputs_are_optional(rng, tmp_path, capsys):

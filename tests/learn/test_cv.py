@@ -196,6 +196,9 @@ def test_cv_json_layout(cv_run):
         assert set(e["error_models"]) == {"0", "1", "2"}
     assert "coverage_native" in res["predictors"]["ekf-physics"]
     assert "coverage_native" not in res["predictors"]["dpe"]
+    for e in res["predictors"].values():  # the time to impact's interval, from the cross-fitted models
+        assert set(e["tti_coverage"]) == set(e["coverage"]) and all(0.0 <= v <= 1.0 for v in e["tti_coverage"].values())
+        assert all(v > 0 for v in e["tti_sigma"].values())
     assert all(not t["reused"] for t in res["predictors"]["dpe"]["training"].values())
     assert set(res["best"]) == {"60", "30", "10"}
     c = res["catch"]
@@ -204,7 +207,7 @@ def test_cv_json_layout(cv_run):
     assert c["trials"] == 6 and set(c["folds"]) == {"0", "1", "2"}
     for suffix in (".png", ".md", ".queries.npz"):
         assert (root / "cv.json").with_suffix(suffix).stat().st_size > 0
-    assert "| ekf-physics |" in (root / "cv.md").read_text()
+    assert "| ekf-physics |" in (root / "cv.md").read_text() and "Time to impact" in (root / "cv.md").read_text()
 
 
 def test_cv_coverage_is_cross_fitted(cv_run):
@@ -213,8 +216,9 @@ def test_cv_coverage_is_cross_fitted(cv_run):
     fold, tti, pts, truth = z["fold"], z["dpe__tti"], z["dpe__points"], z["truth"]
     for f in range(3):
         other = fold != f
-        model = fit_error_model(pts[other], tti[other], truth[other])
+        model = fit_error_model(pts[other], tti[other], truth[other], truth_tti=z["truth_tti"][other])
         np.testing.assert_allclose(z["dpe__cov_cv"][fold == f], model.covariance(tti[fold == f]))
+        np.testing.assert_allclose(z["dpe__tti_var_cv"][fold == f], model.time_variance(tti[fold == f]))
         assert model.as_dict() == res["predictors"]["dpe"]["error_models"][str(f)]
         # every object scored in fold f is absent from the rows its calibration used
         assert not set(z["obj"][fold == f]) & set(z["obj"][other])

@@ -89,6 +89,30 @@ def test_fit_table_trusts_each_member_where_it_is_better():
         FusionTable.from_dict(bad)
 
 
+def test_the_blended_time_gets_a_variance_that_covers_its_level():
+    """Both members' times noisy, the network's more so early: the fused time's 95 % interval
+    (the table's time variance at tau) holds 95 % of the true times of fresh queries."""
+    from oipp_est.calibration import interval_coverage
+
+    rng = np.random.default_rng(2)
+
+    def draw(q):
+        tau = rng.uniform(0.0, 1.2, q)
+        net = ImpactBatch(np.c_[rng.normal(0, 0.1, (q, 2)), np.zeros(q)], tau + rng.normal(0, 0.04, q))
+        phys_t = tau + rng.normal(0, 1, q) * (0.01 + 0.05 * tau)
+        phys = ImpactBatch(np.c_[rng.normal(0, 0.1, (q, 2)), np.zeros(q)], phys_t)
+        return net, phys, tau
+
+    net, phys, tau = draw(8000)
+    table = fit_table(net, phys, np.zeros((8000, 3)), tau)
+    assert table.error.tti_var is not None and table.error.tti_var[-1] > table.error.tti_var[0]
+    net, phys, tau = draw(8000)
+    fused = combine(net, phys, table, 0.0)
+    assert fused.tti_var.shape == (8000,) and np.all(fused.tti_var > 0)
+    assert abs(interval_coverage(fused.time_to_impact, fused.tti_var, tau) - 0.95) < 0.02
+    assert fused[0].tti_var == fused.tti_var[0]
+
+
 def test_inner_groups_and_split_hold_objects_out():
     groups = inner_groups(("c", "a", "b", "d"), 2, seed=0)
     assert sorted(sum(groups, ())) == ["a", "b", "c", "d"] and all(len(g) == 2 for g in groups)
