@@ -153,41 +153,40 @@ def _finite_or_none(v: float) -> float | None:
     return float(v) if np.isfinite(v) else None
 
 
+def _per_band(k: np.ndarray, mask: np.ndarray, score,
+              spread) -> tuple[dict[str, float | None], dict[str, float | None]]:
+    """``score(sel)`` and the mean of the finite ``spread(sel)`` per band of k among ``mask``
+    (only bands with queries; None where not finite)."""
+    bands = k_band(k)
+    score_out: dict[str, float | None] = {}
+    spread_out: dict[str, float | None] = {}
+    for name, _, _ in K_BANDS:
+        sel = mask & (bands == name)
+        if not sel.any():
+            continue
+        score_out[name] = _finite_or_none(score(sel))
+        with np.errstate(invalid="ignore"):
+            values = spread(sel)
+        spread_out[name] = _finite_or_none(np.nanmean(values)) if np.isfinite(values).any() else None
+    return score_out, spread_out
+
+
 def band_coverage(points: np.ndarray, cov: np.ndarray, truth: np.ndarray, k: np.ndarray, mask: np.ndarray,
                   level: float = 0.95) -> tuple[dict[str, float | None], dict[str, float | None]]:
     """Coverage of the ``level`` ellipse and mean 1-sigma radius (m) per band of k among ``mask``.
 
     Only bands with queries appear; a band whose covariances are all unusable gets None.
     """
-    bands = k_band(k)
-    cov_out: dict[str, float | None] = {}
-    sig_out: dict[str, float | None] = {}
-    for name, _, _ in K_BANDS:
-        sel = mask & (bands == name)
-        if not sel.any():
-            continue
-        cov_out[name] = _finite_or_none(coverage(points[sel], cov[sel], truth[sel], level))
-        sig = sigma_radius(cov[sel])
-        sig_out[name] = _finite_or_none(np.nanmean(sig)) if np.isfinite(sig).any() else None
-    return cov_out, sig_out
+    return _per_band(k, mask, lambda sel: coverage(points[sel], cov[sel], truth[sel], level),
+                     lambda sel: sigma_radius(cov[sel]))
 
 
 def band_tti_coverage(tti: np.ndarray, var: np.ndarray, truth_tti: np.ndarray, k: np.ndarray, mask: np.ndarray,
                       level: float = 0.95) -> tuple[dict[str, float | None], dict[str, float | None]]:
     """Coverage of the time to impact's ``level`` interval and its mean standard deviation (s)
     per band of k among ``mask`` (as :func:`band_coverage`)."""
-    bands = k_band(k)
-    cov_out: dict[str, float | None] = {}
-    sd_out: dict[str, float | None] = {}
-    for name, _, _ in K_BANDS:
-        sel = mask & (bands == name)
-        if not sel.any():
-            continue
-        cov_out[name] = _finite_or_none(interval_coverage(tti[sel], var[sel], truth_tti[sel], level))
-        with np.errstate(invalid="ignore"):
-            sd = np.sqrt(var[sel])
-        sd_out[name] = _finite_or_none(np.nanmean(sd)) if np.isfinite(sd).any() else None
-    return cov_out, sd_out
+    return _per_band(k, mask, lambda sel: interval_coverage(tti[sel], var[sel], truth_tti[sel], level),
+                     lambda sel: np.sqrt(var[sel]))
 
 
 def coverage_summary(batch: ImpactBatch, qs: QuerySet, model: ErrorModel | None, level: float = 0.95) -> dict:
