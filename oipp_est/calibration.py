@@ -87,7 +87,7 @@ class ErrorModel:
         Bin edges of the predicted time to impact, s (strictly increasing; the last may be inf).
     cov : (n, 2, 2) float
         Residual covariance (truth - point) per bin, m^2: the second moment about zero (the mean
-        residual is not removed), with the fit's floor added.
+        residual is not removed), matched to its coverage where fitted so, with the fit's floor added.
     counts : (n,) int
         Fit queries that fell into each bin (before any borrowing from neighbouring bins).
     tti_var : (n,) float or None
@@ -259,7 +259,9 @@ def fit_error_model(points, tti, truth, edges: Sequence[float] = TTI_EDGES, min_
         moment = outer[rows].mean(axis=0)
         if level is not None:
             d2 = mahalanobis2(np.zeros((int(rows.sum()), 2)), moment + floor * np.eye(2), res[rows])
-            moment = moment * float(np.quantile(d2, level)) / chi2_quantile_2d(level)
+            scale = float(np.nanquantile(d2, level)) if np.isfinite(d2).any() else math.nan
+            if scale > 0:  # a degenerate bin (no spread, or no usable distance) keeps its moment
+                moment = moment * scale / chi2_quantile_2d(level)
         cov[b] = moment + floor * np.eye(2)
         if t_res is not None:
             r = t_res[rows][np.isfinite(t_res[rows])]
