@@ -27,6 +27,7 @@ from oipp_ctrl.cli.catcher_args import (
     TRANSPORT_FLAGS,
     add_catcher_flags,
     add_transport_flags,
+    catcher_protocol,
     load_data,
     svr_training,
     transport_config,
@@ -169,7 +170,8 @@ def run_replay(args) -> int:
         faults = Faults.parse(args.faults)
     except ValueError as exc:  # a malformed --faults value: a user error
         raise SystemExit(str(exc)) from exc
-    protocol = load_protocol(args.protocol)
+    catcher_protocol(args)  # a flag the catcher would refuse stops here, with its reason
+    protocol = load_protocol(args.protocol)  # the offline reference: never a solve time limit
     robot = robot_config(protocol)
     config, _ = catch_config(protocol, plane_height(args.format, args.plane_height), args.seed)
     wire = None

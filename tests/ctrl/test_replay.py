@@ -149,3 +149,11 @@ def test_the_solve_time_limit_reaches_the_mpc_and_nothing_else():
                        ({"solve_time_limit": -1.0}, "must be > 0 s")):
         with pytest.raises(SystemExit, match=match):
             catcher_protocol(argparse.Namespace(**{**vars(args), **bad}))
+
+
+def test_a_replay_with_a_flag_the_catcher_refuses_stops_before_it_starts(sim_folder, tmp_path, capsys):
+    out = tmp_path / "replay.json"
+    assert main(["replay", "--data", str(sim_folder), "--format", "oipp", "--throws", "1", "--rate", "0",
+                 "--controller", "pid", "--solve-time-limit", "0.004", "--json", str(out), *udp_ports()]) == 2
+    assert "--solve-time-limit applies to the MPC controllers" in capsys.readouterr().err
+    assert not out.exists()
