@@ -161,9 +161,7 @@ class PhysicsOnline:
         """Keep the latest augmented posterior."""
         self._post = post
 
-    def revise(self, t: float, z: np.ndarray, post: Posterior) -> None:
-        """Keep the revised posterior in place of the last one."""
-        self._post = post
+    revise = update  # only the latest posterior is kept: replacing the last sample is an update
 
     def predict(self, plane_height: float) -> ImpactEstimate:
         """Roll the posterior ``[p, v, k_d, c]`` and its covariance forward to the plane."""
@@ -190,9 +188,7 @@ class SVROnline:
         """Keep the latest filtered position and velocity."""
         self._s = post.s[:6]
 
-    def revise(self, t: float, z: np.ndarray, post: Posterior) -> None:
-        """Keep the revised position and velocity in place of the last ones."""
-        self._s = post.s[:6]
+    revise = update  # only the latest state is kept: replacing the last sample is an update
 
     def predict(self, plane_height: float) -> ImpactEstimate:
         """Integrate the learned field to the plane."""

@@ -208,29 +208,29 @@ def cross_fit_error_models(points: np.ndarray, tti: np.ndarray, truth: np.ndarra
     return models
 
 
-def cross_fitted_covariance(models: Mapping[int, ErrorModel], tti: np.ndarray, fold: np.ndarray) -> np.ndarray:
-    """Covariance ``(Q, 2, 2)`` of each row from its own fold's model (NaN without a model)."""
+def _from_own_fold(models: Mapping[int, ErrorModel], tti: np.ndarray, fold: np.ndarray, shape: tuple[int, ...],
+                   read) -> np.ndarray:
+    """``read(model, tti)`` of each row's own fold's model, ``(Q, *shape)`` (NaN without a model
+    or where ``read`` gives None)."""
     tti = np.asarray(tti, dtype=float)
     fold = np.asarray(fold)
-    cov = np.full((tti.size, 2, 2), np.nan)
+    out = np.full((tti.size, *shape), np.nan)
     for f, model in models.items():
         sel = fold == f
-        if sel.any():
-            cov[sel] = model.covariance(tti[sel])
-    return cov
+        if sel.any() and (value := read(model, tti[sel])) is not None:
+            out[sel] = value
+    return out
+
+
+def cross_fitted_covariance(models: Mapping[int, ErrorModel], tti: np.ndarray, fold: np.ndarray) -> np.ndarray:
+    """Covariance ``(Q, 2, 2)`` of each row from its own fold's model (NaN without a model)."""
+    return _from_own_fold(models, tti, fold, (2, 2), ErrorModel.covariance)
 
 
 def cross_fitted_time_variance(models: Mapping[int, ErrorModel], tti: np.ndarray, fold: np.ndarray) -> np.ndarray:
     """Time-to-impact variance ``(Q,)`` s^2 of each row from its own fold's model (NaN without
     a model or one fitted without true times)."""
-    tti = np.asarray(tti, dtype=float)
-    fold = np.asarray(fold)
-    var = np.full(tti.size, np.nan)
-    for f, model in models.items():
-        sel = fold == f
-        if sel.any() and model.tti_var is not None:
-            var[sel] = model.time_variance(tti[sel])
-    return var
+    return _from_own_fold(models, tti, fold, (), ErrorModel.time_variance)
 
 
 def best_per_k(ie: Mapping[str, Mapping[str, dict]]) -> dict:
