@@ -192,7 +192,8 @@ def _rows(name: str, values, q: int | None = None) -> np.ndarray:
 
 
 def fit_error_model(points, tti, truth, edges: Sequence[float] = TTI_EDGES, min_count: int = 10,
-                    floor: float = 1e-6, level: float | None = MATCHED_LEVEL, truth_tti=None) -> ErrorModel:
+                    floor: float = 1e-6, level: float | None = MATCHED_LEVEL, truth_tti=None,
+                    predicted_tti=None) -> ErrorModel:
     """Fit an :class:`ErrorModel` to held-out predictions.
 
     Parameters
@@ -217,8 +218,11 @@ def fit_error_model(points, tti, truth, edges: Sequence[float] = TTI_EDGES, min_
         holds that share of the bin's rows (None: ``s = 1``).
     truth_tti : (Q,) float, optional
         True times to impact, s: each bin then also keeps the second moment of ``truth_tti -
-        tti`` (over the same rows, those with a finite true time), scaled the same way with
-        the chi-square(1) quantile, plus ``floor`` s^2.
+        predicted_tti`` (over the same rows, those with a finite true time), scaled the same
+        way with the chi-square(1) quantile, plus ``floor`` s^2.
+    predicted_tti : (Q,) float, optional
+        The predicted times whose error is kept, s (default: ``tti``, the times the rows are
+        binned by; a blend binned by one member's time passes its own).
 
     Rows with a non-finite point, time or truth are ignored; ValueError when none is left.
     """
@@ -245,9 +249,11 @@ def fit_error_model(points, tti, truth, edges: Sequence[float] = TTI_EDGES, min_
     t_res = None
     if truth_tti is not None:
         true_t = np.asarray(truth_tti, dtype=float).reshape(-1)
-        if true_t.size != pts.shape[0]:
-            raise ValueError(f"truth_tti: {true_t.size} values for {pts.shape[0]} points")
-        t_res = true_t[ok] - tt[ok]
+        pred_t = tt if predicted_tti is None else np.asarray(predicted_tti, dtype=float).reshape(-1)
+        for name, values in (("truth_tti", true_t), ("predicted_tti", pred_t)):
+            if values.size != pts.shape[0]:
+                raise ValueError(f"{name}: {values.size} values for {pts.shape[0]} points")
+        t_res = true_t[ok] - pred_t[ok]
         if not np.isfinite(t_res).any():
             t_res = None
     cov, t_var = np.empty((n, 2, 2)), np.empty(n)

@@ -172,13 +172,10 @@ def fit_table(net: ImpactBatch, phys: ImpactBatch, truth: np.ndarray, truth_tti:
         pw[b], tw[b] = blend_weight(e_n[sel], e_p[sel]), blend_weight(t_n[sel], t_p[sel])
     table = FusionTable(edges, pw, tw, ErrorModel(edges, np.zeros((n_bins, 2, 2)), (0,) * n_bins),
                         tuple(int((bins == b).sum()) for b in range(n_bins)))
-    w_pt, _ = table.weights(tau)
+    w_pt, w_t = table.weights(tau)
     fused = w_pt[:, None] * net.points[ok, :2] + (1 - w_pt[:, None]) * phys.points[ok, :2]
-    # the model bins by tau and keeps truth_tti - tau: shifting the truth by tau - fused time makes
-    # that the residual of the blended time
-    w_t = table.weights(tau)[1]
     fused_tti = w_t * net.time_to_impact[ok] + (1 - w_t) * phys.time_to_impact[ok]
-    error = fit_error_model(fused, tau, truth[ok], edges=edges, truth_tti=truth_tti[ok] - fused_tti + tau)
+    error = fit_error_model(fused, tau, truth[ok], edges=edges, truth_tti=truth_tti[ok], predicted_tti=fused_tti)
     return replace(table, error=error)
 
 

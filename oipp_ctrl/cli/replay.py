@@ -130,7 +130,7 @@ def _offline_misses(args, trajs, cases, starts, robot, protocol, config) -> np.n
 
 def _deadline_misses(run, deadline_ms: float) -> int:
     """Samples of one replayed throw answered later than ``deadline_ms`` or never."""
-    return int(sum(x > deadline_ms for x in run.latency_ms)) + run.unanswered
+    return sum(n for _, _, n in run.late_runs(deadline_ms * 1e-3))
 
 
 def _stall_summary(runs, stalls, deadline_ms: float) -> dict | None:
