@@ -346,6 +346,17 @@ def success_rates(cases: Sequence[ThrowCase], misses: Sequence[np.ndarray], radi
     return out
 
 
+def object_success_rates(cases: Sequence[ThrowCase], misses: Sequence[np.ndarray], radii: Sequence[float]) -> dict:
+    """Success rate per object and radius: ``{object: {"0.05": sr, ...}}`` (objects with trials)."""
+    out: dict[str, dict[str, float]] = {}
+    for name in sorted({c.object_name for c in cases}):
+        m = [mi for c, mi in zip(cases, misses, strict=True) if c.object_name == name and mi.size]
+        if m:
+            allm = np.concatenate(m)
+            out[name] = {f"{r:.2f}": float(np.mean(allm <= r)) for r in radii}
+    return out
+
+
 def prediction_errors(cases: Sequence[ThrowCase], predictions: Sequence[ThrowPredictions]) -> dict:
     """Mean point error (m) and mean absolute time-to-impact error (s) over every valid tick.
 

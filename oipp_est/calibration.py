@@ -31,6 +31,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy.special import erfinv
 
+from oipp_est.forecast import FORECAST_LAG, FORECAST_START
 from oipp_est.types import ImpactBatch, ImpactEstimate, Observation, Predictor, Query
 
 CHI2_95_2D: float = 5.991464547107979
@@ -40,6 +41,10 @@ TTI_EDGES: tuple[float, ...] = (0.0, 0.1, 0.2, 0.3, 0.45, 0.6, 0.8, float("inf")
 """Bin edges of the predictor's own predicted time to impact, s."""
 MATCHED_LEVEL: float = 0.95
 """Coverage the fitted ellipses are matched to on their fit rows."""
+SCALE_EXPONENTS: tuple[float, ...] = (0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0)
+"""Exponents gamma of the forecast-residual scale tried by :func:`fit_error_model`."""
+SCALE_CLIP: float = 4.0
+"""The residual ratio ``e / e_ref`` is clipped to ``[1 / SCALE_CLIP, SCALE_CLIP]``."""
 
 
 def chi2_quantile_2d(level: float) -> float:
@@ -77,6 +82,15 @@ def _bin_index(edges: tuple[float, ...], tti: np.ndarray) -> np.ndarray:
     return np.where(np.isnan(tti), 0, idx)
 
 
+def _scale_factor(residual: np.ndarray, exponent: float, reference: float) -> np.ndarray:
+    """``clip(e / e_ref, 1 / SCALE_CLIP, SCALE_CLIP)^gamma`` per row, 1 where ``e`` is NaN or there is no scale."""
+    if exponent <= 0 or reference <= 0:
+        return np.ones(residual.shape)
+    with np.errstate(invalid="ignore"):
+        ratio = np.clip(residual / reference, 1.0 / SCALE_CLIP, SCALE_CLIP)
+    return np.where(np.isfinite(ratio), ratio, 1.0) ** exponent
+
+
 @dataclass(frozen=True, eq=False)
 class ErrorModel:
     """Horizontal impact-error covariance as a function of predicted time to impact.
@@ -99,6 +113,15 @@ class ErrorModel:
     cov: np.ndarray
     counts: tuple[int, ...]
     tti_var: np.ndarray | None = None
+    scale_exponent: float = 0.0
+    """gamma: the covariance at a query is ``cov[bin] * clip(e / e_ref)^gamma`` with ``e`` the
+    query's forecast residual (:mod:`oipp_est.forecast`); 0: no scale."""
+    scale_reference: float = 0.0
+    """e_ref, m: the fit rows' median forecast residual (0 with no scale)."""
+    scale_lag: int = FORECAST_LAG
+    """Samples of the forecast residual the model was fitted with."""
+    scale_start: int = FORECAST_START
+    """Earliest start sample of those forecasts."""
 
     def __post_init__(self) -> None:
         edges = _check_edges(self.edges, "ErrorModel.edges")
@@ -116,9 +139,19 @@ class ErrorModel:
             if var.shape != (n,) or not np.isfinite(var).all() or (var <= 0).any():
                 raise ValueError(f"ErrorModel.tti_var: expected {n} finite positive variances, got {self.tti_var!r}")
             object.__setattr__(self, "tti_var", var)
+        gamma, ref = float(self.scale_exponent), float(self.scale_reference)
+        if not (math.isfinite(gamma) and gamma >= 0 and math.isfinite(ref) and ref >= 0) or (gamma > 0) != (ref > 0):
+            raise ValueError(f"ErrorModel scale: exponent {self.scale_exponent!r} and reference {self.scale_reference!r} "
+                             "must both be 0 (no scale) or both positive and finite")
+        if int(self.scale_lag) < 1 or int(self.scale_start) < 0:
+            raise ValueError(f"ErrorModel scale: lag {self.scale_lag!r} must be >= 1 and start {self.scale_start!r} >= 0")
         object.__setattr__(self, "edges", edges)
         object.__setattr__(self, "cov", cov)
         object.__setattr__(self, "counts", counts)
+        object.__setattr__(self, "scale_exponent", gamma)
+        object.__setattr__(self, "scale_reference", ref)
+        object.__setattr__(self, "scale_lag", int(self.scale_lag))
+        object.__setattr__(self, "scale_start", int(self.scale_start))
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, ErrorModel):
@@ -126,7 +159,9 @@ class ErrorModel:
         same_var = (self.tti_var is None and other.tti_var is None) or (
             self.tti_var is not None and other.tti_var is not None and np.array_equal(self.tti_var, other.tti_var))
         return (self.edges == other.edges and self.counts == other.counts and np.array_equal(self.cov, other.cov)
-                and same_var)
+                and same_var and self.scale_exponent == other.scale_exponent
+                and self.scale_reference == other.scale_reference and self.scale_lag == other.scale_lag
+                and self.scale_start == other.scale_start)
 
     __hash__ = None  # mutable array inside
 
@@ -135,12 +170,29 @@ class ErrorModel:
         """Number of time-to-impact bins."""
         return len(self.edges) - 1
 
-    def covariance(self, tti: np.ndarray) -> np.ndarray:
-        """Covariance ``(Q, 2, 2)`` m^2 at predicted times to impact ``tti (Q,)`` s.
+    @property
+    def scaled(self) -> bool:
+        """Whether the covariance reads the query's forecast residual."""
+        return self.scale_exponent > 0
+
+    def scale(self, residual) -> np.ndarray:
+        """Covariance factor ``(Q,)`` at forecast residuals ``residual (Q,)`` m:
+        ``clip(e / e_ref, 1 / SCALE_CLIP, SCALE_CLIP)^gamma``; 1 where the residual is NaN or
+        the model has no scale."""
+        return _scale_factor(np.atleast_1d(np.asarray(residual, dtype=float)), self.scale_exponent,
+                             self.scale_reference)
+
+    def covariance(self, tti: np.ndarray, residual=None) -> np.ndarray:
+        """Covariance ``(Q, 2, 2)`` m^2 at predicted times to impact ``tti (Q,)`` s, scaled by
+        :meth:`scale` of the queries' forecast residuals ``residual (Q,)`` m where the model
+        reads them (None: unscaled).
 
         A NaN or negative time gets the first bin, one beyond the last edge the last bin.
         """
-        return self.cov[_bin_index(self.edges, np.atleast_1d(tti))].copy()
+        cov = self.cov[_bin_index(self.edges, np.atleast_1d(tti))].copy()
+        if residual is not None and self.scaled:
+            cov *= self.scale(residual).reshape(-1)[:, None, None]
+        return cov
 
     def time_variance(self, tti: np.ndarray) -> np.ndarray | None:
         """Time-to-impact variance ``(Q,)`` s^2 at predicted times ``tti (Q,)`` s (bins as
@@ -155,6 +207,9 @@ class ErrorModel:
                "cov": self.cov.tolist(), "counts": list(self.counts)}
         if self.tti_var is not None:
             out["tti_var"] = self.tti_var.tolist()
+        if self.scaled:
+            out["scale"] = {"exponent": self.scale_exponent, "reference": self.scale_reference, "lag": self.scale_lag,
+                            "start": self.scale_start}
         return out
 
     @classmethod
@@ -179,7 +234,14 @@ class ErrorModel:
                 tti_var = np.asarray(tti_var, dtype=float)
             except (TypeError, ValueError) as exc:
                 raise ValueError(f"ErrorModel.tti_var: not a numeric (n,) array ({exc})") from exc
-        return cls(edges, cov, tuple(counts), tti_var)
+        scale = d.get("scale") or {}
+        try:
+            gamma, ref = float(scale.get("exponent", 0.0)), float(scale.get("reference", 0.0))
+            lag, start = int(scale.get("lag", FORECAST_LAG)), int(scale.get("start", FORECAST_START))
+        except (AttributeError, TypeError, ValueError) as exc:
+            raise ValueError(f"ErrorModel.scale: expected {{exponent, reference, lag, start}} numbers, "
+                             f"got {scale!r}") from exc
+        return cls(edges, cov, tuple(counts), tti_var, gamma, ref, lag, start)
 
 
 def _rows(name: str, values, q: int | None = None) -> np.ndarray:
@@ -191,9 +253,42 @@ def _rows(name: str, values, q: int | None = None) -> np.ndarray:
     return arr[:, :2]
 
 
+def _rows_of_bin(idx: np.ndarray, n: int, b: int, min_count: int) -> np.ndarray:
+    """Rows of bin ``b``, with its nearest bins' rows borrowed until there are ``min_count``."""
+    rows, dist = idx == b, 1
+    while rows.sum() < min_count and dist < n:
+        rows = rows | (idx == b - dist) | (idx == b + dist)
+        dist += 1
+    return rows
+
+
+def _bin_covariances(res: np.ndarray, idx: np.ndarray, n: int, min_count: int, floor: float,
+                     level: float | None) -> np.ndarray:
+    """Per-bin second moments ``(n, 2, 2)`` of residuals ``res (R, 2)``, matched to ``level``, plus the floor."""
+    outer = res[:, :, None] * res[:, None, :]  # (R, 2, 2)
+    cov = np.empty((n, 2, 2))
+    for b in range(n):
+        rows = _rows_of_bin(idx, n, b, min_count)
+        moment = outer[rows].mean(axis=0)
+        if level is not None:
+            d2 = mahalanobis2(np.zeros((int(rows.sum()), 2)), moment + floor * np.eye(2), res[rows])
+            scale = float(np.nanquantile(d2, level)) if np.isfinite(d2).any() else math.nan
+            if scale > 0:  # a degenerate bin (no spread, or no usable distance) keeps its moment
+                moment = moment * scale / chi2_quantile_2d(level)
+        cov[b] = moment + floor * np.eye(2)
+    return cov
+
+
+def _mean_nll(res: np.ndarray, cov: np.ndarray) -> float:
+    """Mean Gaussian negative log-likelihood of residuals ``(R, 2)`` under ``(R, 2, 2)`` (inf: none usable)."""
+    nll = gaussian_nll(np.zeros_like(res), cov, res)
+    return float(np.nanmean(nll)) if np.isfinite(nll).any() else math.inf
+
+
 def fit_error_model(points, tti, truth, edges: Sequence[float] = TTI_EDGES, min_count: int = 10,
                     floor: float = 1e-6, level: float | None = MATCHED_LEVEL, truth_tti=None,
-                    predicted_tti=None) -> ErrorModel:
+                    predicted_tti=None, residual=None, exponents: Sequence[float] = SCALE_EXPONENTS,
+                    lag: int = FORECAST_LAG, start: int = FORECAST_START) -> ErrorModel:
     """Fit an :class:`ErrorModel` to held-out predictions.
 
     Parameters
@@ -223,6 +318,15 @@ def fit_error_model(points, tti, truth, edges: Sequence[float] = TTI_EDGES, min_
     predicted_tti : (Q,) float, optional
         The predicted times whose error is kept, s (default: ``tti``, the times the rows are
         binned by; a blend binned by one member's time passes its own).
+    residual : (Q,) float, optional
+        The rows' forecast residuals, m (:func:`oipp_est.forecast.query_residuals` with
+        ``lag``; NaN: unknown). The covariance is then scaled per row by
+        ``clip(e / e_ref)^gamma`` (``e_ref`` the median residual): each bin's moment is taken
+        of the residuals divided by the square root of their scale and matched as above, and
+        of ``exponents`` the gamma with the least mean Gaussian negative log-likelihood on the
+        rows is kept (0 among them: no scale when it fits best).
+    lag, start : int
+        Samples and earliest start of those forecast residuals (stored in the model).
 
     Rows with a non-finite point, time or truth are ignored; ValueError when none is left.
     """
@@ -242,10 +346,29 @@ def fit_error_model(points, tti, truth, edges: Sequence[float] = TTI_EDGES, min_
     if not ok.any():
         raise ValueError(f"fit_error_model: no finite row among {pts.shape[0]} (points, tti, truth)")
     res = tru[ok] - pts[ok]
-    outer = res[:, :, None] * res[:, None, :]  # (R, 2, 2)
     idx = _bin_index(edges, tt[ok])
     n = len(edges) - 1
     counts = np.bincount(idx, minlength=n)
+    gamma, ref, e = 0.0, 0.0, np.full(len(res), np.nan)
+    if residual is not None:
+        e = np.asarray(residual, dtype=float).reshape(-1)
+        if e.size != pts.shape[0]:
+            raise ValueError(f"residual: {e.size} values for {pts.shape[0]} points")
+        e = e[ok]
+        known = np.isfinite(e) & (e > 0)
+        if known.any():
+            median, best = float(np.median(e[known])), math.inf
+            for g in exponents:
+                if not (math.isfinite(float(g)) and float(g) >= 0):
+                    raise ValueError(f"scale exponents must be finite and >= 0, got {list(exponents)}")
+                f = _scale_factor(e, float(g), median)
+                cov = _bin_covariances(res / np.sqrt(f)[:, None], idx, n, int(min_count), floor, level)
+                nll = _mean_nll(res, cov[idx] * f[:, None, None])
+                if nll < best - 1e-12:
+                    best, gamma = nll, float(g)
+            ref = median if gamma > 0 else 0.0
+    f = _scale_factor(e, gamma, ref)
+    cov = _bin_covariances(res / np.sqrt(f)[:, None], idx, n, int(min_count), floor, level)
     t_res = None
     if truth_tti is not None:
         true_t = np.asarray(truth_tti, dtype=float).reshape(-1)
@@ -256,19 +379,9 @@ def fit_error_model(points, tti, truth, edges: Sequence[float] = TTI_EDGES, min_
         t_res = true_t[ok] - pred_t[ok]
         if not np.isfinite(t_res).any():
             t_res = None
-    cov, t_var = np.empty((n, 2, 2)), np.empty(n)
+    t_var = np.empty(n)
     for b in range(n):
-        rows, dist = idx == b, 1
-        while rows.sum() < min_count and dist < n:
-            rows = rows | (idx == b - dist) | (idx == b + dist)
-            dist += 1
-        moment = outer[rows].mean(axis=0)
-        if level is not None:
-            d2 = mahalanobis2(np.zeros((int(rows.sum()), 2)), moment + floor * np.eye(2), res[rows])
-            scale = float(np.nanquantile(d2, level)) if np.isfinite(d2).any() else math.nan
-            if scale > 0:  # a degenerate bin (no spread, or no usable distance) keeps its moment
-                moment = moment * scale / chi2_quantile_2d(level)
-        cov[b] = moment + floor * np.eye(2)
+        rows = _rows_of_bin(idx, n, b, int(min_count))
         if t_res is not None:
             r = t_res[rows][np.isfinite(t_res[rows])]
             r = r if r.size else t_res[np.isfinite(t_res)]  # no true time in the bin: all of them
@@ -276,7 +389,8 @@ def fit_error_model(points, tti, truth, edges: Sequence[float] = TTI_EDGES, min_
             if level is not None and var > 0:
                 var *= float(np.quantile(r * r / var, level)) / chi2_quantile_1d(level)
             t_var[b] = var + floor
-    return ErrorModel(edges, cov, tuple(int(c) for c in counts), None if t_res is None else t_var)
+    return ErrorModel(edges, cov, tuple(int(c) for c in counts), None if t_res is None else t_var,
+                      gamma, ref, int(lag), int(start))
 
 
 def mahalanobis2(points, cov, truth) -> np.ndarray:
@@ -301,6 +415,19 @@ def mahalanobis2(points, cov, truth) -> np.ndarray:
         d2 = (d * r[:, 0] ** 2 - 2.0 * b * r[:, 0] * r[:, 1] + a * r[:, 1] ** 2) / det
     good = np.isfinite(r).all(axis=1) & np.isfinite(c).all(axis=(1, 2)) & (a > 0) & (det > 0) & np.isfinite(d2)
     return np.where(good, d2, np.nan)
+
+
+def gaussian_nll(points, cov, truth) -> np.ndarray:
+    """Negative log-likelihood (nats) of each horizontal ``truth`` under ``N(point, cov)``,
+    ``d^2 / 2 + ln det(cov) / 2 + ln(2 pi)`` with ``d^2`` the :func:`mahalanobis2` distance;
+    NaN where that is. Lower is better: it rewards ellipses that are both right and tight."""
+    d2 = mahalanobis2(points, cov, truth)
+    c = np.asarray(cov, dtype=float)
+    if c.shape == (2, 2):
+        c = np.broadcast_to(c, (d2.size, 2, 2))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        det = c[:, 0, 0] * c[:, 1, 1] - 0.25 * (c[:, 0, 1] + c[:, 1, 0]) ** 2
+        return np.where(np.isfinite(d2), 0.5 * d2 + 0.5 * np.log(det) + math.log(2.0 * math.pi), np.nan)
 
 
 def coverage(points, cov, truth, level: float = 0.95) -> float:
@@ -335,7 +462,8 @@ def sigma_radius(cov) -> np.ndarray:
 
 
 class CalibratedPredictor:
-    """A Predictor whose covariance comes from an ErrorModel evaluated at its own predicted time to impact.
+    """A Predictor whose covariance comes from an ErrorModel evaluated at its own predicted time to impact
+    (and, for a model that reads it, at the query's forecast residual).
 
     Points and times to impact (and a predicted path, where the base gives one) are the base
     predictor's; its own covariance, if any, is replaced.
@@ -348,20 +476,31 @@ class CalibratedPredictor:
         Fitted on predictions of ``base`` that it is not scored on.
     name : str, optional
         Predictor name (default: the base's name with ``+cal``).
+    ekf : EKFConfig, optional
+        Filter of the forecast residuals of a scaled model (default ``EKFConfig()``, the one
+        the residuals of the fit rows are computed with by ``oipp cv``).
     """
 
-    def __init__(self, base: Predictor, model: ErrorModel, name: str | None = None) -> None:
+    def __init__(self, base: Predictor, model: ErrorModel, name: str | None = None, ekf=None) -> None:
         if not isinstance(model, ErrorModel):
             raise TypeError(f"model must be an ErrorModel, got {type(model).__name__}")
         self.base = base
         self.model = model
         self.name = name or f"{getattr(base, 'name', type(base).__name__)}+cal"
+        self.ekf = ekf
+
+    def _residuals(self, queries: Sequence[Query]) -> np.ndarray | None:
+        if not self.model.scaled:
+            return None
+        from oipp_est.forecast import query_residuals
+
+        return query_residuals(queries, self.ekf, self.model.scale_lag, self.model.scale_start)
 
     def predict_many(self, queries: Sequence[Query], plane_height: float) -> ImpactBatch:
         """The base's points and times, the model's covariance and time variance at each time."""
         batch = self.base.predict_many(queries, plane_height)
         tti = np.asarray(batch.time_to_impact, dtype=float)
-        return ImpactBatch(batch.points, tti, self.model.covariance(tti).reshape(-1, 2, 2),
+        return ImpactBatch(batch.points, tti, self.model.covariance(tti, self._residuals(queries)).reshape(-1, 2, 2),
                            self.model.time_variance(tti))
 
     def predict(self, obs: Observation, end: int, plane_height: float) -> ImpactEstimate:
@@ -369,4 +508,5 @@ class CalibratedPredictor:
         est = self.base.predict(obs, end, plane_height)
         tti = np.array([est.time_to_impact])
         var = self.model.time_variance(tti)
-        return replace(est, cov=self.model.covariance(tti)[0], tti_var=None if var is None else float(var[0]))
+        return replace(est, cov=self.model.covariance(tti, self._residuals([(obs, end)]))[0],
+                       tti_var=None if var is None else float(var[0]))

@@ -12,7 +12,8 @@ paired Wilcoxon signed-rank test (``scipy.stats.wilcoxon``) on the same queries.
 
 Coverage: given calibration queries (:func:`validation_queries`: the seen objects' validation
 throws, queried exactly like the test throws), each predictor gets an
-:class:`oipp_est.calibration.ErrorModel` fitted on its own validation predictions, and the
+:class:`oipp_est.calibration.ErrorModel` fitted on its own validation predictions (scaled by
+the queries' forecast residuals, :mod:`oipp_est.forecast`, where that fits them better), and the
 share of test queries inside the 95 % ellipse of that covariance is reported per group and
 per band of k (:data:`K_BANDS`); where the predictor gives a covariance of its own, that
 one's coverage too. The time to impact's 95 % interval is scored the same way, from the error
@@ -29,8 +30,16 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.stats import wilcoxon
 
-from oipp_est.calibration import ErrorModel, coverage, fit_error_model, interval_coverage, sigma_radius
+from oipp_est.calibration import (
+    ErrorModel,
+    coverage,
+    fit_error_model,
+    gaussian_nll,
+    interval_coverage,
+    sigma_radius,
+)
 from oipp_est.ekf import EKFConfig, observe_many
+from oipp_est.forecast import query_residuals
 from oipp_est.impact import trajectory_impact
 from oipp_est.types import Dataset, ImpactBatch, Predictor, Query, Split, Trajectory
 
@@ -181,6 +190,15 @@ def band_coverage(points: np.ndarray, cov: np.ndarray, truth: np.ndarray, k: np.
                      lambda sel: sigma_radius(cov[sel]))
 
 
+def band_nll(points: np.ndarray, cov: np.ndarray, truth: np.ndarray, k: np.ndarray,
+             mask: np.ndarray) -> dict[str, float | None]:
+    """Mean Gaussian negative log-likelihood (nats, :func:`oipp_est.calibration.gaussian_nll`)
+    of the true impact points per band of k among ``mask`` (as :func:`band_coverage`)."""
+    nll = gaussian_nll(points, cov, truth)
+    return _per_band(k, mask, lambda sel: np.nanmean(nll[sel]) if np.isfinite(nll[sel]).any() else np.nan,
+                     lambda sel: nll[sel])[0]
+
+
 def band_tti_coverage(tti: np.ndarray, var: np.ndarray, truth_tti: np.ndarray, k: np.ndarray, mask: np.ndarray,
                       level: float = 0.95) -> tuple[dict[str, float | None], dict[str, float | None]]:
     """Coverage of the time to impact's ``level`` interval and its mean standard deviation (s)
@@ -189,19 +207,21 @@ def band_tti_coverage(tti: np.ndarray, var: np.ndarray, truth_tti: np.ndarray, k
                      lambda sel: np.sqrt(var[sel]))
 
 
-def coverage_summary(batch: ImpactBatch, qs: QuerySet, model: ErrorModel | None, level: float = 0.95) -> dict:
+def coverage_summary(batch: ImpactBatch, qs: QuerySet, model: ErrorModel | None, level: float = 0.95,
+                     residual: np.ndarray | None = None) -> dict:
     """Coverage entries of one predictor on ``qs`` per group and band of k.
 
     Returns ``{"coverage", "sigma"}`` (the model's covariance at the batch's own times to
-    impact; only with a model) and ``{"coverage_native", "sigma_native"}`` (only where the
-    batch has a covariance), each ``{group: {band: value}}``.
+    impact and, for a model that reads them, the queries' forecast residuals ``residual``;
+    only with a model) and ``{"coverage_native", "sigma_native"}`` (only where the batch has a
+    covariance), each ``{group: {band: value}}``.
     """
     out: dict = {}
     groups = list(dict.fromkeys(qs.group.tolist()))
     points = np.asarray(batch.points, dtype=float)
     covs = {}
     if model is not None:
-        covs[""] = model.covariance(np.asarray(batch.time_to_impact, dtype=float)).reshape(-1, 2, 2)
+        covs[""] = model.covariance(np.asarray(batch.time_to_impact, dtype=float), residual).reshape(-1, 2, 2)
     if batch.cov is not None:
         covs["_native"] = np.asarray(batch.cov, dtype=float).reshape(-1, 2, 2)
     for suffix, cov in covs.items():
@@ -375,17 +395,20 @@ def evaluate(predictors: Mapping[str, Predictor], groups: Mapping[str, Sequence[
     batches = answers["test"]
     errors = {name: batch_errors(b, qs) for name, b in batches.items()}
     res = summarise(errors, qs, config)
+    residual = cal_residual = None
+    if "calibration" in answers:
+        residual, cal_residual = query_residuals(qs.queries, ekf), query_residuals(calibration.queries, ekf)
     for name, batch in batches.items():
         model = None
         if "calibration" in answers:
             vb = answers["calibration"][name]
             try:
                 model = fit_error_model(vb.points, vb.time_to_impact, calibration.truth,
-                                        truth_tti=calibration.truth_tti)
+                                        truth_tti=calibration.truth_tti, residual=cal_residual)
             except ValueError:  # no finite validation answer: nothing to calibrate with
                 model = None
         entry = res["predictors"][name]
-        entry.update(coverage_summary(batch, qs, model, config.level))
+        entry.update(coverage_summary(batch, qs, model, config.level, residual))
         if model is not None:
             entry["error_model"] = model.as_dict()
     res["coverage_level"] = config.level

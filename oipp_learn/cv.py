@@ -189,9 +189,11 @@ def ie_by_k(err: np.ndarray, k: np.ndarray, ks: Sequence[int], mask: np.ndarray 
 
 def cross_fit_error_models(points: np.ndarray, tti: np.ndarray, truth: np.ndarray, fold: np.ndarray,
                            edges: Sequence[float] = TTI_EDGES, min_count: int = 10,
-                           truth_tti: np.ndarray | None = None) -> dict[int, ErrorModel]:
+                           truth_tti: np.ndarray | None = None,
+                           residual: np.ndarray | None = None) -> dict[int, ErrorModel]:
     """One :class:`ErrorModel` per fold, each fitted on the rows of the *other* folds only (with
-    their true times to impact, when given, for the time variance).
+    their true times to impact, when given, for the time variance, and their forecast
+    residuals, when given, for the covariance's per-throw scale).
 
     A fold whose other folds have no finite row gets no model (missing key).
     """
@@ -200,9 +202,10 @@ def cross_fit_error_models(points: np.ndarray, tti: np.ndarray, truth: np.ndarra
     for f in np.unique(fold):
         other = fold != f
         true_t = None if truth_tti is None else np.asarray(truth_tti)[other]
+        res = None if residual is None else np.asarray(residual)[other]
         try:
             models[int(f)] = fit_error_model(points[other], tti[other], truth[other], edges, min_count,
-                                             truth_tti=true_t)
+                                             truth_tti=true_t, residual=res)
         except ValueError:
             continue
     return models
@@ -210,27 +213,32 @@ def cross_fit_error_models(points: np.ndarray, tti: np.ndarray, truth: np.ndarra
 
 def _from_own_fold(models: Mapping[int, ErrorModel], tti: np.ndarray, fold: np.ndarray, shape: tuple[int, ...],
                    read) -> np.ndarray:
-    """``read(model, tti)`` of each row's own fold's model, ``(Q, *shape)`` (NaN without a model
-    or where ``read`` gives None)."""
+    """``read(model, tti, rows)`` of each row's own fold's model, ``(Q, *shape)`` (NaN without a
+    model or where ``read`` gives None)."""
     tti = np.asarray(tti, dtype=float)
     fold = np.asarray(fold)
     out = np.full((tti.size, *shape), np.nan)
     for f, model in models.items():
         sel = fold == f
-        if sel.any() and (value := read(model, tti[sel])) is not None:
+        if sel.any() and (value := read(model, tti[sel], sel)) is not None:
             out[sel] = value
     return out
 
 
-def cross_fitted_covariance(models: Mapping[int, ErrorModel], tti: np.ndarray, fold: np.ndarray) -> np.ndarray:
-    """Covariance ``(Q, 2, 2)`` of each row from its own fold's model (NaN without a model)."""
-    return _from_own_fold(models, tti, fold, (2, 2), ErrorModel.covariance)
+def cross_fitted_covariance(models: Mapping[int, ErrorModel], tti: np.ndarray, fold: np.ndarray,
+                            residual: np.ndarray | None = None) -> np.ndarray:
+    """Covariance ``(Q, 2, 2)`` of each row from its own fold's model (NaN without a model),
+    scaled by the rows' forecast residuals where the model reads them."""
+    def read(model: ErrorModel, t: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        return model.covariance(t, None if residual is None else np.asarray(residual)[rows])
+
+    return _from_own_fold(models, tti, fold, (2, 2), read)
 
 
 def cross_fitted_time_variance(models: Mapping[int, ErrorModel], tti: np.ndarray, fold: np.ndarray) -> np.ndarray:
     """Time-to-impact variance ``(Q,)`` s^2 of each row from its own fold's model (NaN without
     a model or one fitted without true times)."""
-    return _from_own_fold(models, tti, fold, (), ErrorModel.time_variance)
+    return _from_own_fold(models, tti, fold, (), lambda model, t, _rows: model.time_variance(t))
 
 
 def best_per_k(ie: Mapping[str, Mapping[str, dict]]) -> dict:

@@ -15,7 +15,10 @@ the variance-minimising weight of two correlated estimates (Bates and Granger), 
 bin of the physics rollout's predicted time to impact ``tau`` (:data:`FUSION_EDGES`) and
 interpolated linearly between bin centres; the time to impact is blended the same way with its own weights. The
 covariance of the blended point and the variance of the blended time are the
-:class:`~oipp_est.calibration.ErrorModel` of the blended residuals, evaluated at ``tau``.
+:class:`~oipp_est.calibration.ErrorModel` of the blended residuals, evaluated at ``tau``; the
+covariance is scaled per query by a fitted power of its forecast residual
+(:mod:`oipp_est.forecast`: how well the flight model forecast the throw's latest samples), so
+that a throw the model explains poorly gets a wider ellipse.
 
 Weights and covariances are fitted on *out-of-object* predictions, so that they describe
 objects the network has not seen: the seen objects are dealt into ``fusion_groups`` groups,
@@ -39,6 +42,7 @@ import numpy as np
 from oipp_est.baselines.physics import PhysicsConfig, PhysicsPredictor
 from oipp_est.calibration import ErrorModel, fit_error_model
 from oipp_est.ekf import EKFConfig
+from oipp_est.forecast import ForecastResidualOnline, query_residuals
 from oipp_est.impact import trajectory_impact
 from oipp_est.types import CheckpointError, ImpactBatch, ImpactEstimate, Observation, Query, Split, Trajectory
 
@@ -143,7 +147,8 @@ class FusionTable:
 
 
 def fit_table(net: ImpactBatch, phys: ImpactBatch, truth: np.ndarray, truth_tti: np.ndarray,
-              edges: Sequence[float] = FUSION_EDGES, min_count: int = MIN_BIN) -> FusionTable:
+              edges: Sequence[float] = FUSION_EDGES, min_count: int = MIN_BIN,
+              residual: np.ndarray | None = None) -> FusionTable:
     """Fit the blend on queries answered by both members.
 
     Parameters
@@ -154,6 +159,9 @@ def fit_table(net: ImpactBatch, phys: ImpactBatch, truth: np.ndarray, truth_tti:
         True impact points, m.
     truth_tti : (Q,) float
         True times to impact, s.
+    residual : (Q,) float, optional
+        The queries' forecast residuals, m (:func:`oipp_est.forecast.query_residuals`): the
+        error model then scales its covariance by them (fitted exponent, possibly 0).
     """
     truth = np.asarray(truth, dtype=float)[:, :2]
     ok = (np.all(np.isfinite(net.points[:, :2]), axis=1) & np.all(np.isfinite(phys.points[:, :2]), axis=1)
@@ -175,12 +183,15 @@ def fit_table(net: ImpactBatch, phys: ImpactBatch, truth: np.ndarray, truth_tti:
     w_pt, w_t = table.weights(tau)
     fused = w_pt[:, None] * net.points[ok, :2] + (1 - w_pt[:, None]) * phys.points[ok, :2]
     fused_tti = w_t * net.time_to_impact[ok] + (1 - w_t) * phys.time_to_impact[ok]
-    error = fit_error_model(fused, tau, truth[ok], edges=edges, truth_tti=truth_tti[ok], predicted_tti=fused_tti)
+    error = fit_error_model(fused, tau, truth[ok], edges=edges, truth_tti=truth_tti[ok], predicted_tti=fused_tti,
+                            residual=None if residual is None else np.asarray(residual, dtype=float)[ok])
     return replace(table, error=error)
 
 
-def combine(net: ImpactBatch, phys: ImpactBatch, table: FusionTable, plane_height: float) -> ImpactBatch:
-    """The blended answers; where one member gave no finite answer the other one is used alone."""
+def combine(net: ImpactBatch, phys: ImpactBatch, table: FusionTable, plane_height: float,
+            residual: np.ndarray | None = None) -> ImpactBatch:
+    """The blended answers; where one member gave no finite answer the other one is used alone.
+    ``residual`` (Q,) m: the queries' forecast residuals, for an error model that reads them."""
     w_pt, w_tt = table.weights(phys.time_to_impact)
     net_ok = np.all(np.isfinite(net.points[:, :2]), axis=1) & np.isfinite(net.time_to_impact)
     phys_ok = np.all(np.isfinite(phys.points[:, :2]), axis=1) & np.isfinite(phys.time_to_impact)
@@ -194,7 +205,7 @@ def combine(net: ImpactBatch, phys: ImpactBatch, table: FusionTable, plane_heigh
     points[dead], tti[dead] = np.nan, np.nan
     points[:, 2] = plane_height
     tau = np.where(phys_ok, phys.time_to_impact, tti)
-    return ImpactBatch(points, tti, table.error.covariance(tau), table.error.time_variance(tau))
+    return ImpactBatch(points, tti, table.error.covariance(tau, residual), table.error.time_variance(tau))
 
 
 class FusionPredictor:
@@ -232,7 +243,10 @@ class FusionPredictor:
         if len(queries) == 0:
             return ImpactBatch(np.zeros((0, 3)), np.zeros(0), np.zeros((0, 2, 2)))
         net, phys = self.members(queries, plane_height)
-        return combine(net, phys, self.table, plane_height)
+        error = self.table.error
+        residual = (query_residuals(queries, self.filter_config, error.scale_lag, error.scale_start)
+                    if error.scaled else None)
+        return combine(net, phys, self.table, plane_height, residual)
 
     def predict(self, obs: Observation, end: int, plane_height: float) -> ImpactEstimate:
         """One blended estimate."""
@@ -253,27 +267,36 @@ class FusionOnline:
     def __init__(self, net, physics, table: FusionTable, filter_config: EKFConfig | None = None) -> None:
         self.net, self.physics, self.table = net, physics, table
         self.filter_config = EKFConfig() if filter_config is None else filter_config
+        error = table.error
+        self.forecast = ForecastResidualOnline(error.scale_lag, error.scale_start) if error.scaled else None
 
     def reset(self) -> None:
         """Forget the throw."""
         self.net.reset()
         self.physics.reset()
+        if self.forecast is not None:
+            self.forecast.reset()
 
     def update(self, t: float, z: np.ndarray, post) -> None:
-        """Feed one sample and its posterior to both members."""
+        """Feed one sample and its posterior to both members (and to the forecast residual)."""
         self.net.update(t, z, post)
         self.physics.update(t, z, post)
+        if self.forecast is not None:
+            self.forecast.update(t, z, post.x)
 
     def revise(self, t: float, z: np.ndarray, post) -> None:
         """Replace the last sample in both members."""
         self.net.revise(t, z, post)
         self.physics.revise(t, z, post)
+        if self.forecast is not None:
+            self.forecast.revise(t, z, post.x)
 
     def predict(self, plane_height: float) -> ImpactEstimate:
         """The blend of the members' current estimates."""
         a, b = self.net.predict(plane_height), self.physics.predict(plane_height)
         one = [ImpactBatch(np.asarray(e.point, dtype=float)[None], np.array([e.time_to_impact])) for e in (a, b)]
-        return combine(one[0], one[1], self.table, plane_height)[0]
+        residual = None if self.forecast is None else np.array([self.forecast.residual()])
+        return combine(one[0], one[1], self.table, plane_height, residual)[0]
 
 
 def fit_queries(trajs: Sequence[Trajectory], observations: Sequence[Observation], plane_height: float,

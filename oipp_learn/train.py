@@ -40,6 +40,7 @@ import torch
 
 from oipp_est.data.formats import PAPER_PLANE_HEIGHT
 from oipp_est.ekf import EKFConfig, observe_many
+from oipp_est.forecast import query_residuals
 from oipp_est.outputs import write_json
 from oipp_est.progress import progress as progress_bar
 from oipp_est.types import DataError, Dataset, ImpactBatch, Observation, Split, Trajectory
@@ -455,7 +456,7 @@ def train_fusion(data: PreparedData, cfg: TrainConfig, out: str | Path, seed: in
 
     physics = PhysicsPredictor(PhysicsConfig(ekf=data.filter_config or EKFConfig()))
     groups = inner_groups(data.split.seen, cfg.fusion_groups, seed)
-    nets, lates, truths, ttis, inner = [], [], [], [], []
+    nets, lates, truths, ttis, residuals, inner = [], [], [], [], [], []
     for g, held in enumerate(groups):
         part = prepare_data(data.dataset, inner_split(data.split, held), cfg, seed, data.observe, data.observe_key,
                             data.cache_dir, data.filter_config)
@@ -471,9 +472,11 @@ def train_fusion(data: PreparedData, cfg: TrainConfig, out: str | Path, seed: in
         lates.append(late.predict_many(queries, cfg.plane_height))
         truths.append(truth)
         ttis.append(tti)
+        residuals.append(query_residuals(queries, data.filter_config))
     net_all, late_all = (ImpactBatch(np.concatenate([b.points for b in batch]),
                                      np.concatenate([b.time_to_impact for b in batch])) for batch in (nets, lates))
-    table = fit_table(net_all, late_all, np.concatenate(truths), np.concatenate(ttis))
+    table = fit_table(net_all, late_all, np.concatenate(truths), np.concatenate(ttis),
+                      residual=np.concatenate(residuals))
     net, payload = member(data, cfg.fusion_net, "net.pt")
     late_payload = None
     if learned_late:

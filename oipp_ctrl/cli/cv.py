@@ -17,10 +17,18 @@ several machines ``--out-dir`` must be a folder every machine sees. Example::
     oipp cv --data ../shared/data/oipp-real --format oipp-csv --folds 4 \\
         --predictors ekf-physics,svr,dpe,oipp-nae --out-dir runs/cv --json runs/cv/cv.json
 
+The cross-fitted error models scale their covariance by each query's forecast residual
+(:mod:`oipp_est.forecast`) where that fits the other folds better (``--no-forecast-scale``:
+by lead time only). Per predictor the JSON has, per band of k, the coverage, the mean 1-sigma
+radius (``sigma``), the mean Gaussian negative log-likelihood of the true points (``nll``) and
+the coverage per object (``coverage_objects``), each also with ``_native`` for the predictor's
+own covariance.
+
 Writes the JSON (run config under ``"config"`` and beside it as ``<json>.config.json``), the
-per-query arrays ``<json>.queries.npz`` (``fold, k, obj, label, truth`` and per predictor
-``<name>__points, __tti, __err, __cov_cv`` and, where it has one, ``__cov_native``), the
-IE-vs-k plot ``<json>.png`` and the Markdown table ``<json>.md`` (also printed).
+per-query arrays ``<json>.queries.npz`` (``fold, k, obj, label, truth, truth_tti, residual``
+and per predictor ``<name>__points, __tti, __err, __cov_cv, __tti_var_cv`` and, where it has
+one, ``__cov_native``), the IE-vs-k plot ``<json>.png`` and the Markdown table ``<json>.md``
+(also printed).
 """
 
 from __future__ import annotations
@@ -78,6 +86,9 @@ def register(subparsers) -> None:
                    help="catching trials per object (default: the protocol's)")
     p.add_argument("--calibrated", action=argparse.BooleanOptionalAction, default=True,
                    help="catch with every predictor wrapped in its fold's cross-fitted error model (default on)")
+    p.add_argument("--forecast-scale", action=argparse.BooleanOptionalAction, default=True,
+                   help="scale the cross-fitted covariances by each query's forecast residual "
+                        "(oipp_est.forecast; default on; --no-forecast-scale: by lead time only)")
     add_parallel_flags(p, "the fold trainings, predictions and catching", THROWS_PER_TASK)
     p.set_defaults(func=run)
 
@@ -247,10 +258,12 @@ def _run(args: argparse.Namespace, executor) -> int:
         DEFAULT_KS,
         EvalConfig,
         band_coverage,
+        band_nll,
         band_tti_coverage,
         batch_errors,
         build_queries,
     )
+    from oipp_est.forecast import query_residuals
     from oipp_est.progress import progress
     from oipp_learn import cv
     from oipp_learn.train import TrainConfig, default_observe, split_to_dict
@@ -355,7 +368,7 @@ def _run(args: argparse.Namespace, executor) -> int:
                             task={"fold": f, "work": "prepare training data"}, then=prepared(f))
 
     # in fold and model order: the same arrays and JSON wherever the tasks ran
-    meta = {"fold": [], "k": [], "obj": [], "label": [], "truth": [], "truth_tti": []}
+    meta = {"fold": [], "k": [], "obj": [], "label": [], "truth": [], "truth_tti": [], "residual": []}
     preds = {n: {"points": [], "tti": [], "cov": [], "err": []} for n in ie_names}
     fold_predictors: list[dict] = []
     fold_info, training = [], {}
@@ -383,6 +396,8 @@ def _run(args: argparse.Namespace, executor) -> int:
         meta["label"].append(qs.throw)
         meta["truth"].append(qs.truth)
         meta["truth_tti"].append(qs.truth_tti)
+        meta["residual"].append(query_residuals(qs.queries, ekf) if args.forecast_scale
+                                else np.full(len(qs.queries), np.nan))
         fold_predictors.append(built)
         fold_info.append({"fold": f, "unseen": list(split.unseen), "seen": list(split.seen),
                           "unseen_throws": len(subset(ds, split, "test", "unseen")), "queries": len(qs.queries),
@@ -392,6 +407,7 @@ def _run(args: argparse.Namespace, executor) -> int:
     obj = np.concatenate(meta["obj"])
     truth = np.concatenate(meta["truth"]).reshape(-1, 3)
     truth_tti = np.concatenate(meta["truth_tti"])
+    residual = np.concatenate(meta["residual"]) if args.forecast_scale else None
     if fold.size == 0:
         raise SystemExit("no query (no unseen throw crosses the plane with enough history)")
 
@@ -405,15 +421,16 @@ def _run(args: argparse.Namespace, executor) -> int:
     error_models: dict[str, dict[int, object]] = {}
     everywhere = np.ones(fold.size, dtype=bool)
     arrays = {"fold": fold, "k": k, "obj": obj, "label": np.concatenate(meta["label"]), "truth": truth,
-              "truth_tti": truth_tti}
+              "truth_tti": truth_tti, "residual": np.concatenate(meta["residual"])}
     for name in ie_names:
         pts = np.concatenate(preds[name]["points"])
         tti = np.concatenate(preds[name]["tti"])
         cov_native = np.concatenate(preds[name]["cov"])
         err = np.concatenate(preds[name]["err"])
-        models = cv.cross_fit_error_models(pts, tti, truth, fold, truth_tti=truth_tti)
+        models = cv.cross_fit_error_models(pts, tti, truth, fold, truth_tti=truth_tti, residual=residual)
         error_models[name] = models
-        cov_cf, var_cf = cv.cross_fitted_covariance(models, tti, fold), cv.cross_fitted_time_variance(models, tti, fold)
+        cov_cf = cv.cross_fitted_covariance(models, tti, fold, residual)
+        var_cf = cv.cross_fitted_time_variance(models, tti, fold)
         var_native = np.concatenate(preds[name]["tti_var"])
         entry = {"ie": cv.ie_by_k(err, k, eval_cfg.ks, None, level, resamples, args.seed),
                  "objects": {o: cv.ie_by_k(err, k, eval_cfg.ks, obj == o, level, resamples, args.seed, o)
@@ -422,10 +439,13 @@ def _run(args: argparse.Namespace, executor) -> int:
                                     for kk in eval_cfg.ks if ((fold == f) & (k == kk)).any()}
                            for f in range(len(folds))},
                  "failed": int(np.isnan(err).sum())}
-        entry["coverage"], entry["sigma"] = band_coverage(pts, cov_cf, truth, k, everywhere, eval_cfg.level)
-        if all(preds[name]["native"]):
-            entry["coverage_native"], entry["sigma_native"] = band_coverage(pts, cov_native, truth, k, everywhere,
-                                                                            eval_cfg.level)
+        covs = {"": cov_cf, **({"_native": cov_native} if all(preds[name]["native"]) else {})}
+        for suffix, cov in covs.items():
+            entry["coverage" + suffix], entry["sigma" + suffix] = band_coverage(pts, cov, truth, k, everywhere,
+                                                                                eval_cfg.level)
+            entry["nll" + suffix] = band_nll(pts, cov, truth, k, everywhere)
+            entry["coverage_objects" + suffix] = {o: band_coverage(pts, cov, truth, k, obj == o, eval_cfg.level)[0]
+                                                  for o in sorted(set(obj.tolist()))}
         entry["tti_coverage"], entry["tti_sigma"] = band_tti_coverage(tti, var_cf, truth_tti, k, everywhere,
                                                                       eval_cfg.level)
         if np.isfinite(var_native).any():
@@ -444,7 +464,7 @@ def _run(args: argparse.Namespace, executor) -> int:
     # phase 3: closed-loop catching of each fold's unseen objects
     if args.catch:
         from oipp_ctrl.catch_table import NoCatchCasesError, catch_benchmark
-        from oipp_ctrl.catching import bound_rates, success_rates
+        from oipp_ctrl.catching import bound_rates, object_success_rates, success_rates
 
         all_cases, all_starts, misses = [], [], {}
         per_fold, catch_names = {}, list(names)
@@ -454,7 +474,7 @@ def _run(args: argparse.Namespace, executor) -> int:
             for name in ie_names:
                 base = fold_predictors[f][name]
                 model = error_models[name].get(f)
-                ready[name] = CalibratedPredictor(base, model, name=name) if args.calibrated and model else base
+                ready[name] = CalibratedPredictor(base, model, name=name, ekf=ekf) if args.calibrated and model else base
             try:
                 run_f = catch_benchmark(ds, split, {"unseen": unseen}, catch_names, controllers, protocol, robot,
                                         catch_cfg, ekf, seed=args.seed, predictors=ready, progress=False,
@@ -473,6 +493,7 @@ def _run(args: argparse.Namespace, executor) -> int:
                 "protocol": args.catch, "controllers": list(controllers), "calibrated": bool(args.calibrated),
                 "radii": list(catch_cfg.radii),
                 "results": {key: success_rates(all_cases, m, catch_cfg.radii) for key, m in misses.items()},
+                "objects": {key: object_success_rates(all_cases, m, catch_cfg.radii) for key, m in misses.items()},
                 "bound": bound_rates(all_cases, all_starts, robot, catch_cfg.radii),
                 "throws": len(all_cases), "trials": int(sum(s.shape[0] for s in all_starts)),
                 "folds": per_fold,
@@ -487,7 +508,8 @@ def _run(args: argparse.Namespace, executor) -> int:
         "train_config_name": args.config, "train_config": dataclasses.asdict(cfg), "out_dir": str(out_dir),
         "ekf_preset": preset, "ekf": dataclasses.asdict(ekf), "observe": observe_key,
         "catch": args.catch, "controllers": list(controllers) if args.catch else [], "trials": args.trials,
-        "calibrated": bool(args.calibrated), "throws_per_task": args.throws_per_task,
+        "calibrated": bool(args.calibrated), "forecast_scale": bool(args.forecast_scale),
+        "throws_per_task": args.throws_per_task,
         "splits": [fi["split"] for fi in fold_info],
         "excluded": [list(e) for e in loaded.excluded], "seconds": round(time.perf_counter() - start, 1),
     }

@@ -17,6 +17,7 @@ from oipp_est.calibration import (
     chi2_quantile_2d,
     coverage,
     fit_error_model,
+    gaussian_nll,
     interval_coverage,
     mahalanobis2,
     sigma_radius,
@@ -254,3 +255,95 @@ def test_time_variance_round_trips_and_is_checked():
             ErrorModel(model.edges, cov, (5, 5), np.array(bad))
     with pytest.raises(ValueError, match="ErrorModel.tti_var: not a numeric"):
         ErrorModel.from_dict({**model.as_dict(), "tti_var": [[1e-4], "x"]})
+
+
+def test_a_forecast_residual_scale_is_found_and_covers_every_kind_of_throw(rng):
+    """Errors whose spread grows with the throw's forecast residual (sigma ~ e, so gamma = 2):
+    the fit finds gamma = 2, and its ellipses cover 95 % of the easy and of the hard throws
+    alike, where the lead-time-only model over-covers the easy ones and under-covers the hard."""
+    def draw(n):
+        e = np.exp(rng.normal(np.log(0.03), 0.5, n))  # residuals, m: 3 cm median
+        return rng.normal(0, 1, (n, 2)) * (4.0 * e)[:, None], rng.uniform(0, 1, n), e
+
+    res, tti, e = draw(20000)
+    zeros = np.zeros_like(res)
+    scaled = fit_error_model(zeros, tti, res, residual=e)
+    plain = fit_error_model(zeros, tti, res)
+    assert scaled.scale_exponent == 2.0 and scaled.scale_reference == pytest.approx(0.03, rel=0.05)
+    assert not plain.scaled and plain.scale_reference == 0.0
+    fresh, t_fresh, e_fresh = draw(20000)
+    z0 = np.zeros_like(fresh)
+    hard, easy = e_fresh > np.quantile(e_fresh, 0.8), e_fresh < np.quantile(e_fresh, 0.2)
+    for rows in (hard, easy, np.ones_like(hard)):
+        assert abs(coverage(z0[rows], scaled.covariance(t_fresh[rows], e_fresh[rows]), fresh[rows]) - 0.95) < 0.02
+    assert coverage(z0[hard], plain.covariance(t_fresh[hard]), fresh[hard]) < 0.85
+    assert coverage(z0[easy], plain.covariance(t_fresh[easy]), fresh[easy]) > 0.99
+    # without the residual, or with a NaN one, the scaled model answers its unscaled bins
+    np.testing.assert_array_equal(scaled.covariance(t_fresh[:5]), scaled.cov[np.searchsorted(TTI_EDGES, t_fresh[:5]) - 1])
+    np.testing.assert_array_equal(scaled.covariance(t_fresh[:5], np.full(5, np.nan)), scaled.covariance(t_fresh[:5]))
+    # the ratio is clipped: a residual 100 times the reference scales like 4 times it
+    far = scaled.covariance([0.5, 0.5], [100 * scaled.scale_reference, 4 * scaled.scale_reference])
+    np.testing.assert_allclose(far[0], far[1])
+
+
+def test_an_uninformative_residual_is_not_used(rng):
+    res, tti = rng.normal(0, 0.1, (20000, 2)), rng.uniform(0, 1, 20000)
+    model = fit_error_model(np.zeros_like(res), tti, res, residual=np.exp(rng.normal(np.log(0.03), 0.5, 20000)))
+    assert model.scale_exponent == 0.0 and not model.scaled
+    assert fit_error_model(np.zeros_like(res), tti, res, residual=np.full(20000, np.nan)) == \
+        fit_error_model(np.zeros_like(res), tti, res)
+    with pytest.raises(ValueError, match="residual"):
+        fit_error_model(np.zeros_like(res), tti, res, residual=np.ones(3))
+    with pytest.raises(ValueError, match="exponents"):
+        fit_error_model(np.zeros_like(res), tti, res, residual=np.ones(20000) * 0.03, exponents=(0.0, -1.0))
+
+
+def test_a_scaled_model_round_trips_and_its_fields_are_checked(rng):
+    res, tti, e = rng.normal(0, 1, (2000, 2)), rng.uniform(0, 1, 2000), np.exp(rng.normal(-3.5, 0.5, 2000))
+    res *= (e / 0.03)[:, None]
+    model = fit_error_model(np.zeros_like(res), tti, res, residual=e, lag=10, start=5)
+    assert model.scaled and model.scale_lag == 10 and model.scale_start == 5
+    back = ErrorModel.from_dict(json.loads(json.dumps(model.as_dict(), allow_nan=False)))
+    assert back == model and back != ErrorModel(model.edges, model.cov, model.counts)
+    good = ErrorModel((0.0, float("inf")), np.eye(2)[None], (1,))
+    assert "scale" not in good.as_dict()
+    with pytest.raises(ValueError, match="both be 0"):
+        ErrorModel(good.edges, good.cov, good.counts, scale_exponent=2.0)
+    with pytest.raises(ValueError, match="both be 0"):
+        ErrorModel(good.edges, good.cov, good.counts, scale_exponent=-1.0, scale_reference=0.03)
+    with pytest.raises(ValueError, match="lag"):
+        ErrorModel(good.edges, good.cov, good.counts, scale_lag=0)
+    with pytest.raises(ValueError, match="ErrorModel.scale"):
+        ErrorModel.from_dict({**good.as_dict(), "scale": {"exponent": "x"}})
+
+
+def test_the_calibrated_predictor_scales_by_the_queries_forecast_residual():
+    from oipp_est.dynamics import rk4_step
+    from oipp_est.ekf import EKFConfig, observe_many
+    from oipp_est.forecast import query_residuals
+    from oipp_est.types import DT, Trajectory
+
+    xs = [np.array([0.0, 0.0, 1.6, 4.0, 0.3, 3.0, 0.08, 0.0, 0.0, 0.05])]
+    for _ in range(59):
+        xs.append(rk4_step(xs[-1], DT))
+    p = np.array(xs)[:, :3] + np.random.default_rng(1).normal(0, 0.002, (60, 3))
+    obs = observe_many([Trajectory(np.arange(60) * DT, p, "flight", 0)], EKFConfig())[0]
+    queries = [(obs, end) for end in (10, 30, 59)]
+    model = ErrorModel(TTI_EDGES, np.stack([np.eye(2) * 1e-2] * 7), (1,) * 7, scale_exponent=2.0,
+                       scale_reference=0.01)
+    batch = CalibratedPredictor(_Fixed(np.full(60, 0.5)), model).predict_many(queries, 0.63)
+    np.testing.assert_allclose(batch.cov, model.covariance(np.full(3, 0.5), query_residuals(queries)))
+    assert batch.cov[0, 0, 0] == pytest.approx(1e-2)  # no residual before the lag: unscaled
+    one = CalibratedPredictor(_Fixed(np.full(60, 0.5)), model).predict(obs, 30, 0.63)
+    np.testing.assert_allclose(one.cov, batch.cov[1])
+
+
+def test_gaussian_nll_by_hand_and_it_prefers_the_true_covariance(rng):
+    nll = gaussian_nll(np.zeros((3, 2)), np.stack([np.eye(2), 4 * np.eye(2), np.eye(2)]),
+                       np.array([[1.0, 0.0], [2.0, 0.0], [np.nan, 0.0]]))
+    np.testing.assert_allclose(nll[:2], [0.5 + math.log(2 * math.pi), 0.5 + math.log(4.0) + math.log(2 * math.pi)])
+    assert np.isnan(nll[2])
+    points, truth = _gaussian(rng, 20000, TRUE_COV)
+    right = np.mean(gaussian_nll(points, TRUE_COV, truth))
+    for wrong in (TRUE_COV * 0.25, TRUE_COV * 4.0, np.eye(2) * np.trace(TRUE_COV) / 2):
+        assert np.mean(gaussian_nll(points, wrong, truth)) > right + 0.05

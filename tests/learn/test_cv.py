@@ -194,6 +194,9 @@ def test_cv_json_layout(cv_run):
         assert set(e["coverage"]) == {"1-10", "11-30", "31-60"}
         assert all(0.0 <= v <= 1.0 for v in e["coverage"].values())
         assert set(e["error_models"]) == {"0", "1", "2"}
+        assert set(e["nll"]) == set(e["coverage"]) and all(np.isfinite(v) for v in e["nll"].values())
+        assert set(e["coverage_objects"]) == {"ball", "box", "leaf"}
+        assert all(set(c) <= set(e["coverage"]) for c in e["coverage_objects"].values())
     assert "coverage_native" in res["predictors"]["ekf-physics"]
     assert "coverage_native" not in res["predictors"]["dpe"]
     for e in res["predictors"].values():  # the time to impact's interval, from the cross-fitted models
@@ -205,6 +208,10 @@ def test_cv_json_layout(cv_run):
     assert set(c["results"]) == {"ekf-physics/pid", "dpe/pid"} and c["calibrated"] is True
     assert set(c["results"]["dpe/pid"]) == {"unseen"} and list(c["bound"]["unseen"]) == ["0.05", "0.10", "0.15", "0.20"]
     assert c["trials"] == 6 and set(c["folds"]) == {"0", "1", "2"}
+    assert set(c["objects"]["dpe/pid"]) == {"ball", "box", "leaf"}
+    for key, per in c["objects"].items():  # the per-object rates pool to the group's (2 trials per object)
+        for r, rate in c["results"][key]["unseen"].items():
+            assert rate == pytest.approx(np.mean([per[o][r] for o in per]))
     for suffix in (".png", ".md", ".queries.npz"):
         assert (root / "cv.json").with_suffix(suffix).stat().st_size > 0
     assert "| ekf-physics |" in (root / "cv.md").read_text() and "Time to impact" in (root / "cv.md").read_text()
@@ -213,11 +220,13 @@ def test_cv_json_layout(cv_run):
 def test_cv_coverage_is_cross_fitted(cv_run):
     root, _, res = cv_run
     z = np.load(root / "cv.queries.npz")
-    fold, tti, pts, truth = z["fold"], z["dpe__tti"], z["dpe__points"], z["truth"]
+    fold, tti, pts, truth, residual = z["fold"], z["dpe__tti"], z["dpe__points"], z["truth"], z["residual"]
+    assert np.isfinite(residual).mean() > 0.5 and np.nanmin(residual) >= 0
     for f in range(3):
         other = fold != f
-        model = fit_error_model(pts[other], tti[other], truth[other], truth_tti=z["truth_tti"][other])
-        np.testing.assert_allclose(z["dpe__cov_cv"][fold == f], model.covariance(tti[fold == f]))
+        model = fit_error_model(pts[other], tti[other], truth[other], truth_tti=z["truth_tti"][other],
+                                residual=residual[other])
+        np.testing.assert_allclose(z["dpe__cov_cv"][fold == f], model.covariance(tti[fold == f], residual[fold == f]))
         np.testing.assert_allclose(z["dpe__tti_var_cv"][fold == f], model.time_variance(tti[fold == f]))
         assert model.as_dict() == res["predictors"]["dpe"]["error_models"][str(f)]
         # every object scored in fold f is absent from the rows its calibration used

@@ -1,0 +1,178 @@
+"""How well the flight model has forecast the throw's latest samples: a per-throw error scale.
+
+An error model that knows only the lead time gives a ball and a boomerang the same ellipse,
+although early on the boomerang's errors are several times the ball's. What tells them apart
+while they fly is how well the filter's point-mass model (:mod:`oipp_est.dynamics`) explains
+the samples that have just come in: the augmented posterior ``[p, v, k_d, c]`` of ``lag``
+samples ago, rolled forward without measurements, against the positions measured since,
+
+.. math::
+
+    e = \\sqrt{\\tfrac{1}{L} \\sum_{j=1}^{L} \\lVert \\hat p(t_{n-L+j}) - z_{n-L+j} \\rVert^2}
+    \\quad\\text{(m)},
+
+the *forecast residual* of the query ending at sample ``n`` (missing measurements are
+skipped). A ballistic object gives millimetres to 2 cm (the measurement noise and timing
+glitches over 0.125 s); a strongly lifting, fluttering or tumbling one several centimetres.
+:class:`oipp_est.calibration.ErrorModel` scales its covariance by a power of ``e``
+(fitted). The residual is undefined (NaN) unless the start sample ``n - lag`` is at least
+``start`` (default 0: from the first posterior on). The first posteriors still carry the
+filter's prior velocity spread, so every throw's residual is large for the first ``start +
+lag`` ≈ 15-30 samples; that is kept on purpose, the predictions made from so short a history
+being worse too (measured on the real recordings, unseen objects: with ``start = 15`` the
+scaled ellipses' mean negative log-likelihood at k >= 31 was 1.50, with 0 it is 1.00, against
+1.89 with no scale).
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+from collections.abc import Sequence
+
+import numpy as np
+
+from oipp_est import dynamics as dyn
+from oipp_est.ekf import EKFConfig
+from oipp_est.types import GRAVITY, Query
+
+_G0, _G1, _G2 = (float(g) for g in GRAVITY)
+
+FORECAST_LAG = 15
+"""Samples forecast by the residual (0.125 s at 120 Hz)."""
+
+FORECAST_START = 0
+"""Earliest sample index a forecast starts from (on the real recordings the median residual of
+a ball falls from 0.5 m at start 0 to 6 cm at start 3 and 2-3 cm from start 13-15 on)."""
+
+
+def forecast_residuals(x0: np.ndarray, t: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """Forecast residuals of a batch, m.
+
+    Parameters
+    ----------
+    x0 : (B, 10) float
+        Augmented posteriors at the forecast start.
+    t : (B, L + 1) float
+        Stamps of the start and of the L forecast samples, s.
+    z : (B, L, 3) float
+        Measured positions of the L samples, m (NaN rows: missing, skipped).
+
+    Returns
+    -------
+    (B,) float
+        RMS distance between the forecast and the measured positions; NaN where no
+        measurement or the start state is non-finite.
+    """
+    x = np.asarray(x0, dtype=float).copy()
+    t = np.asarray(t, dtype=float)
+    z = np.asarray(z, dtype=float)
+    if x.ndim != 2 or x.shape[1] != dyn.AUG_DIM or t.shape != (x.shape[0], z.shape[1] + 1) or z.shape[2:] != (3,):
+        raise ValueError(f"forecast_residuals: shapes x0 {x.shape}, t {t.shape}, z {z.shape} do not match "
+                         "(B, 10), (B, L + 1), (B, L, 3)")
+    sq = np.full(z.shape[:2], np.nan)
+    with np.errstate(invalid="ignore", over="ignore"):
+        for j in range(z.shape[1]):
+            x = dyn.rk4_step(x, t[:, j + 1] - t[:, j])
+            sq[:, j] = np.sum((x[:, dyn.POS] - z[:, j]) ** 2, axis=1)
+    seen = np.isfinite(sq)
+    n = seen.sum(axis=1)
+    total = np.where(seen, sq, 0.0).sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(n > 0, np.sqrt(total / np.maximum(n, 1)), np.nan)
+
+
+def _check(lag: int, start: int) -> tuple[int, int]:
+    if int(lag) < 1 or int(start) < 0:
+        raise ValueError(f"forecast lag must be >= 1 sample and start >= 0, got lag {lag}, start {start}")
+    return int(lag), int(start)
+
+
+def query_residuals(queries: Sequence[Query], ekf: EKFConfig | None = None, lag: int = FORECAST_LAG,
+                    start: int = FORECAST_START) -> np.ndarray:
+    """Forecast residual (m) of every query ``(obs, end)``: the causal filter's posterior at
+    ``end - lag`` (``ekf``, default ``EKFConfig()``) forecast over samples ``end - lag + 1 ..
+    end``; NaN where ``end - lag < start``. The filter runs once per distinct observation."""
+    from oipp_est.baselines.physics import PhysicsConfig, PhysicsPredictor
+
+    lag, start = _check(lag, start)
+    out = np.full(len(queries), np.nan)
+    rows = [i for i, (_obs, end) in enumerate(queries) if end - lag >= start]
+    if not rows:
+        return out
+    starts = [(queries[i][0], queries[i][1] - lag) for i in rows]
+    x0, _ = PhysicsPredictor(PhysicsConfig(ekf=ekf or EKFConfig())).filtered_states(starts)
+    span = np.arange(lag + 1)
+    t = np.stack([np.asarray(obs.t, dtype=float)[s + span] for obs, s in starts])
+    z = np.stack([np.asarray(obs.p, dtype=float)[s + 1 + span[:-1]] for obs, s in starts])
+    out[rows] = forecast_residuals(x0, t, z)
+    return out
+
+
+class ForecastResidualOnline:
+    """The forecast residual of the latest sample, kept up to date one posterior at a time
+    (``lag`` and ``start`` as in :func:`query_residuals`).
+
+    Feed every sample (``update``; ``revise`` replaces the last one) and read ``residual()``:
+    the same value :func:`query_residuals` gives for the query ending at the latest sample.
+    """
+
+    def __init__(self, lag: int = FORECAST_LAG, start: int = FORECAST_START) -> None:
+        self.lag, self.start = _check(lag, start)
+        self._samples: deque = deque(maxlen=self.lag + 1)
+        self._n = 0
+
+    def reset(self) -> None:
+        """Forget the throw."""
+        self._samples.clear()
+        self._n = 0
+
+    def update(self, t: float, z: np.ndarray, x: np.ndarray) -> None:
+        """Store sample stamp ``t`` (s), measurement ``z`` (3,) m and augmented posterior ``x`` (10,)."""
+        self._samples.append((float(t), np.array(z, dtype=float), np.array(x, dtype=float)))
+        self._n += 1
+
+    def revise(self, t: float, z: np.ndarray, x: np.ndarray) -> None:
+        """Store this sample in place of the last one."""
+        if self._samples:
+            self._samples.pop()
+            self._n -= 1
+        self.update(t, z, x)
+
+    def residual(self) -> float:
+        """The latest sample's forecast residual, m (NaN until the sample ``start + lag``).
+
+        The forecast runs on Python floats (one state, 15 RK4 steps in about 0.1 ms), the same
+        arithmetic as :func:`forecast_residuals` up to round-off."""
+        if self._n - 1 - self.lag < self.start:
+            return float("nan")
+        samples = list(self._samples)
+        x = samples[0][2].tolist()
+        total, seen = 0.0, 0
+        for (t0, _, _), (t1, z, _) in zip(samples[:-1], samples[1:], strict=True):
+            x = _rk4_single(x, t1 - t0)
+            d = (x[0] - z[0]) ** 2 + (x[1] - z[1]) ** 2 + (x[2] - z[2]) ** 2
+            if math.isfinite(d):
+                total, seen = total + d, seen + 1
+        return math.sqrt(total / seen) if seen else float("nan")
+
+
+def _derivative_single(x: list[float]) -> list[float]:
+    """:func:`oipp_est.dynamics.derivative` of one state on Python floats."""
+    v0, v1, v2, kd, c0, c1, c2 = x[3:]
+    s = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
+    ks = kd * s
+    return [v0, v1, v2,
+            _G0 - ks * v0 + s * (c1 * v2 - c2 * v1),
+            _G1 - ks * v1 + s * (c2 * v0 - c0 * v2),
+            _G2 - ks * v2 + s * (c0 * v1 - c1 * v0),
+            0.0, 0.0, 0.0, 0.0]
+
+
+def _rk4_single(x: list[float], h: float) -> list[float]:
+    """:func:`oipp_est.dynamics.rk4_step` of one state on Python floats."""
+    k1 = _derivative_single(x)
+    k2 = _derivative_single([a + 0.5 * h * b for a, b in zip(x, k1, strict=True)])
+    k3 = _derivative_single([a + 0.5 * h * b for a, b in zip(x, k2, strict=True)])
+    k4 = _derivative_single([a + h * b for a, b in zip(x, k3, strict=True)])
+    return [a + h / 6.0 * (b + 2.0 * c + 2.0 * d + e) for a, b, c, d, e in zip(x, k1, k2, k3, k4, strict=True)]
