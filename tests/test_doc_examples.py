@@ -34,13 +34,13 @@ API = ROOT / "docs" / "api.md"
 
 def test_the_api_page_covers_every_task():
     text = API.read_text()
-    for task in ("Load a recording", "Predict the impact point", "Control one step", "Run a closed loop",
-                 "Plug in your own predictor", "Plug in your own controller"):
+    for task in ("Load a recording", "Predict the impact point", "Give any predictor a calibrated",
+                 "Control one step", "Run a closed loop", "Plug in your own predictor", "Plug in your own controller"):
         assert f"## {task}" in text
-    assert len(python_blocks(API)) == 6
+    assert len(python_blocks(API)) == 7
 
 
-@pytest.mark.parametrize("index", range(6))
+@pytest.mark.parametrize("index", range(7))
 def test_api_examples_run(index, capsys):
     block = python_blocks(API)[index]
     assert len(block.strip().splitlines()) <= 40, "an API example stays short"
