@@ -140,11 +140,13 @@ class ErrorModel:
                 raise ValueError(f"ErrorModel.tti_var: expected {n} finite positive variances, got {self.tti_var!r}")
             object.__setattr__(self, "tti_var", var)
         gamma, ref = float(self.scale_exponent), float(self.scale_reference)
-        if not (math.isfinite(gamma) and gamma >= 0 and math.isfinite(ref) and ref >= 0) or (gamma > 0) != (ref > 0):
-            raise ValueError(f"ErrorModel scale: exponent {self.scale_exponent!r} and reference {self.scale_reference!r} "
-                             "must both be 0 (no scale) or both positive and finite")
+        finite = math.isfinite(gamma) and gamma >= 0 and math.isfinite(ref) and ref >= 0
+        if not finite or (gamma > 0) != (ref > 0):
+            raise ValueError(f"ErrorModel scale: exponent {self.scale_exponent!r} and reference "
+                             f"{self.scale_reference!r} must both be 0 (no scale) or both positive and finite")
         if int(self.scale_lag) < 1 or int(self.scale_start) < 0:
-            raise ValueError(f"ErrorModel scale: lag {self.scale_lag!r} must be >= 1 and start {self.scale_start!r} >= 0")
+            raise ValueError(f"ErrorModel scale: lag {self.scale_lag!r} must be >= 1 and start "
+                             f"{self.scale_start!r} >= 0")
         object.__setattr__(self, "edges", edges)
         object.__setattr__(self, "cov", cov)
         object.__setattr__(self, "counts", counts)

@@ -474,7 +474,8 @@ def _run(args: argparse.Namespace, executor) -> int:
             for name in ie_names:
                 base = fold_predictors[f][name]
                 model = error_models[name].get(f)
-                ready[name] = CalibratedPredictor(base, model, name=name, ekf=ekf) if args.calibrated and model else base
+                use = args.calibrated and model
+                ready[name] = CalibratedPredictor(base, model, name=name, ekf=ekf) if use else base
             try:
                 run_f = catch_benchmark(ds, split, {"unseen": unseen}, catch_names, controllers, protocol, robot,
                                         catch_cfg, ekf, seed=args.seed, predictors=ready, progress=False,

@@ -279,7 +279,8 @@ def test_a_forecast_residual_scale_is_found_and_covers_every_kind_of_throw(rng):
     assert coverage(z0[hard], plain.covariance(t_fresh[hard]), fresh[hard]) < 0.85
     assert coverage(z0[easy], plain.covariance(t_fresh[easy]), fresh[easy]) > 0.99
     # without the residual, or with a NaN one, the scaled model answers its unscaled bins
-    np.testing.assert_array_equal(scaled.covariance(t_fresh[:5]), scaled.cov[np.searchsorted(TTI_EDGES, t_fresh[:5]) - 1])
+    bins = np.searchsorted(TTI_EDGES, t_fresh[:5]) - 1
+    np.testing.assert_array_equal(scaled.covariance(t_fresh[:5]), scaled.cov[bins])
     np.testing.assert_array_equal(scaled.covariance(t_fresh[:5], np.full(5, np.nan)), scaled.covariance(t_fresh[:5]))
     # the ratio is clipped: a residual 100 times the reference scales like 4 times it
     far = scaled.covariance([0.5, 0.5], [100 * scaled.scale_reference, 4 * scaled.scale_reference])
