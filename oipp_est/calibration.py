@@ -118,6 +118,8 @@ class ErrorModel:
     query's forecast residual (:mod:`oipp_est.forecast`); 0: no scale."""
     scale_reference: float = 0.0
     """e_ref, m: the fit rows' median forecast residual (0 with no scale)."""
+    tti_scale_exponent: float = 0.0
+    """The same for the time-to-impact variance: ``tti_var[bin] * clip(e / e_ref)^gamma_t``; 0: none."""
     scale_lag: int = FORECAST_LAG
     """Samples of the forecast residual the model was fitted with."""
     scale_start: int = FORECAST_START
@@ -139,11 +141,12 @@ class ErrorModel:
             if var.shape != (n,) or not np.isfinite(var).all() or (var <= 0).any():
                 raise ValueError(f"ErrorModel.tti_var: expected {n} finite positive variances, got {self.tti_var!r}")
             object.__setattr__(self, "tti_var", var)
-        gamma, ref = float(self.scale_exponent), float(self.scale_reference)
-        finite = math.isfinite(gamma) and gamma >= 0 and math.isfinite(ref) and ref >= 0
-        if not finite or (gamma > 0) != (ref > 0):
-            raise ValueError(f"ErrorModel scale: exponent {self.scale_exponent!r} and reference "
-                             f"{self.scale_reference!r} must both be 0 (no scale) or both positive and finite")
+        gamma, gamma_t, ref = float(self.scale_exponent), float(self.tti_scale_exponent), float(self.scale_reference)
+        finite = all(math.isfinite(v) and v >= 0 for v in (gamma, gamma_t, ref))
+        if not finite or (gamma > 0 or gamma_t > 0) != (ref > 0):
+            raise ValueError(f"ErrorModel scale: exponents {self.scale_exponent!r}, {self.tti_scale_exponent!r} and "
+                             f"reference {self.scale_reference!r} must be finite and >= 0, the reference positive "
+                             "exactly when an exponent is (all 0: no scale)")
         if int(self.scale_lag) < 1 or int(self.scale_start) < 0:
             raise ValueError(f"ErrorModel scale: lag {self.scale_lag!r} must be >= 1 and start "
                              f"{self.scale_start!r} >= 0")
@@ -151,6 +154,7 @@ class ErrorModel:
         object.__setattr__(self, "cov", cov)
         object.__setattr__(self, "counts", counts)
         object.__setattr__(self, "scale_exponent", gamma)
+        object.__setattr__(self, "tti_scale_exponent", gamma_t)
         object.__setattr__(self, "scale_reference", ref)
         object.__setattr__(self, "scale_lag", int(self.scale_lag))
         object.__setattr__(self, "scale_start", int(self.scale_start))
@@ -162,6 +166,7 @@ class ErrorModel:
             self.tti_var is not None and other.tti_var is not None and np.array_equal(self.tti_var, other.tti_var))
         return (self.edges == other.edges and self.counts == other.counts and np.array_equal(self.cov, other.cov)
                 and same_var and self.scale_exponent == other.scale_exponent
+                and self.tti_scale_exponent == other.tti_scale_exponent
                 and self.scale_reference == other.scale_reference and self.scale_lag == other.scale_lag
                 and self.scale_start == other.scale_start)
 
@@ -174,8 +179,8 @@ class ErrorModel:
 
     @property
     def scaled(self) -> bool:
-        """Whether the covariance reads the query's forecast residual."""
-        return self.scale_exponent > 0
+        """Whether the covariance or the time variance reads the query's forecast residual."""
+        return self.scale_exponent > 0 or self.tti_scale_exponent > 0
 
     def scale(self, residual) -> np.ndarray:
         """Covariance factor ``(Q,)`` at forecast residuals ``residual (Q,)`` m:
@@ -196,12 +201,18 @@ class ErrorModel:
             cov *= self.scale(residual).reshape(-1)[:, None, None]
         return cov
 
-    def time_variance(self, tti: np.ndarray) -> np.ndarray | None:
+    def time_variance(self, tti: np.ndarray, residual=None) -> np.ndarray | None:
         """Time-to-impact variance ``(Q,)`` s^2 at predicted times ``tti (Q,)`` s (bins as
-        :meth:`covariance`); None for a model fitted without the true times."""
+        :meth:`covariance`), scaled by the forecast residuals ``residual (Q,)`` m with the
+        exponent ``tti_scale_exponent`` (None: unscaled); None for a model fitted without the
+        true times."""
         if self.tti_var is None:
             return None
-        return self.tti_var[_bin_index(self.edges, np.atleast_1d(tti))].copy()
+        var = self.tti_var[_bin_index(self.edges, np.atleast_1d(tti))].copy()
+        if residual is not None and self.tti_scale_exponent > 0:
+            var *= _scale_factor(np.asarray(residual, dtype=float).reshape(-1), self.tti_scale_exponent,
+                                 self.scale_reference)
+        return var
 
     def as_dict(self) -> dict:
         """JSON-able form (an infinite edge is written as the string ``"inf"``)."""
@@ -210,8 +221,8 @@ class ErrorModel:
         if self.tti_var is not None:
             out["tti_var"] = self.tti_var.tolist()
         if self.scaled:
-            out["scale"] = {"exponent": self.scale_exponent, "reference": self.scale_reference, "lag": self.scale_lag,
-                            "start": self.scale_start}
+            out["scale"] = {"exponent": self.scale_exponent, "tti_exponent": self.tti_scale_exponent,
+                            "reference": self.scale_reference, "lag": self.scale_lag, "start": self.scale_start}
         return out
 
     @classmethod
@@ -238,12 +249,13 @@ class ErrorModel:
                 raise ValueError(f"ErrorModel.tti_var: not a numeric (n,) array ({exc})") from exc
         scale = d.get("scale") or {}
         try:
-            gamma, ref = float(scale.get("exponent", 0.0)), float(scale.get("reference", 0.0))
+            gamma, gamma_t = float(scale.get("exponent", 0.0)), float(scale.get("tti_exponent", 0.0))
+            ref = float(scale.get("reference", 0.0))
             lag, start = int(scale.get("lag", FORECAST_LAG)), int(scale.get("start", FORECAST_START))
         except (AttributeError, TypeError, ValueError) as exc:
-            raise ValueError(f"ErrorModel.scale: expected {{exponent, reference, lag, start}} numbers, "
-                             f"got {scale!r}") from exc
-        return cls(edges, cov, tuple(counts), tti_var, gamma, ref, lag, start)
+            raise ValueError(f"ErrorModel.scale: expected {{exponent, tti_exponent, reference, lag, start}} "
+                             f"numbers, got {scale!r}") from exc
+        return cls(edges, cov, tuple(counts), tti_var, gamma, ref, gamma_t, lag, start)
 
 
 def _rows(name: str, values, q: int | None = None) -> np.ndarray:
@@ -351,26 +363,24 @@ def fit_error_model(points, tti, truth, edges: Sequence[float] = TTI_EDGES, min_
     idx = _bin_index(edges, tt[ok])
     n = len(edges) - 1
     counts = np.bincount(idx, minlength=n)
-    gamma, ref, e = 0.0, 0.0, np.full(len(res), np.nan)
+    e, median = np.full(len(res), np.nan), 0.0
     if residual is not None:
         e = np.asarray(residual, dtype=float).reshape(-1)
         if e.size != pts.shape[0]:
             raise ValueError(f"residual: {e.size} values for {pts.shape[0]} points")
         e = e[ok]
         known = np.isfinite(e) & (e > 0)
-        if known.any():
-            median, best = float(np.median(e[known])), math.inf
-            for g in exponents:
-                if not (math.isfinite(float(g)) and float(g) >= 0):
-                    raise ValueError(f"scale exponents must be finite and >= 0, got {list(exponents)}")
-                f = _scale_factor(e, float(g), median)
-                cov = _bin_covariances(res / np.sqrt(f)[:, None], idx, n, int(min_count), floor, level)
-                nll = _mean_nll(res, cov[idx] * f[:, None, None])
-                if nll < best - 1e-12:
-                    best, gamma = nll, float(g)
-            ref = median if gamma > 0 else 0.0
-    f = _scale_factor(e, gamma, ref)
-    cov = _bin_covariances(res / np.sqrt(f)[:, None], idx, n, int(min_count), floor, level)
+        median = float(np.median(e[known])) if known.any() else 0.0
+    trials = [float(g) for g in exponents] if median > 0 else [0.0]
+    if any(not (math.isfinite(g) and g >= 0) for g in trials):
+        raise ValueError(f"scale exponents must be finite and >= 0, got {list(exponents)}")
+
+    def point_fit(g: float) -> tuple[float, np.ndarray]:
+        f = _scale_factor(e, g, median)
+        cov = _bin_covariances(res / np.sqrt(f)[:, None], idx, n, int(min_count), floor, level)
+        return _mean_nll(res, cov[idx] * f[:, None, None]), cov
+
+    gamma, cov = _least(trials, point_fit)
     t_res = None
     if truth_tti is not None:
         true_t = np.asarray(truth_tti, dtype=float).reshape(-1)
@@ -381,18 +391,45 @@ def fit_error_model(points, tti, truth, edges: Sequence[float] = TTI_EDGES, min_
         t_res = true_t[ok] - pred_t[ok]
         if not np.isfinite(t_res).any():
             t_res = None
-    t_var = np.empty(n)
+    gamma_t, t_var = 0.0, None
+    if t_res is not None:
+        def time_fit(g: float) -> tuple[float, np.ndarray]:
+            f = _scale_factor(e, g, median)
+            var = _bin_variances(t_res / np.sqrt(f), idx, n, int(min_count), floor, level)
+            v = var[idx] * f
+            with np.errstate(invalid="ignore"):
+                nll = 0.5 * t_res ** 2 / v + 0.5 * np.log(2.0 * math.pi * v)
+            return (float(np.nanmean(nll)) if np.isfinite(nll).any() else math.inf), var
+
+        gamma_t, t_var = _least(trials, time_fit)
+    ref = median if (gamma > 0 or gamma_t > 0) else 0.0
+    return ErrorModel(edges, cov, tuple(int(c) for c in counts), t_var, gamma, ref, gamma_t, int(lag), int(start))
+
+
+def _least(exponents: Sequence[float], fit) -> tuple[float, np.ndarray]:
+    """The exponent whose ``fit(g) -> (nll, value)`` has the least NLL (the first on ties), and its value."""
+    best, chosen, value = math.inf, 0.0, None
+    for g in exponents:
+        nll, v = fit(g)
+        if value is None or nll < best - 1e-12:
+            best, chosen, value = nll, g, v
+    return chosen, value
+
+
+def _bin_variances(t_res: np.ndarray, idx: np.ndarray, n: int, min_count: int, floor: float,
+                   level: float | None) -> np.ndarray:
+    """Per-bin second moments ``(n,)`` of time residuals (rows of a bin without a finite one
+    use all of them), matched to ``level`` with the chi-square(1) quantile, plus the floor."""
+    out = np.empty(n)
     for b in range(n):
-        rows = _rows_of_bin(idx, n, b, int(min_count))
-        if t_res is not None:
-            r = t_res[rows][np.isfinite(t_res[rows])]
-            r = r if r.size else t_res[np.isfinite(t_res)]  # no true time in the bin: all of them
-            var = float(np.mean(r * r))
-            if level is not None and var > 0:
-                var *= float(np.quantile(r * r / var, level)) / chi2_quantile_1d(level)
-            t_var[b] = var + floor
-    return ErrorModel(edges, cov, tuple(int(c) for c in counts), None if t_res is None else t_var,
-                      gamma, ref, int(lag), int(start))
+        rows = _rows_of_bin(idx, n, b, min_count)
+        r = t_res[rows][np.isfinite(t_res[rows])]
+        r = r if r.size else t_res[np.isfinite(t_res)]  # no true time in the bin: all of them
+        var = float(np.mean(r * r))
+        if level is not None and var > 0:
+            var *= float(np.quantile(r * r / var, level)) / chi2_quantile_1d(level)
+        out[b] = var + floor
+    return out
 
 
 def mahalanobis2(points, cov, truth) -> np.ndarray:
@@ -502,13 +539,15 @@ class CalibratedPredictor:
         """The base's points and times, the model's covariance and time variance at each time."""
         batch = self.base.predict_many(queries, plane_height)
         tti = np.asarray(batch.time_to_impact, dtype=float)
-        return ImpactBatch(batch.points, tti, self.model.covariance(tti, self._residuals(queries)).reshape(-1, 2, 2),
-                           self.model.time_variance(tti))
+        residual = self._residuals(queries)
+        return ImpactBatch(batch.points, tti, self.model.covariance(tti, residual).reshape(-1, 2, 2),
+                           self.model.time_variance(tti, residual))
 
     def predict(self, obs: Observation, end: int, plane_height: float) -> ImpactEstimate:
         """The base's estimate of one query with the model's covariance and time variance."""
         est = self.base.predict(obs, end, plane_height)
         tti = np.array([est.time_to_impact])
-        var = self.model.time_variance(tti)
-        return replace(est, cov=self.model.covariance(tti, self._residuals([(obs, end)]))[0],
+        residual = self._residuals([(obs, end)])
+        var = self.model.time_variance(tti, residual)
+        return replace(est, cov=self.model.covariance(tti, residual)[0],
                        tti_var=None if var is None else float(var[0]))

@@ -234,7 +234,7 @@ def coverage_summary(batch: ImpactBatch, qs: QuerySet, model: ErrorModel | None,
     tti = np.asarray(batch.time_to_impact, dtype=float)
     variances = {}
     if model is not None and model.tti_var is not None:
-        variances[""] = model.time_variance(tti)
+        variances[""] = model.time_variance(tti, residual)
     if batch.tti_var is not None:
         variances["_native"] = np.asarray(batch.tti_var, dtype=float)
     for suffix, var in variances.items():

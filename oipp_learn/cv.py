@@ -235,10 +235,15 @@ def cross_fitted_covariance(models: Mapping[int, ErrorModel], tti: np.ndarray, f
     return _from_own_fold(models, tti, fold, (2, 2), read)
 
 
-def cross_fitted_time_variance(models: Mapping[int, ErrorModel], tti: np.ndarray, fold: np.ndarray) -> np.ndarray:
+def cross_fitted_time_variance(models: Mapping[int, ErrorModel], tti: np.ndarray, fold: np.ndarray,
+                               residual: np.ndarray | None = None) -> np.ndarray:
     """Time-to-impact variance ``(Q,)`` s^2 of each row from its own fold's model (NaN without
-    a model or one fitted without true times)."""
-    return _from_own_fold(models, tti, fold, (), lambda model, t, _rows: model.time_variance(t))
+    a model or one fitted without true times), scaled by the rows' forecast residuals where
+    the model reads them."""
+    def read(model: ErrorModel, t: np.ndarray, rows: np.ndarray) -> np.ndarray | None:
+        return model.time_variance(t, None if residual is None else np.asarray(residual)[rows])
+
+    return _from_own_fold(models, tti, fold, (), read)
 
 
 def best_per_k(ie: Mapping[str, Mapping[str, dict]]) -> dict:

@@ -205,7 +205,7 @@ def combine(net: ImpactBatch, phys: ImpactBatch, table: FusionTable, plane_heigh
     points[dead], tti[dead] = np.nan, np.nan
     points[:, 2] = plane_height
     tau = np.where(phys_ok, phys.time_to_impact, tti)
-    return ImpactBatch(points, tti, table.error.covariance(tau, residual), table.error.time_variance(tau))
+    return ImpactBatch(points, tti, table.error.covariance(tau, residual), table.error.time_variance(tau, residual))
 
 
 class FusionPredictor:

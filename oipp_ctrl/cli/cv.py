@@ -430,7 +430,7 @@ def _run(args: argparse.Namespace, executor) -> int:
         models = cv.cross_fit_error_models(pts, tti, truth, fold, truth_tti=truth_tti, residual=residual)
         error_models[name] = models
         cov_cf = cv.cross_fitted_covariance(models, tti, fold, residual)
-        var_cf = cv.cross_fitted_time_variance(models, tti, fold)
+        var_cf = cv.cross_fitted_time_variance(models, tti, fold, residual)
         var_native = np.concatenate(preds[name]["tti_var"])
         entry = {"ie": cv.ie_by_k(err, k, eval_cfg.ks, None, level, resamples, args.seed),
                  "objects": {o: cv.ie_by_k(err, k, eval_cfg.ks, obj == o, level, resamples, args.seed, o)

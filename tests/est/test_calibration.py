@@ -308,9 +308,11 @@ def test_a_scaled_model_round_trips_and_its_fields_are_checked(rng):
     assert back == model and back != ErrorModel(model.edges, model.cov, model.counts)
     good = ErrorModel((0.0, float("inf")), np.eye(2)[None], (1,))
     assert "scale" not in good.as_dict()
-    with pytest.raises(ValueError, match="both be 0"):
+    with pytest.raises(ValueError, match="reference positive exactly when"):
         ErrorModel(good.edges, good.cov, good.counts, scale_exponent=2.0)
-    with pytest.raises(ValueError, match="both be 0"):
+    with pytest.raises(ValueError, match="reference positive exactly when"):
+        ErrorModel(good.edges, good.cov, good.counts, tti_scale_exponent=1.0)
+    with pytest.raises(ValueError, match="must be finite and >= 0"):
         ErrorModel(good.edges, good.cov, good.counts, scale_exponent=-1.0, scale_reference=0.03)
     with pytest.raises(ValueError, match="lag"):
         ErrorModel(good.edges, good.cov, good.counts, scale_lag=0)
@@ -348,3 +350,23 @@ def test_gaussian_nll_by_hand_and_it_prefers_the_true_covariance(rng):
     right = np.mean(gaussian_nll(points, TRUE_COV, truth))
     for wrong in (TRUE_COV * 0.25, TRUE_COV * 4.0, np.eye(2) * np.trace(TRUE_COV) / 2):
         assert np.mean(gaussian_nll(points, wrong, truth)) > right + 0.05
+
+
+def test_the_time_variance_reads_the_residual_on_its_own_exponent(rng):
+    """Time errors that grow with the residual (sd ~ e^0.5, gamma_t = 1) and point errors that do
+    not: the fit scales the time variance only, and its intervals cover hard and easy throws alike."""
+    n = 20000
+    e = np.exp(rng.normal(np.log(0.03), 0.5, n))
+    res, tti = rng.normal(0, 0.1, (n, 2)), rng.uniform(0, 1, n)
+    t_err = rng.normal(0, 1, n) * 0.05 * np.sqrt(e / 0.03)
+    model = fit_error_model(np.zeros_like(res), tti, res, truth_tti=tti + t_err, residual=e)
+    assert model.scale_exponent == 0.0 and model.tti_scale_exponent == 1.0 and model.scaled
+    np.testing.assert_array_equal(model.covariance(tti[:3], e[:3]), model.covariance(tti[:3]))
+    var = model.time_variance(tti, e)
+    for rows in (e > np.quantile(e, 0.8), e < np.quantile(e, 0.2)):
+        assert abs(interval_coverage(tti[rows], var[rows], (tti + t_err)[rows]) - 0.95) < 0.02
+    plain = model.time_variance(tti)
+    assert interval_coverage(tti[e > np.quantile(e, 0.8)], plain[e > np.quantile(e, 0.8)],
+                             (tti + t_err)[e > np.quantile(e, 0.8)]) < 0.92
+    back = ErrorModel.from_dict(json.loads(json.dumps(model.as_dict())))
+    assert back == model and back.tti_scale_exponent == 1.0

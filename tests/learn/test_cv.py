@@ -227,7 +227,8 @@ def test_cv_coverage_is_cross_fitted(cv_run):
         model = fit_error_model(pts[other], tti[other], truth[other], truth_tti=z["truth_tti"][other],
                                 residual=residual[other])
         np.testing.assert_allclose(z["dpe__cov_cv"][fold == f], model.covariance(tti[fold == f], residual[fold == f]))
-        np.testing.assert_allclose(z["dpe__tti_var_cv"][fold == f], model.time_variance(tti[fold == f]))
+        np.testing.assert_allclose(z["dpe__tti_var_cv"][fold == f], model.time_variance(tti[fold == f],
+                                                                                        residual[fold == f]))
         assert model.as_dict() == res["predictors"]["dpe"]["error_models"][str(f)]
         # every object scored in fold f is absent from the rows its calibration used
         assert not set(z["obj"][fold == f]) & set(z["obj"][other])

@@ -150,7 +150,7 @@ def test_train_load_and_online(flights, tmp_path):
             np.testing.assert_allclose(est.point, ref.point, atol=1e-4)
             np.testing.assert_allclose(est.cov, ref.cov)
     # a table whose covariance reads the forecast residual: the same ellipses online and offline
-    error = replace(pred.table.error, scale_exponent=2.0, scale_reference=0.005)
+    error = replace(pred.table.error, scale_exponent=2.0, tti_scale_exponent=1.0, scale_reference=0.005)
     scaled = FusionPredictor(pred.net, replace(pred.table, error=error), pred.physics, pred.filter_config)
     batch = scaled.predict_many(queries, 0.63)
     plain = pred.predict_many(queries, 0.63)
@@ -159,7 +159,9 @@ def test_train_load_and_online(flights, tmp_path):
     for i in range(60):
         online.update(obs.t[i], obs.p[i], ekf.step(obs.t[i], obs.p[i]))
         if i in range(20, 60, 5):
-            np.testing.assert_allclose(online.predict(0.63).cov, batch[(i - 20) // 5].cov, rtol=1e-6)
+            est, ref = online.predict(0.63), batch[(i - 20) // 5]
+            np.testing.assert_allclose(est.cov, ref.cov, rtol=1e-6)
+            assert est.tti_var == pytest.approx(ref.tti_var, rel=1e-6)
 
 
 def test_inner_networks_never_saw_their_held_out_objects(flights, tmp_path):
