@@ -300,11 +300,16 @@ def test_the_command_carries_the_predictors_time_variance(sim_throws):
     catcher = Catcher.from_names("recommended", "mpc", "quadruped")
     traj = sim_throws[0]
     catcher.reset(base_position=traj.p[-1, :2])
-    cmds = [catcher.step(tk, pk) for tk, pk in zip(traj.t, traj.p, strict=True)]
+    cmds, planned = [], []
+    for tk, pk in zip(traj.t, traj.p, strict=True):
+        cmds.append(catcher.step(tk, pk))
+        if cmds[-1].status == CATCHING:  # the estimate of this tick, asked again of the online form
+            planned.append(catcher.online.predict(catcher.config.plane_height).tti_var)
     catching = [c for c in cmds if c.status == CATCHING]
     assert catching and all(c.tti_var is not None and c.tti_var > 0 for c in catching)
-    table = catcher.online.table.error
-    assert {c.tti_var for c in catching} <= set(table.tti_var.tolist())
+    assert [c.tti_var for c in catching] == pytest.approx(planned, rel=1e-12)
+    table = catcher.online.table.error  # scaled per throw by its forecast residual: not only the bins' values
+    assert table.tti_scale_exponent > 0 and not {c.tti_var for c in catching} <= set(table.tti_var.tolist())
     assert all(c.tti_var is None for c in cmds if c.status not in (CATCHING, DONE))
 
 
