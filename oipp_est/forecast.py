@@ -14,11 +14,11 @@ samples ago, rolled forward without measurements, against the positions measured
 the *forecast residual* of the query ending at sample ``n`` (missing measurements are
 skipped). A ballistic object gives millimetres to 2 cm (the measurement noise and timing
 glitches over 0.125 s); a strongly lifting, fluttering or tumbling one several centimetres.
-:class:`oipp_est.calibration.ErrorModel` scales its covariance by a power of ``e``
-(fitted). The residual is undefined (NaN) unless the start sample ``n - lag`` is at least
-``start`` (default 0: from the first posterior on). The first posteriors still carry the
-filter's prior velocity spread, so every throw's residual is large for the first ``start +
-lag`` ≈ 15-30 samples; that is kept on purpose, the predictions made from so short a history
+:class:`oipp_est.calibration.ErrorModel` scales its covariance, and its time variance, by
+fitted powers of ``e``. The residual is undefined (NaN) unless the start sample ``n - lag`` is
+at least ``start`` (default 0: from the first posterior on). The first posteriors still carry
+the filter's prior velocity spread, so every throw's residual is large for queries ending
+before about sample 30; that is kept on purpose, the predictions made from so short a history
 being worse too (measured on the real recordings, unseen objects: with ``start = 15`` the
 scaled ellipses' mean negative log-likelihood at k >= 31 was 1.50, with 0 it is 1.00, against
 1.89 with no scale).
