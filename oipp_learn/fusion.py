@@ -15,10 +15,10 @@ the variance-minimising weight of two correlated estimates (Bates and Granger), 
 bin of the physics rollout's predicted time to impact ``tau`` (:data:`FUSION_EDGES`) and
 interpolated linearly between bin centres; the time to impact is blended the same way with its own weights. The
 covariance of the blended point and the variance of the blended time are the
-:class:`~oipp_est.calibration.ErrorModel` of the blended residuals, evaluated at ``tau``; the
-covariance is scaled per query by a fitted power of its forecast residual
-(:mod:`oipp_est.forecast`: how well the flight model forecast the throw's latest samples), so
-that a throw the model explains poorly gets a wider ellipse.
+:class:`~oipp_est.calibration.ErrorModel` of the blended residuals, evaluated at ``tau``; both
+are scaled per query by fitted powers of its forecast residual (:mod:`oipp_est.forecast`: how
+well the flight model forecast the throw's latest samples), so that a throw the model explains
+poorly gets a wider ellipse and interval.
 
 Weights and covariances are fitted on *out-of-object* predictions, so that they describe
 objects the network has not seen: the seen objects are dealt into ``fusion_groups`` groups,
@@ -161,7 +161,8 @@ def fit_table(net: ImpactBatch, phys: ImpactBatch, truth: np.ndarray, truth_tti:
         True times to impact, s.
     residual : (Q,) float, optional
         The queries' forecast residuals, m (:func:`oipp_est.forecast.query_residuals`): the
-        error model then scales its covariance by them (fitted exponent, possibly 0).
+        error model then scales its covariance and time variance by them (fitted exponents,
+        possibly 0).
     """
     truth = np.asarray(truth, dtype=float)[:, :2]
     ok = (np.all(np.isfinite(net.points[:, :2]), axis=1) & np.all(np.isfinite(phys.points[:, :2]), axis=1)
