@@ -31,7 +31,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy.special import erfinv
 
-from oipp_est.forecast import FORECAST_LAG, FORECAST_START
+from oipp_est.forecast import FORECAST_LAG, FORECAST_START, query_residuals
 from oipp_est.types import ImpactBatch, ImpactEstimate, Observation, Predictor, Query
 
 CHI2_95_2D: float = 5.991464547107979
@@ -197,7 +197,7 @@ class ErrorModel:
         A NaN or negative time gets the first bin, one beyond the last edge the last bin.
         """
         cov = self.cov[_bin_index(self.edges, np.atleast_1d(tti))].copy()
-        if residual is not None and self.scaled:
+        if residual is not None:  # a factor of 1 without a point exponent
             cov *= self.scale(residual).reshape(-1)[:, None, None]
         return cov
 
@@ -209,7 +209,7 @@ class ErrorModel:
         if self.tti_var is None:
             return None
         var = self.tti_var[_bin_index(self.edges, np.atleast_1d(tti))].copy()
-        if residual is not None and self.tti_scale_exponent > 0:
+        if residual is not None:  # a factor of 1 without a time exponent
             var *= _scale_factor(np.asarray(residual, dtype=float).reshape(-1), self.tti_scale_exponent,
                                  self.scale_reference)
         return var
@@ -531,8 +531,6 @@ class CalibratedPredictor:
     def _residuals(self, queries: Sequence[Query]) -> np.ndarray | None:
         if not self.model.scaled:
             return None
-        from oipp_est.forecast import query_residuals
-
         return query_residuals(queries, self.ekf, self.model.scale_lag, self.model.scale_start)
 
     def predict_many(self, queries: Sequence[Query], plane_height: float) -> ImpactBatch:

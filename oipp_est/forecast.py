@@ -34,9 +34,7 @@ import numpy as np
 
 from oipp_est import dynamics as dyn
 from oipp_est.ekf import EKFConfig
-from oipp_est.types import GRAVITY, Query
-
-_G0, _G1, _G2 = (float(g) for g in GRAVITY)
+from oipp_est.types import Query
 
 FORECAST_LAG = 15
 """Samples forecast by the residual (0.125 s at 120 Hz)."""
@@ -150,29 +148,9 @@ class ForecastResidualOnline:
         x = samples[0][2].tolist()
         total, seen = 0.0, 0
         for (t0, _, _), (t1, z, _) in zip(samples[:-1], samples[1:], strict=True):
-            x = _rk4_single(x, t1 - t0)
+            x = dyn.rk4_step_single(x, t1 - t0)
             d = (x[0] - z[0]) ** 2 + (x[1] - z[1]) ** 2 + (x[2] - z[2]) ** 2
             if math.isfinite(d):
                 total, seen = total + d, seen + 1
         return math.sqrt(total / seen) if seen else float("nan")
 
-
-def _derivative_single(x: list[float]) -> list[float]:
-    """:func:`oipp_est.dynamics.derivative` of one state on Python floats."""
-    v0, v1, v2, kd, c0, c1, c2 = x[3:]
-    s = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
-    ks = kd * s
-    return [v0, v1, v2,
-            _G0 - ks * v0 + s * (c1 * v2 - c2 * v1),
-            _G1 - ks * v1 + s * (c2 * v0 - c0 * v2),
-            _G2 - ks * v2 + s * (c0 * v1 - c1 * v0),
-            0.0, 0.0, 0.0, 0.0]
-
-
-def _rk4_single(x: list[float], h: float) -> list[float]:
-    """:func:`oipp_est.dynamics.rk4_step` of one state on Python floats."""
-    k1 = _derivative_single(x)
-    k2 = _derivative_single([a + 0.5 * h * b for a, b in zip(x, k1, strict=True)])
-    k3 = _derivative_single([a + 0.5 * h * b for a, b in zip(x, k2, strict=True)])
-    k4 = _derivative_single([a + h * b for a, b in zip(x, k3, strict=True)])
-    return [a + h / 6.0 * (b + 2.0 * c + 2.0 * d + e) for a, b, c, d, e in zip(x, k1, k2, k3, k4, strict=True)]
