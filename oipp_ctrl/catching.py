@@ -334,27 +334,27 @@ def run_controller(cases: Sequence[ThrowCase], predictions: Sequence[ThrowPredic
             "solves": int(getattr(controller, "solves", 0))}
 
 
-def success_rates(cases: Sequence[ThrowCase], misses: Sequence[np.ndarray], radii: Sequence[float]) -> dict:
-    """Success rate per group and radius: ``{"seen": {"0.05": sr, ...}, "unseen": {...}}``."""
+def _success_by(cases: Sequence[ThrowCase], misses: Sequence[np.ndarray], radii: Sequence[float],
+                key: Callable[[ThrowCase], str], names: Sequence[str]) -> dict:
+    """Success rate per radius of the trials of each ``name`` of ``key(case)`` (names without trials left out)."""
     out: dict[str, dict[str, float]] = {}
-    for group in ("seen", "unseen"):
-        m = [mi for c, mi in zip(cases, misses, strict=True) if c.group == group]
+    for name in names:
+        m = [mi for c, mi in zip(cases, misses, strict=True) if key(c) == name]
         if not m or sum(x.size for x in m) == 0:
             continue
         allm = np.concatenate(m)
-        out[group] = {f"{r:.2f}": float(np.mean(allm <= r)) for r in radii}
+        out[name] = {f"{r:.2f}": float(np.mean(allm <= r)) for r in radii}
     return out
+
+
+def success_rates(cases: Sequence[ThrowCase], misses: Sequence[np.ndarray], radii: Sequence[float]) -> dict:
+    """Success rate per group and radius: ``{"seen": {"0.05": sr, ...}, "unseen": {...}}``."""
+    return _success_by(cases, misses, radii, lambda c: c.group, ("seen", "unseen"))
 
 
 def object_success_rates(cases: Sequence[ThrowCase], misses: Sequence[np.ndarray], radii: Sequence[float]) -> dict:
     """Success rate per object and radius: ``{object: {"0.05": sr, ...}}`` (objects with trials)."""
-    out: dict[str, dict[str, float]] = {}
-    for name in sorted({c.object_name for c in cases}):
-        m = [mi for c, mi in zip(cases, misses, strict=True) if c.object_name == name and mi.size]
-        if m:
-            allm = np.concatenate(m)
-            out[name] = {f"{r:.2f}": float(np.mean(allm <= r)) for r in radii}
-    return out
+    return _success_by(cases, misses, radii, lambda c: c.object_name, sorted({c.object_name for c in cases}))
 
 
 def prediction_errors(cases: Sequence[ThrowCase], predictions: Sequence[ThrowPredictions]) -> dict:

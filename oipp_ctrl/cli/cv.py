@@ -407,7 +407,8 @@ def _run(args: argparse.Namespace, executor) -> int:
     obj = np.concatenate(meta["obj"])
     truth = np.concatenate(meta["truth"]).reshape(-1, 3)
     truth_tti = np.concatenate(meta["truth_tti"])
-    residual = np.concatenate(meta["residual"]) if args.forecast_scale else None
+    residuals = np.concatenate(meta["residual"])
+    residual = residuals if args.forecast_scale else None
     if fold.size == 0:
         raise SystemExit("no query (no unseen throw crosses the plane with enough history)")
 
@@ -421,7 +422,7 @@ def _run(args: argparse.Namespace, executor) -> int:
     error_models: dict[str, dict[int, object]] = {}
     everywhere = np.ones(fold.size, dtype=bool)
     arrays = {"fold": fold, "k": k, "obj": obj, "label": np.concatenate(meta["label"]), "truth": truth,
-              "truth_tti": truth_tti, "residual": np.concatenate(meta["residual"])}
+              "truth_tti": truth_tti, "residual": residuals}
     for name in ie_names:
         pts = np.concatenate(preds[name]["points"])
         tti = np.concatenate(preds[name]["tti"])
