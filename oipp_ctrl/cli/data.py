@@ -17,7 +17,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     data = sub.add_parser("data", help="load, check and analyse trajectory datasets")
     dsub = data.add_subparsers(dest="data_command", required=True)
 
-    summary = dsub.add_parser("summary", help="per-object throws, exclusions, flight time, travel, glitch rate")
+    summary = dsub.add_parser("summary", help="per-object throws, exclusions, flight time, travel, glitch rate, "
+                                              "inserted frames, tumbling marker")
     summary.add_argument("dir", nargs="?", help="dataset folder (unused for --format sim)")
     summary.add_argument("--format", required=True, choices=FORMATS, help="dataset format")
     summary.add_argument("--plane-height", type=float, help="catching plane, m (default per format)")
@@ -59,11 +60,13 @@ def run_summary(args: argparse.Namespace) -> int:
     h = plane_height(args.format, args.plane_height)
     result = _load(args.dir, args.format, h, args.up_axis)
     stats = _stats(result)
-    print(f"{'object':<18}{'throws':>7}{'excl':>6}{'flight s':>10}{'travel m':>10}{'glitch':>8}{'PDS m':>8}")
+    print(f"{'object':<18}{'throws':>7}{'excl':>6}{'flight s':>10}{'travel m':>10}{'glitch':>8}{'PDS m':>8}"
+          f"{'insert':>8}{'tumble m':>10}{'Hz':>6}{'ratio':>7}")
     for name, s in stats.items():
         if s["throws"]:
             print(f"{name:<18}{s['throws']:>7}{s['excluded']:>6}{s['flight_time']:>10.3f}{s['travel']:>10.3f}"
-                  f"{s['glitch_rate']:>8.3f}{s['pds_mean']:>8.3f}")
+                  f"{s['glitch_rate']:>8.3f}{s['pds_mean']:>8.3f}{s['inserted_rate']:>8.3f}{s['tumble_radius']:>10.3f}"
+                  f"{s['tumble_frequency']:>6.1f}{s['tumble_ratio']:>7.2f}")
         else:
             print(f"{name:<18}{0:>7}{s['excluded']:>6}")
     for label, reason in result.excluded:

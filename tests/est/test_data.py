@@ -8,13 +8,13 @@ import warnings
 import numpy as np
 import pytest
 
-from oipp_est.data.analysis import glitch_rate, parabola_residuals, pds
+from oipp_est.data.analysis import glitch_rate, inserted_frames, parabola_residuals, pds, tumble_fit
 from oipp_est.data.loaders import load, y_up_to_z_up
 from oipp_est.data.split import augment, describe_split, make_split, rigid_copy, subset
 from oipp_est.data.store import load_dataset, save_dataset
 from oipp_est.impact import path_impact, steps_to_impact
 from oipp_est.types import DT, DataError, Dataset, Trajectory
-from tests.synth import parabola
+from tests.synth import drag_throw, parabola
 
 V_RELEASE = (3.0, 0.5, 3.0)
 """Release velocity of this file's parabolas (from 1.5 m): the closed forms below use it."""
@@ -285,6 +285,69 @@ def test_glitch_rate_counts_off_stamp_samples():
     g[50] = 0.5 * (p[49] + p[50])  # sample taken half a step early: steps 1, 0.5, 1.5, 1
     # 120 steps give 119 comparisons; 0.5 vs 1, 1.5 vs 0.5 and 1 vs 1.5 all differ by > 25 %
     assert glitch_rate(g) == pytest.approx(3 / 119)
+
+
+def _resampled_capture(rate=110.0, every=12, n=130):
+    """A straight 4 m/s flight captured at ``rate`` Hz, a midpoint frame inserted after every
+    ``every`` captured frames (what stamping a slow capture at 120 Hz looks like), and where."""
+    frames = 4.0 * np.arange(n)[:, None] / rate * np.array([[1.0, 0.0, 0.0]])
+    rows, inserted = [], []
+    for i in range(n):
+        rows.append(frames[i])
+        if i % every == every - 1 and i + 1 < n:
+            inserted.append(len(rows))
+            rows.append(0.5 * (frames[i] + frames[i + 1]))
+    return np.array(rows), np.array(inserted)
+
+
+def test_inserted_frames_found_exactly_where_a_slow_capture_was_padded():
+    p, where = _resampled_capture()
+    np.testing.assert_array_equal(np.flatnonzero(inserted_frames(p)), where)
+    p += np.random.default_rng(0).normal(0.0, 5e-4, p.shape)  # 0.5 mm noise on 3.6 cm steps
+    np.testing.assert_array_equal(np.flatnonzero(inserted_frames(p)), where)
+
+
+def test_inserted_frames_not_seen_in_clean_or_jittered_sampling():
+    _, p, *_ = parabola(121, p0=(0, 0, 10), v0=(4.0, 0.0, 3.0))
+    assert not inserted_frames(p).any()
+    g = p.copy()
+    g[50] = 0.7 * p[50] + 0.3 * p[49]  # taken 0.3 step early: steps 0.7, 1.3, not two halves
+    assert not inserted_frames(g).any()
+
+
+def _tumbling(radius=0.06, hz=2.5, n=110, noise=0.0, seed=0):
+    """A dense body's parabola with its marker on a circle of ``radius`` about the centre, turning
+    at ``hz`` in the vertical plane of the throw."""
+    t, p, *_ = parabola(n, p0=(0, 0, 1.5), v0=(4.0, 0.0, 3.0))
+    w = 2 * np.pi * hz * t
+    p = p + radius * np.column_stack([np.cos(w + 0.4), np.zeros_like(w), np.sin(w + 0.4)])
+    return t, p + np.random.default_rng(seed).normal(0.0, noise, p.shape)
+
+
+def test_tumble_fit_recovers_the_marker_circle():
+    t, p = _tumbling(noise=1e-3)
+    fit = tumble_fit(t, p)
+    assert fit.radius == pytest.approx(0.06, abs=2e-3)
+    assert fit.frequency == pytest.approx(2.5, abs=0.05)
+    assert fit.ratio < 0.05
+
+
+def test_tumble_fit_sees_no_rotation_on_a_plain_or_drag_bent_flight():
+    t, p = _tumbling(radius=0.0, noise=1e-3)
+    fit = tumble_fit(t, p)
+    assert fit.radius < 1e-3 and fit.ratio > 0.8
+    bent = drag_throw(0.1, n=110)  # quadratic drag: the free acceleration takes most of the bend
+    assert tumble_fit(bent.t, bent.p).radius < 0.01
+
+
+def test_tumble_fit_needs_a_flight_that_spans_the_cycles():
+    t, p = _tumbling(n=20)  # 0.16 s: only frequencies of 9.5 Hz and more span 1.5 cycles
+    fit = tumble_fit(t, p)
+    assert np.isfinite(fit.frequency) and fit.frequency >= 1.5 / t[-1]
+    slow = tumble_fit(t[:20], p[:20], frequencies=np.array([1.0, 2.0]))
+    assert np.isnan(slow.frequency) and slow.radius == 0.0 and slow.ratio == 1.0
+    with pytest.raises(ValueError, match="at least 8 samples"):
+        tumble_fit(t[:7], p[:7])
 
 
 # --- the real recordings ------------------------------------------------------------------

@@ -20,6 +20,8 @@ def test_analyze_real_folders_side_by_side(oipp_real, nae_real, tmp_path):
     lifting = [objects[o]["pds_mean"] for o in ("big_sized_plane", "boomerang", "carpet", "soft_frisbee")]
     nae = [objects[o]["pds_mean"] for o in ("Bamboo", "Bottle", "Green")]
     assert max(nae) < min(lifting)
+    # the authors' capture pads its frames, the NAE one does not
+    assert objects["ball"]["inserted_rate"] > 0.04 and max(objects[o]["inserted_rate"] for o in ("Bamboo", "Bottle")) < 0.005
     assert plot.stat().st_size > 10_000
 
 
@@ -30,6 +32,10 @@ def test_summary_reports_exclusions_and_glitches(oipp_real, tmp_path, capsys):
     stats = json.loads(out.read_text())["objects"]
     assert 0.15 < stats["ball"]["glitch_rate"] < 0.4
     assert stats["empty_bottle"]["excluded"] >= 1
+    # the sand can's marker turns on a ~6 cm circle: the one object a single rotation explains
+    can = stats["sand_can"]
+    assert can["tumble_ratio"] < 0.3 < min(s["tumble_ratio"] for o, s in stats.items() if o != "sand_can")
+    assert 0.04 < can["tumble_radius"] < 0.09 and 1.8 < can["tumble_frequency"] < 3.5
     assert "excluded empty_bottle#" in capsys.readouterr().out
 
 
