@@ -21,7 +21,8 @@ def test_analyze_real_folders_side_by_side(oipp_real, nae_real, tmp_path):
     nae = [objects[o]["pds_mean"] for o in ("Bamboo", "Bottle", "Green")]
     assert max(nae) < min(lifting)
     # the authors' capture pads its frames, the NAE one does not
-    assert objects["ball"]["inserted_rate"] > 0.04 and max(objects[o]["inserted_rate"] for o in ("Bamboo", "Bottle")) < 0.005
+    assert objects["ball"]["inserted_rate"] > 0.04
+    assert max(objects[o]["inserted_rate"] for o in ("Bamboo", "Bottle", "Green")) < 0.005
     assert plot.stat().st_size > 10_000
 
 
