@@ -2,9 +2,11 @@
 
 ``oipp train --data DIR --format F --model NAME --config cpu|paper|PATH --out CKPT
 [--seen A,B] [--unseen C,D|all] [--resume] [--seed S] [--split-seed S] [--plane-height H]
-[--cache DIR]`` trains one model (see :mod:`oipp_learn.train`); the object split defaults to
+[--cache DIR] [--ekf-preset NAME]`` trains one model (see :mod:`oipp_learn.train`); the object split defaults to
 ``oipp_est.data.split.default_split_objects`` with split seed 0, the same split as
-``oipp evaluate``'s default.
+``oipp evaluate``'s default. The models train on the states of the default filter
+(``EKFConfig()``, the ``real`` preset, for every format) unless ``--ekf-preset`` names another
+preset; the checkpoint stores that filter and its predictor reads the states of it.
 
 ``--model A,B`` and ``--seed 0,1,2`` train every model with every seed (one run each, the
 training data prepared once per seed): ``--out`` then names each checkpoint with ``{model}``
@@ -62,6 +64,7 @@ def run_train(args: argparse.Namespace) -> int:
     """Entry point of ``oipp train``."""
     from oipp_ctrl.parallel import Pipeline
     from oipp_est.data.split import describe_split, make_split
+    from oipp_est.ekf import EKFConfig
     from oipp_learn.train import TrainConfig, default_observe, prepare_data
 
     models, seeds = args.model, args.seed
@@ -80,7 +83,7 @@ def run_train(args: argparse.Namespace) -> int:
     ds = result.dataset
     split = make_split(ds, names(args.seen), names(args.unseen), seed=args.split_seed)
     print(describe_split(ds, split, names(args.seen), names(args.unseen)))
-    observe, key = default_observe(args.format)
+    observe, key = default_observe(args.format, None if args.ekf_preset is None else EKFConfig.preset(args.ekf_preset))
     summaries: dict[tuple[str, int], dict] = {}
     with open_executor(args) as executor:
         alone = executor.kind == "inline"
@@ -122,5 +125,7 @@ def register(subparsers) -> None:
     p.add_argument("--split-seed", type=int, default=0, help="seed of the train/val/test split")
     p.add_argument("--plane-height", type=float, default=None, help="override the config's plane, m")
     p.add_argument("--cache", default=None, help="folder caching the EKF states of the training throws")
+    p.add_argument("--ekf-preset", default=None, choices=("real", "sim"),
+                   help="EKF preset whose states the models train on and read (default: the default filter, real)")
     add_parallel_flags(p, "the training runs")
     p.set_defaults(func=run_train)

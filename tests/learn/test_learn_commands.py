@@ -34,6 +34,27 @@ def test_train_and_tsne_commands(flights, tmp_path, capsys):
     assert png.stat().st_size > 0
 
 
+def test_train_with_another_filter_preset_stores_and_reads_it(flights, tmp_path):
+    from oipp_est.ekf import EKFConfig
+    from oipp_learn.checkpoint import filter_config_of
+    from oipp_learn.predictor import load_predictor
+
+    data = tmp_path / "data"
+    save_dataset(flights, data)
+    cfg = tmp_path / "tiny.toml"
+    cfg.write_text(TINY_TOML)
+    out = tmp_path / "dpe.pt"
+    assert main(["train", "--data", str(data), "--format", "oipp", "--model", "dpe", "--config", str(cfg),
+                 "--out", str(out), "--seen", "ball,box", "--unseen", "leaf", "--ekf-preset", "sim"]) == 0
+    _, _, payload = load_checkpoint(out, expect_model="dpe")
+    assert payload["data"]["ekf"].startswith("custom")
+    assert filter_config_of(payload, out) == EKFConfig.preset("sim") != EKFConfig()
+    assert load_predictor(str(out)).filter_config == EKFConfig.preset("sim")
+    with pytest.raises(SystemExit):
+        main(["train", "--data", str(data), "--format", "oipp", "--model", "dpe", "--out", str(tmp_path / "x.pt"),
+              "--ekf-preset", "fast"])
+
+
 def test_train_rejects_unknown_model(tmp_path):
     with pytest.raises(SystemExit):
         main(["train", "--data", str(tmp_path), "--format", "oipp", "--model", "gpt", "--out", str(tmp_path / "x")])
