@@ -89,17 +89,19 @@ def test_ticks_past_the_plane_exercise_the_impact_at_the_start(shipped, throws):
     assert any(started)
 
 
-@pytest.fixture(scope="module")
-def foreign(throws) -> Observation:
-    """The first 50 samples of a throw filtered with the simulator's preset, not the models' filter."""
+def foreign_to(learned, throws) -> Observation:
+    """The first 50 samples of a throw filtered with a preset that is not ``learned``'s filter
+    (the simulator's for a model of the default filter, the default for one of another)."""
     obs = throws[0]
-    return refilter([Observation(obs.t[:50], obs.p[:50], obs.states[:50])], EKFConfig.preset("sim"))[0]
+    other = EKFConfig.preset("sim") if learned.filter_config == EKFConfig() else EKFConfig()
+    return refilter([Observation(obs.t[:50], obs.p[:50], obs.states[:50])], other)[0]
 
 
 @pytest.mark.parametrize("name", SHIPPED)
-def test_foreign_filter_observation_is_filtered_again(name, shipped, foreign):
+def test_foreign_filter_observation_is_filtered_again(name, shipped, throws):
     learned = shipped[name]
     fast = fast_predictor(learned)
+    foreign = foreign_to(learned, throws)
     assert foreign.filter_config != learned.filter_config
     end = 45
     out = fast.predict(foreign, end, PLANE)
