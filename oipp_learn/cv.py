@@ -212,15 +212,17 @@ def cross_fit_error_models(points: np.ndarray, tti: np.ndarray, truth: np.ndarra
 
 
 def _from_own_fold(models: Mapping[int, ErrorModel], tti: np.ndarray, fold: np.ndarray, shape: tuple[int, ...],
-                   read) -> np.ndarray:
-    """``read(model, tti, rows)`` of each row's own fold's model, ``(Q, *shape)`` (NaN without a
-    model or where ``read`` gives None)."""
+                   read, residual: np.ndarray | None = None) -> np.ndarray:
+    """``read(model, tti, residual)`` of each row's own fold's model on that fold's rows,
+    ``(Q, *shape)`` (NaN without a model or where ``read`` gives None); ``residual`` (Q,) m, the
+    rows' forecast residuals, or None."""
     tti = np.asarray(tti, dtype=float)
     fold = np.asarray(fold)
+    res = None if residual is None else np.asarray(residual, dtype=float)
     out = np.full((tti.size, *shape), np.nan)
     for f, model in models.items():
         sel = fold == f
-        if sel.any() and (value := read(model, tti[sel], sel)) is not None:
+        if sel.any() and (value := read(model, tti[sel], None if res is None else res[sel])) is not None:
             out[sel] = value
     return out
 
@@ -229,10 +231,7 @@ def cross_fitted_covariance(models: Mapping[int, ErrorModel], tti: np.ndarray, f
                             residual: np.ndarray | None = None) -> np.ndarray:
     """Covariance ``(Q, 2, 2)`` of each row from its own fold's model (NaN without a model),
     scaled by the rows' forecast residuals where the model reads them."""
-    def read(model: ErrorModel, t: np.ndarray, rows: np.ndarray) -> np.ndarray:
-        return model.covariance(t, None if residual is None else np.asarray(residual)[rows])
-
-    return _from_own_fold(models, tti, fold, (2, 2), read)
+    return _from_own_fold(models, tti, fold, (2, 2), ErrorModel.covariance, residual)
 
 
 def cross_fitted_time_variance(models: Mapping[int, ErrorModel], tti: np.ndarray, fold: np.ndarray,
@@ -240,10 +239,7 @@ def cross_fitted_time_variance(models: Mapping[int, ErrorModel], tti: np.ndarray
     """Time-to-impact variance ``(Q,)`` s^2 of each row from its own fold's model (NaN without
     a model or one fitted without true times), scaled by the rows' forecast residuals where
     the model reads them."""
-    def read(model: ErrorModel, t: np.ndarray, rows: np.ndarray) -> np.ndarray | None:
-        return model.time_variance(t, None if residual is None else np.asarray(residual)[rows])
-
-    return _from_own_fold(models, tti, fold, (), read)
+    return _from_own_fold(models, tti, fold, (), ErrorModel.time_variance, residual)
 
 
 def best_per_k(ie: Mapping[str, Mapping[str, dict]]) -> dict:
