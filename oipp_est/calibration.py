@@ -10,10 +10,12 @@ forgotten), scaled so that its ``level`` ellipse holds that share of the bin's r
 because the residuals are no Gaussian: pooled over objects of different error scales they
 are a scale mixture, whose second moment gives a 95 % ellipse that holds less than 95 % (on
 the real recordings, left-out objects, EKF-physics at k 31-60: 0.89 with the second moment,
-0.93 matched). Given the true times to impact too, each bin also keeps the variance of the
-time-to-impact residual, matched the same way to its ``level`` interval. :class:`CalibratedPredictor`
-answers with the base predictor's points and times and the model's covariance and time
-variance at that time.
+0.93 matched). Given a label per row (its object), the matching is done *out of group*: each
+object's residuals are scored against the moment of the others, so that an ellipse is sized
+for an object the fit never saw. Given the true times to impact too, each bin also keeps the
+variance of the time-to-impact residual, matched the same way to its ``level`` interval.
+:class:`CalibratedPredictor` answers with the base predictor's points and times and the
+model's covariance and time variance at that time.
 
 Coverage of the level-``alpha`` ellipse is the share of queries whose squared Mahalanobis
 distance ``r^T Sigma^-1 r`` is at most the chi-square(2) quantile, which has the closed form
@@ -31,7 +33,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy.special import erfinv
 
-from oipp_est.forecast import FORECAST_LAG, FORECAST_START, query_residuals
+from oipp_est.forecast import FORECAST_LAG, FORECAST_START, answers_with_residuals, query_residuals
 from oipp_est.types import ImpactBatch, ImpactEstimate, Observation, Predictor, Query
 
 CHI2_95_2D: float = 5.991464547107979
@@ -276,16 +278,30 @@ def _rows_of_bin(idx: np.ndarray, n: int, b: int, min_count: int) -> np.ndarray:
     return rows
 
 
+def _out_of_group(rows: np.ndarray, groups: np.ndarray | None):
+    """``(scored, fit)`` row masks for out-of-group matching: each group among ``rows`` scored
+    against the other groups' rows; ``(rows, rows)`` alone without groups or with one group."""
+    present = () if groups is None else np.unique(groups[rows])
+    if len(present) < 2:
+        yield rows, rows
+        return
+    for g in present:
+        yield rows & (groups == g), rows & (groups != g)
+
+
 def _bin_covariances(res: np.ndarray, idx: np.ndarray, n: int, min_count: int, floor: float,
-                     level: float | None) -> np.ndarray:
-    """Per-bin second moments ``(n, 2, 2)`` of residuals ``res (R, 2)``, matched to ``level``, plus the floor."""
+                     level: float | None, groups: np.ndarray | None = None) -> np.ndarray:
+    """Per-bin second moments ``(n, 2, 2)`` of residuals ``res (R, 2)``, matched to ``level``
+    (out of group where ``groups (R,)`` labels the rows), plus the floor."""
     outer = res[:, :, None] * res[:, None, :]  # (R, 2, 2)
     cov = np.empty((n, 2, 2))
     for b in range(n):
         rows = _rows_of_bin(idx, n, b, min_count)
         moment = outer[rows].mean(axis=0)
         if level is not None:
-            d2 = mahalanobis2(np.zeros((int(rows.sum()), 2)), moment + floor * np.eye(2), res[rows])
+            d2 = np.concatenate([mahalanobis2(np.zeros((int(scored.sum()), 2)),
+                                              outer[fit].mean(axis=0) + floor * np.eye(2), res[scored])
+                                 for scored, fit in _out_of_group(rows, groups)])
             scale = float(np.nanquantile(d2, level)) if np.isfinite(d2).any() else math.nan
             if scale > 0:  # a degenerate bin (no spread, or no usable distance) keeps its moment
                 moment = moment * scale / chi2_quantile_2d(level)
@@ -302,7 +318,7 @@ def _mean_nll(res: np.ndarray, cov: np.ndarray) -> float:
 def fit_error_model(points, tti, truth, edges: Sequence[float] = TTI_EDGES, min_count: int = 10,
                     floor: float = 1e-6, level: float | None = MATCHED_LEVEL, truth_tti=None,
                     predicted_tti=None, residual=None, exponents: Sequence[float] = SCALE_EXPONENTS,
-                    lag: int = FORECAST_LAG, start: int = FORECAST_START) -> ErrorModel:
+                    lag: int = FORECAST_LAG, start: int = FORECAST_START, groups=None) -> ErrorModel:
     """Fit an :class:`ErrorModel` to held-out predictions.
 
     Parameters
@@ -341,6 +357,13 @@ def fit_error_model(points, tti, truth, edges: Sequence[float] = TTI_EDGES, min_
         rows is kept (0 among them: no scale when it fits best).
     lag, start : int
         Samples and earliest start of those forecast residuals (stored in the model).
+    groups : (Q,) array, optional
+        A label per row, e.g. its object's name. Each bin is then matched *out of group*: its
+        scale ``s`` is the ``level`` quantile of every group's distances under the moment of
+        the bin's rows of the *other* groups (time residuals the same way), so that the
+        ellipses are sized for a group that is not among the fit rows, as an unseen object is
+        not (a bin holding one group only is matched within it). The moment itself is still
+        that of all the bin's rows.
 
     Rows with a non-finite point, time or truth are ignored; ValueError when none is left.
     """
@@ -359,6 +382,12 @@ def fit_error_model(points, tti, truth, edges: Sequence[float] = TTI_EDGES, min_
     ok = np.isfinite(pts).all(axis=1) & np.isfinite(tru).all(axis=1) & np.isfinite(tt)
     if not ok.any():
         raise ValueError(f"fit_error_model: no finite row among {pts.shape[0]} (points, tti, truth)")
+    labels = None
+    if groups is not None:
+        labels = np.asarray(groups).reshape(-1)
+        if labels.size != pts.shape[0]:
+            raise ValueError(f"groups: {labels.size} labels for {pts.shape[0]} points")
+        labels = labels[ok]
     res = tru[ok] - pts[ok]
     idx = _bin_index(edges, tt[ok])
     n = len(edges) - 1
@@ -377,7 +406,7 @@ def fit_error_model(points, tti, truth, edges: Sequence[float] = TTI_EDGES, min_
 
     def point_fit(g: float) -> tuple[float, np.ndarray]:
         f = _scale_factor(e, g, median)
-        cov = _bin_covariances(res / np.sqrt(f)[:, None], idx, n, int(min_count), floor, level)
+        cov = _bin_covariances(res / np.sqrt(f)[:, None], idx, n, int(min_count), floor, level, labels)
         return _mean_nll(res, cov[idx] * f[:, None, None]), cov
 
     gamma, cov = _least(trials, point_fit)
@@ -395,7 +424,7 @@ def fit_error_model(points, tti, truth, edges: Sequence[float] = TTI_EDGES, min_
     if t_res is not None:
         def time_fit(g: float) -> tuple[float, np.ndarray]:
             f = _scale_factor(e, g, median)
-            var = _bin_variances(t_res / np.sqrt(f), idx, n, int(min_count), floor, level)
+            var = _bin_variances(t_res / np.sqrt(f), idx, n, int(min_count), floor, level, labels)
             v = var[idx] * f
             with np.errstate(invalid="ignore"):
                 nll = 0.5 * t_res ** 2 / v + 0.5 * np.log(2.0 * math.pi * v)
@@ -417,17 +446,23 @@ def _least(exponents: Sequence[float], fit) -> tuple[float, np.ndarray]:
 
 
 def _bin_variances(t_res: np.ndarray, idx: np.ndarray, n: int, min_count: int, floor: float,
-                   level: float | None) -> np.ndarray:
+                   level: float | None, groups: np.ndarray | None = None) -> np.ndarray:
     """Per-bin second moments ``(n,)`` of time residuals (rows of a bin without a finite one
-    use all of them), matched to ``level`` with the chi-square(1) quantile, plus the floor."""
+    use all of them), matched to ``level`` with the chi-square(1) quantile (out of group where
+    ``groups`` labels the rows), plus the floor."""
+    finite = np.isfinite(t_res)
     out = np.empty(n)
     for b in range(n):
-        rows = _rows_of_bin(idx, n, b, min_count)
-        r = t_res[rows][np.isfinite(t_res[rows])]
-        r = r if r.size else t_res[np.isfinite(t_res)]  # no true time in the bin: all of them
-        var = float(np.mean(r * r))
+        rows = _rows_of_bin(idx, n, b, min_count) & finite
+        rows = rows if rows.any() else finite  # no true time in the bin: all of them
+        var = float(np.mean(t_res[rows] ** 2))
         if level is not None and var > 0:
-            var *= float(np.quantile(r * r / var, level)) / chi2_quantile_1d(level)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                z = np.concatenate([t_res[scored] ** 2 / np.mean(t_res[fit] ** 2)
+                                    for scored, fit in _out_of_group(rows, groups)])
+            scale = float(np.nanquantile(z, level)) if np.isfinite(z).any() else math.nan
+            if math.isfinite(scale) and scale > 0:  # a degenerate bin keeps its moment
+                var *= scale / chi2_quantile_1d(level)
         out[b] = var + floor
     return out
 
@@ -535,9 +570,12 @@ class CalibratedPredictor:
 
     def predict_many(self, queries: Sequence[Query], plane_height: float) -> ImpactBatch:
         """The base's points and times, the model's covariance and time variance at each time."""
-        batch = self.base.predict_many(queries, plane_height)
+        if self.model.scaled:
+            batch, residual = answers_with_residuals(self.base, queries, plane_height, self.ekf,
+                                                     self.model.scale_lag, self.model.scale_start)
+        else:
+            batch, residual = self.base.predict_many(queries, plane_height), None
         tti = np.asarray(batch.time_to_impact, dtype=float)
-        residual = self._residuals(queries)
         return ImpactBatch(batch.points, tti, self.model.covariance(tti, residual).reshape(-1, 2, 2),
                            self.model.time_variance(tti, residual))
 

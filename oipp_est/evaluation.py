@@ -13,12 +13,13 @@ paired Wilcoxon signed-rank test (``scipy.stats.wilcoxon``) on the same queries.
 Coverage: given calibration queries (:func:`validation_queries`: the seen objects' validation
 throws, queried exactly like the test throws), each predictor gets an
 :class:`oipp_est.calibration.ErrorModel` fitted on its own validation predictions (scaled by
-the queries' forecast residuals, :mod:`oipp_est.forecast`, where that fits them better), and the
-share of test queries inside the 95 % ellipse of that covariance is reported per group and
-per band of k (:data:`K_BANDS`); where the predictor gives a covariance of its own, that
-one's coverage too. The time to impact's 95 % interval is scored the same way, from the error
-model's time variance (fitted on the validation queries' true times) and from the
-predictor's own where it gives one.
+the queries' forecast residuals, :mod:`oipp_est.forecast`, where that fits them better; matched
+within the validation objects for queries of those objects, out of object for queries of
+others, :func:`calibrate`), and the share of test queries inside the 95 % ellipse of that
+covariance is reported per group and per band of k (:data:`K_BANDS`); where the predictor
+gives a covariance of its own, that one's coverage too. The time to impact's 95 % interval
+is scored the same way, from the error model's time variance (fitted on the validation
+queries' true times) and from the predictor's own where it gives one.
 """
 
 from __future__ import annotations
@@ -207,34 +208,34 @@ def band_tti_coverage(tti: np.ndarray, var: np.ndarray, truth_tti: np.ndarray, k
                      lambda sel: np.sqrt(var[sel]))
 
 
-def coverage_summary(batch: ImpactBatch, qs: QuerySet, model: ErrorModel | None, level: float = 0.95,
-                     residual: np.ndarray | None = None) -> dict:
+def coverage_summary(batch: ImpactBatch, qs: QuerySet, cov: np.ndarray | None = None,
+                     tti_var: np.ndarray | None = None, level: float = 0.95) -> dict:
     """Coverage entries of one predictor on ``qs`` per group and band of k.
 
-    Returns ``{"coverage", "sigma"}`` (the model's covariance at the batch's own times to
-    impact and, for a model that reads them, the queries' forecast residuals ``residual``;
-    only with a model) and ``{"coverage_native", "sigma_native"}`` (only where the batch has a
-    covariance), each ``{group: {band: value}}``.
+    Returns ``{"coverage", "sigma"}`` of the calibrated covariance ``cov (Q, 2, 2)`` m^2 (only
+    with one), ``{"tti_coverage", "tti_sigma"}`` of the calibrated time variance ``tti_var (Q,)``
+    s^2 (only with one and true times), and the same with ``_native`` for the batch's own
+    covariance and time variance where it has them, each ``{group: {band: value}}``.
     """
     out: dict = {}
     groups = list(dict.fromkeys(qs.group.tolist()))
     points = np.asarray(batch.points, dtype=float)
     covs = {}
-    if model is not None:
-        covs[""] = model.covariance(np.asarray(batch.time_to_impact, dtype=float), residual).reshape(-1, 2, 2)
+    if cov is not None:
+        covs[""] = np.asarray(cov, dtype=float).reshape(-1, 2, 2)
     if batch.cov is not None:
         covs["_native"] = np.asarray(batch.cov, dtype=float).reshape(-1, 2, 2)
-    for suffix, cov in covs.items():
+    for suffix, c in covs.items():
         cov_g, sig_g = {}, {}
         for g in groups:
-            cov_g[g], sig_g[g] = band_coverage(points, cov, qs.truth, qs.k, qs.group == g, level)
+            cov_g[g], sig_g[g] = band_coverage(points, c, qs.truth, qs.k, qs.group == g, level)
         out["coverage" + suffix], out["sigma" + suffix] = cov_g, sig_g
     if qs.truth_tti is None:
         return out
     tti = np.asarray(batch.time_to_impact, dtype=float)
     variances = {}
-    if model is not None and model.tti_var is not None:
-        variances[""] = model.time_variance(tti, residual)
+    if tti_var is not None:
+        variances[""] = np.asarray(tti_var, dtype=float)
     if batch.tti_var is not None:
         variances["_native"] = np.asarray(batch.tti_var, dtype=float)
     for suffix, var in variances.items():
@@ -243,6 +244,36 @@ def coverage_summary(batch: ImpactBatch, qs: QuerySet, model: ErrorModel | None,
             cov_g[g], sd_g[g] = band_tti_coverage(tti, var, qs.truth_tti, qs.k, qs.group == g, level)
         out["tti_coverage" + suffix], out["tti_sigma" + suffix] = cov_g, sd_g
     return out
+
+
+def calibrate(answers: ImpactBatch, calibration: QuerySet, residual: np.ndarray | None = None
+              ) -> tuple[ErrorModel, ErrorModel]:
+    """Two error models of one predictor's ``answers`` to the ``calibration`` queries: matched
+    within the calibration's objects (for queries of those objects) and out of object (for
+    queries of any other object; :func:`oipp_est.calibration.fit_error_model` ``groups``).
+    ``residual`` (Q,) m: the calibration queries' forecast residuals. ValueError without a
+    finite answer."""
+    fit = dict(truth_tti=calibration.truth_tti, residual=residual)
+    return (fit_error_model(answers.points, answers.time_to_impact, calibration.truth, **fit),
+            fit_error_model(answers.points, answers.time_to_impact, calibration.truth, groups=calibration.obj, **fit))
+
+
+def calibrated_uncertainty(models: tuple[ErrorModel, ErrorModel], batch: ImpactBatch, qs: QuerySet,
+                           fit_objects, residual: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+    """Covariance ``(Q, 2, 2)`` and time variance ``(Q,)`` (None without true times in the
+    fit) of ``batch`` from :func:`calibrate`'s models: the within-object one for the queries
+    of ``fit_objects``, the out-of-object one for the others."""
+    tti = np.asarray(batch.time_to_impact, dtype=float)
+    foreign = ~np.isin(qs.obj, np.asarray(list(fit_objects), dtype=str))
+    res = np.full(tti.shape, np.nan) if residual is None else np.asarray(residual, dtype=float)
+    cov = np.empty((tti.size, 2, 2))
+    var = None if models[0].tti_var is None else np.empty(tti.size)
+    for model, rows in zip(models, (~foreign, foreign), strict=True):
+        if rows.any():
+            cov[rows] = model.covariance(tti[rows], res[rows])
+            if var is not None:
+                var[rows] = model.time_variance(tti[rows], res[rows])
+    return cov, var
 
 
 def _mean_by_k(err: np.ndarray, k: np.ndarray, mask: np.ndarray, ks: Sequence[int]) -> dict[str, float]:
@@ -376,9 +407,11 @@ def evaluate(predictors: Mapping[str, Predictor], groups: Mapping[str, Sequence[
     """Build the queries, run every predictor once over all of them, summarise.
 
     With ``calibration`` (e.g. :func:`validation_queries`) every predictor also answers those
-    queries, an :class:`~oipp_est.calibration.ErrorModel` is fitted on its answers and
+    queries, two :class:`~oipp_est.calibration.ErrorModel` are fitted on its answers
+    (:func:`calibrate`: for the calibration's objects and for any other) and
     ``result["predictors"][name]`` gets ``"coverage"`` and ``"sigma"`` per group and band of k
-    (:func:`coverage_summary`), ``"error_model"`` (its ``as_dict``) and, where the predictor
+    (:func:`coverage_summary`), ``"error_model"`` and ``"error_model_unseen"`` (their
+    ``as_dict``) and, where the predictor
     gives a covariance, ``"coverage_native"`` and ``"sigma_native"``. Without calibration
     queries only the native entries appear.
 
@@ -399,18 +432,17 @@ def evaluate(predictors: Mapping[str, Predictor], groups: Mapping[str, Sequence[
     if "calibration" in answers:
         residual, cal_residual = query_residuals(qs.queries, ekf), query_residuals(calibration.queries, ekf)
     for name, batch in batches.items():
-        model = None
-        if "calibration" in answers:
-            vb = answers["calibration"][name]
-            try:
-                model = fit_error_model(vb.points, vb.time_to_impact, calibration.truth,
-                                        truth_tti=calibration.truth_tti, residual=cal_residual)
-            except ValueError:  # no finite validation answer: nothing to calibrate with
-                model = None
         entry = res["predictors"][name]
-        entry.update(coverage_summary(batch, qs, model, config.level, residual))
-        if model is not None:
-            entry["error_model"] = model.as_dict()
+        cov = var = None
+        if "calibration" in answers:
+            try:
+                models = calibrate(answers["calibration"][name], calibration, cal_residual)
+            except ValueError:  # no finite validation answer: nothing to calibrate with
+                models = None
+            if models is not None:
+                cov, var = calibrated_uncertainty(models, batch, qs, calibration.obj, residual)
+                entry["error_model"], entry["error_model_unseen"] = (m.as_dict() for m in models)
+        entry.update(coverage_summary(batch, qs, cov, var, config.level))
     res["coverage_level"] = config.level
     res["calibration_queries"] = 0 if calibration is None else len(calibration.queries)
     return res

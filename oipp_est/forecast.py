@@ -86,25 +86,57 @@ def _check(lag: int, start: int) -> tuple[int, int]:
     return int(lag), int(start)
 
 
+def forecast_starts(queries: Sequence[Query], lag: int = FORECAST_LAG,
+                    start: int = FORECAST_START) -> tuple[list[int], list[Query]]:
+    """The rows of ``queries`` whose residual is defined (``end - lag >= start``) and, per such
+    row, the query ending at its forecast start ``(obs, end - lag)``."""
+    lag, start = _check(lag, start)
+    rows = [i for i, (_obs, end) in enumerate(queries) if end - lag >= start]
+    return rows, [(queries[i][0], queries[i][1] - lag) for i in rows]
+
+
+def residuals_from_states(queries: Sequence[Query], rows: Sequence[int], x0: np.ndarray,
+                          lag: int = FORECAST_LAG) -> np.ndarray:
+    """Forecast residual (m) of every query, from the augmented posteriors ``x0 (len(rows), 10)``
+    at the forecast starts of ``rows`` (:func:`forecast_starts`); NaN for the other rows."""
+    out = np.full(len(queries), np.nan)
+    if not len(rows):
+        return out
+    span = np.arange(int(lag) + 1)
+    starts = [(queries[i][0], queries[i][1] - int(lag)) for i in rows]
+    t = np.stack([np.asarray(obs.t, dtype=float)[s + span] for obs, s in starts])
+    z = np.stack([np.asarray(obs.p, dtype=float)[s + 1 + span[:-1]] for obs, s in starts])
+    out[list(rows)] = forecast_residuals(x0, t, z)
+    return out
+
+
 def query_residuals(queries: Sequence[Query], ekf: EKFConfig | None = None, lag: int = FORECAST_LAG,
                     start: int = FORECAST_START) -> np.ndarray:
     """Forecast residual (m) of every query ``(obs, end)``: the causal filter's posterior at
     ``end - lag`` (``ekf``, default ``EKFConfig()``) forecast over samples ``end - lag + 1 ..
-    end``; NaN where ``end - lag < start``. The filter runs once per distinct observation."""
+    end``; NaN where ``end - lag < start``. The filter runs once per distinct observation
+    (:meth:`oipp_est.baselines.physics.PhysicsPredictor.predict_with_residuals` shares that run
+    with the physics rollout's)."""
     from oipp_est.baselines.physics import PhysicsConfig, PhysicsPredictor
 
-    lag, start = _check(lag, start)
-    out = np.full(len(queries), np.nan)
-    rows = [i for i, (_obs, end) in enumerate(queries) if end - lag >= start]
+    rows, starts = forecast_starts(queries, lag, start)
     if not rows:
-        return out
-    starts = [(queries[i][0], queries[i][1] - lag) for i in rows]
+        return np.full(len(queries), np.nan)
     x0, _ = PhysicsPredictor(PhysicsConfig(ekf=ekf or EKFConfig())).filtered_states(starts)
-    span = np.arange(lag + 1)
-    t = np.stack([np.asarray(obs.t, dtype=float)[s + span] for obs, s in starts])
-    z = np.stack([np.asarray(obs.p, dtype=float)[s + 1 + span[:-1]] for obs, s in starts])
-    out[rows] = forecast_residuals(x0, t, z)
-    return out
+    return residuals_from_states(queries, rows, x0, lag)
+
+
+def answers_with_residuals(predictor, queries: Sequence[Query], plane_height: float, ekf: EKFConfig | None = None,
+                           lag: int = FORECAST_LAG, start: int = FORECAST_START):
+    """``predictor.predict_many(queries, plane_height)`` and :func:`query_residuals` of the
+    queries under ``ekf`` (default ``EKFConfig()``), as ``(batch, residual (Q,) m)``. A
+    predictor that runs that very filter itself (a ``predict_with_residuals`` method and
+    ``config.ekf == ekf``, as EKF-physics) gives both from one filter run."""
+    ekf = ekf or EKFConfig()
+    shared = getattr(predictor, "predict_with_residuals", None)
+    if shared is not None and getattr(getattr(predictor, "config", None), "ekf", None) == ekf:
+        return shared(queries, plane_height, lag, start)
+    return predictor.predict_many(queries, plane_height), query_residuals(queries, ekf, lag, start)
 
 
 class ForecastResidualOnline:

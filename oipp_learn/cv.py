@@ -190,10 +190,12 @@ def ie_by_k(err: np.ndarray, k: np.ndarray, ks: Sequence[int], mask: np.ndarray 
 def cross_fit_error_models(points: np.ndarray, tti: np.ndarray, truth: np.ndarray, fold: np.ndarray,
                            edges: Sequence[float] = TTI_EDGES, min_count: int = 10,
                            truth_tti: np.ndarray | None = None,
-                           residual: np.ndarray | None = None) -> dict[int, ErrorModel]:
+                           residual: np.ndarray | None = None,
+                           groups: np.ndarray | None = None) -> dict[int, ErrorModel]:
     """One :class:`ErrorModel` per fold, each fitted on the rows of the *other* folds only (with
-    their true times to impact, when given, for the time variance, and their forecast
-    residuals, when given, for the covariance's per-throw scale).
+    their true times to impact, when given, for the time variance, their forecast residuals,
+    when given, for the covariance's per-throw scale, and their labels ``groups (Q,)``, e.g.
+    the objects, when given, for out-of-group matching).
 
     A fold whose other folds have no finite row gets no model (missing key).
     """
@@ -203,9 +205,10 @@ def cross_fit_error_models(points: np.ndarray, tti: np.ndarray, truth: np.ndarra
         other = fold != f
         true_t = None if truth_tti is None else np.asarray(truth_tti)[other]
         res = None if residual is None else np.asarray(residual)[other]
+        labels = None if groups is None else np.asarray(groups)[other]
         try:
             models[int(f)] = fit_error_model(points[other], tti[other], truth[other], edges, min_count,
-                                             truth_tti=true_t, residual=res)
+                                             truth_tti=true_t, residual=res, groups=labels)
         except ValueError:
             continue
     return models

@@ -42,7 +42,7 @@ import numpy as np
 from oipp_est.baselines.physics import PhysicsConfig, PhysicsPredictor
 from oipp_est.calibration import ErrorModel, fit_error_model
 from oipp_est.ekf import EKFConfig
-from oipp_est.forecast import ForecastResidualOnline, query_residuals
+from oipp_est.forecast import ForecastResidualOnline, answers_with_residuals
 from oipp_est.impact import trajectory_impact
 from oipp_est.types import CheckpointError, ImpactBatch, ImpactEstimate, Observation, Query, Split, Trajectory
 
@@ -148,7 +148,7 @@ class FusionTable:
 
 def fit_table(net: ImpactBatch, phys: ImpactBatch, truth: np.ndarray, truth_tti: np.ndarray,
               edges: Sequence[float] = FUSION_EDGES, min_count: int = MIN_BIN,
-              residual: np.ndarray | None = None) -> FusionTable:
+              residual: np.ndarray | None = None, groups: np.ndarray | None = None) -> FusionTable:
     """Fit the blend on queries answered by both members.
 
     Parameters
@@ -163,6 +163,9 @@ def fit_table(net: ImpactBatch, phys: ImpactBatch, truth: np.ndarray, truth_tti:
         The queries' forecast residuals, m (:func:`oipp_est.forecast.query_residuals`): the
         error model then scales its covariance and time variance by them (fitted exponents,
         possibly 0).
+    groups : (Q,) str, optional
+        The queries' objects: the error model is then matched out of object
+        (:func:`oipp_est.calibration.fit_error_model`).
     """
     truth = np.asarray(truth, dtype=float)[:, :2]
     ok = (np.all(np.isfinite(net.points[:, :2]), axis=1) & np.all(np.isfinite(phys.points[:, :2]), axis=1)
@@ -185,7 +188,8 @@ def fit_table(net: ImpactBatch, phys: ImpactBatch, truth: np.ndarray, truth_tti:
     fused = w_pt[:, None] * net.points[ok, :2] + (1 - w_pt[:, None]) * phys.points[ok, :2]
     fused_tti = w_t * net.time_to_impact[ok] + (1 - w_t) * phys.time_to_impact[ok]
     error = fit_error_model(fused, tau, truth[ok], edges=edges, truth_tti=truth_tti[ok], predicted_tti=fused_tti,
-                            residual=None if residual is None else np.asarray(residual, dtype=float)[ok])
+                            residual=None if residual is None else np.asarray(residual, dtype=float)[ok],
+                            groups=None if groups is None else np.asarray(groups)[ok])
     return replace(table, error=error)
 
 
@@ -243,11 +247,12 @@ class FusionPredictor:
         """Blended estimates of all queries, with their calibrated covariance."""
         if len(queries) == 0:
             return ImpactBatch(np.zeros((0, 3)), np.zeros(0), np.zeros((0, 2, 2)))
-        net, phys = self.members(queries, plane_height)
         error = self.table.error
-        residual = (query_residuals(queries, self.filter_config, error.scale_lag, error.scale_start)
-                    if error.scaled else None)
-        return combine(net, phys, self.table, plane_height, residual)
+        if not error.scaled:
+            return combine(*self.members(queries, plane_height), self.table, plane_height)
+        phys, residual = answers_with_residuals(self.physics, queries, plane_height, self.filter_config,
+                                                error.scale_lag, error.scale_start)
+        return combine(self.net.predict_many(queries, plane_height), phys, self.table, plane_height, residual)
 
     def predict(self, obs: Observation, end: int, plane_height: float) -> ImpactEstimate:
         """One blended estimate."""

@@ -456,7 +456,7 @@ def train_fusion(data: PreparedData, cfg: TrainConfig, out: str | Path, seed: in
 
     physics = PhysicsPredictor(PhysicsConfig(ekf=data.filter_config or EKFConfig()))
     groups = inner_groups(data.split.seen, cfg.fusion_groups, seed)
-    nets, lates, truths, ttis, residuals, inner = [], [], [], [], [], []
+    nets, lates, truths, ttis, residuals, objects, inner = [], [], [], [], [], [], []
     for g, held in enumerate(groups):
         part = prepare_data(data.dataset, inner_split(data.split, held), cfg, seed, data.observe, data.observe_key,
                             data.cache_dir, data.filter_config)
@@ -473,10 +473,11 @@ def train_fusion(data: PreparedData, cfg: TrainConfig, out: str | Path, seed: in
         truths.append(truth)
         ttis.append(tti)
         residuals.append(query_residuals(queries, data.filter_config))
+        objects.extend(o.object_name for o, _ in queries)
     net_all, late_all = (ImpactBatch(np.concatenate([b.points for b in batch]),
                                      np.concatenate([b.time_to_impact for b in batch])) for batch in (nets, lates))
     table = fit_table(net_all, late_all, np.concatenate(truths), np.concatenate(ttis),
-                      residual=np.concatenate(residuals))
+                      residual=np.concatenate(residuals), groups=np.array(objects))
     net, payload = member(data, cfg.fusion_net, "net.pt")
     late_payload = None
     if learned_late:

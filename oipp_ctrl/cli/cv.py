@@ -428,7 +428,8 @@ def _run(args: argparse.Namespace, executor) -> int:
         tti = np.concatenate(preds[name]["tti"])
         cov_native = np.concatenate(preds[name]["cov"])
         err = np.concatenate(preds[name]["err"])
-        models = cv.cross_fit_error_models(pts, tti, truth, fold, truth_tti=truth_tti, residual=residual)
+        models = cv.cross_fit_error_models(pts, tti, truth, fold, truth_tti=truth_tti, residual=residual,
+                                           groups=obj)
         error_models[name] = models
         cov_cf = cv.cross_fitted_covariance(models, tti, fold, residual)
         var_cf = cv.cross_fitted_time_variance(models, tti, fold, residual)

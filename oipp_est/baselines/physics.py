@@ -39,6 +39,7 @@ from oipp_est import dynamics as dyn
 from oipp_est.baselines.newton import parabola_impact
 from oipp_est.ekf import EKFConfig, process_noise
 from oipp_est.ekf_batch import run_filter_batch
+from oipp_est.forecast import FORECAST_LAG, FORECAST_START, forecast_starts, residuals_from_states
 from oipp_est.types import DT, GRAVITY, ImpactBatch, ImpactEstimate, Observation, Query
 
 
@@ -369,6 +370,15 @@ def impact_covariance(roll: _SingleRollout, path: np.ndarray, P: np.ndarray) -> 
     return cov
 
 
+def _checked(queries: Sequence[Query]) -> list[Query]:
+    """The queries as a list; IndexError naming the first whose end lies outside its observation."""
+    queries = list(queries)
+    for obs, end in queries:
+        if not 0 <= end < obs.t.size:
+            raise IndexError(f"query end {end} outside the observation of {obs.t.size} samples")
+    return queries
+
+
 class PhysicsPredictor:
     """EKF-physics predictor (see the module docstring).
 
@@ -408,13 +418,23 @@ class PhysicsPredictor:
 
     def predict_many(self, queries: Sequence[Query], plane_height: float) -> ImpactBatch:
         """Impact estimates of many queries, with time to impact and covariance."""
-        queries = list(queries)
-        for obs, end in queries:
-            if not 0 <= end < obs.t.size:
-                raise IndexError(f"query end {end} outside the observation of {obs.t.size} samples")
-        x, P = self.filtered_states(queries)
+        queries = _checked(queries)
+        return self._rollout(*self.filtered_states(queries), plane_height)
+
+    def predict_with_residuals(self, queries: Sequence[Query], plane_height: float, lag: int = FORECAST_LAG,
+                               start: int = FORECAST_START) -> tuple[ImpactBatch, np.ndarray]:
+        """:meth:`predict_many` and :func:`oipp_est.forecast.query_residuals` of this filter,
+        ``(batch, residual (Q,) m)``, from one filter run per observation (the posteriors at
+        each query's end and at its forecast start come from the same run)."""
+        queries = _checked(queries)
+        rows, starts = forecast_starts(queries, lag, start)
+        x, P = self.filtered_states(queries + starts)
+        n = len(queries)
+        return self._rollout(x[:n], P[:n], plane_height), residuals_from_states(queries, rows, x[n:], lag)
+
+    def _rollout(self, x: np.ndarray, P: np.ndarray, plane_height: float) -> ImpactBatch:
         parts = []
-        for lo in range(0, len(queries), self.config.chunk):
+        for lo in range(0, len(x), self.config.chunk):
             sl = slice(lo, lo + self.config.chunk)
             parts.append(rollout_to_plane(x[sl], P[sl], plane_height, self.config))
         if not parts:

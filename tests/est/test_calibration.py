@@ -138,6 +138,45 @@ def test_matched_ellipses_cover_their_level_of_a_scale_mixture(rng):
         fit_error_model(zeros, tti, res, level=1.0)
 
 
+def test_out_of_object_matching_sizes_the_ellipse_for_a_new_object(rng):
+    """Eight objects whose error scales are drawn at random: matched on its own rows, the
+    ellipse covers fewer than 95 % of the errors of new objects from the same population (the
+    few objects fitted miss the scales' tail); matched out of object, about 95 % on average."""
+    edges = (0.0, float("inf"))
+    within, foreign, t_within, t_foreign = [], [], [], []
+    for _ in range(150):
+        scale = np.repeat(np.exp(rng.normal(0.0, 0.8, 8)), 100)
+        res = rng.normal(0.0, 1.0, (scale.size, 3)) * scale[:, None]
+        objects = np.repeat([f"object{i}" for i in range(8)], 100)
+        tti, zeros = np.full(scale.size, 0.5), np.zeros((scale.size, 2))
+        fit = dict(truth_tti=tti + 0.1 * res[:, 2])
+        plain = fit_error_model(zeros, tti, res[:, :2], edges, **fit)
+        grouped = fit_error_model(zeros, tti, res[:, :2], edges, groups=objects, **fit)
+        assert grouped.counts == plain.counts
+        new = rng.normal(0.0, 1.0, (2000, 3)) * np.exp(rng.normal(0.0, 0.8, 2000))[:, None]
+        t_new = np.full(2000, 0.5)
+        for model, point_cov, time_cov in ((plain, within, t_within), (grouped, foreign, t_foreign)):
+            point_cov.append(coverage(np.zeros((2000, 2)), model.covariance(t_new), new[:, :2]))
+            time_cov.append(interval_coverage(t_new, model.time_variance(t_new), t_new + 0.1 * new[:, 2]))
+    assert np.mean(within) < 0.935 and np.mean(t_within) < 0.94
+    assert abs(np.mean(foreign) - 0.95) < 0.015 and abs(np.mean(t_foreign) - 0.95) < 0.015
+
+
+def test_out_of_object_matching_needs_two_objects_and_one_label_per_row(rng):
+    res = rng.normal(0.0, 1.0, (400, 2)) * np.repeat([0.1, 1.0], 200)[:, None]
+    tti, zeros = rng.uniform(0.0, 1.0, 400), np.zeros((400, 2))
+    plain = fit_error_model(zeros, tti, res)
+    assert fit_error_model(zeros, tti, res, groups=np.full(400, "ball")) == plain
+    two = np.repeat(["ball", "carpet"], 200)
+    grouped = fit_error_model(zeros, tti, res, groups=two)
+    order = rng.permutation(400)
+    shuffled = fit_error_model(zeros[order], tti[order], res[order], groups=two[order])
+    np.testing.assert_allclose(shuffled.cov, grouped.cov, rtol=1e-12)  # the rows' order does not matter
+    assert not np.allclose(grouped.cov, plain.cov)
+    with pytest.raises(ValueError, match="groups: 3 labels for 400 points"):
+        fit_error_model(zeros, tti, res, groups=["a", "b", "c"])
+
+
 def test_fit_ignores_non_finite_rows_and_needs_one(rng):
     points, truth = _gaussian(rng, 50, TRUE_COV)
     tti = rng.uniform(0, 1, 50)

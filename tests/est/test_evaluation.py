@@ -128,23 +128,34 @@ def test_evaluate_reports_coverage_per_group_and_band(rng):
 
 def test_evaluate_coverage_is_the_share_inside_the_ellipse(rng):
     from oipp_est.calibration import coverage, fit_error_model, interval_coverage
+    from oipp_est.forecast import query_residuals
 
-    ds = _dataset(rng, n=6)
+    ds = _dataset(rng, objects=(("heavy", 0.02), ("light", 0.4), ("medium", 0.1)), n=6)
     cfg = EvalConfig(plane_height=PLANE, ks=(60, 30, 10))
-    groups = {"unseen": list(ds)[:8]}
-    calib = build_queries({"val": list(ds)[8:]}, cfg)
+    throws = list(ds)
+    groups = {"unseen": throws[3:6] + throws[9:12] + throws[12:]}
+    calib = build_queries({"val": throws[:3] + throws[6:9]}, cfg)
     pred = make_predictor("newton")
     res = evaluate({"newton": pred}, groups, cfg, calibration=calib)
     vb = pred.predict_many(calib.queries, PLANE)
-    model = fit_error_model(vb.points, vb.time_to_impact, calib.truth)
+    fit = dict(truth_tti=calib.truth_tti, residual=query_residuals(calib.queries))
+    within = fit_error_model(vb.points, vb.time_to_impact, calib.truth, **fit)
+    foreign = fit_error_model(vb.points, vb.time_to_impact, calib.truth, groups=calib.obj, **fit)
+    assert not np.allclose(within.cov, foreign.cov)
+    assert res["predictors"]["newton"]["error_model_unseen"] == foreign.as_dict()
     qs = build_queries(groups, cfg)
     tb = pred.predict_many(qs.queries, PLANE)
+    e = query_residuals(qs.queries)
+    # queries of the calibration's objects get the within-object model, the medium ones the other
+    new = (qs.obj == "medium")[:, None, None]
+    cov = np.where(new, foreign.covariance(tb.time_to_impact, e), within.covariance(tb.time_to_impact, e))
+    tti = tb.time_to_impact
+    var = np.where(new[:, 0, 0], foreign.time_variance(tti, e), within.time_variance(tti, e))
     sel = (qs.k >= 11) & (qs.k <= 30)
-    expect = coverage(tb.points[sel], model.covariance(tb.time_to_impact[sel]), qs.truth[sel])
+    expect = coverage(tb.points[sel], cov[sel], qs.truth[sel])
     assert res["predictors"]["newton"]["coverage"]["unseen"]["11-30"] == pytest.approx(expect)
-    # the time to impact's interval, from the model's variance fitted on the validation throws' true times
-    timed = fit_error_model(vb.points, vb.time_to_impact, calib.truth, truth_tti=calib.truth_tti)
-    expect = interval_coverage(tb.time_to_impact[sel], timed.time_variance(tb.time_to_impact[sel]), qs.truth_tti[sel])
+    # the time to impact's interval, from the models' variances fitted on the validation throws' true times
+    expect = interval_coverage(tb.time_to_impact[sel], var[sel], qs.truth_tti[sel])
     assert res["predictors"]["newton"]["tti_coverage"]["unseen"]["11-30"] == pytest.approx(expect)
     assert "tti_coverage_native" not in res["predictors"]["newton"]
     # the impact lies between the k-1 th and the k th sample after the query's last one

@@ -108,3 +108,34 @@ def test_online_residual_equals_the_offline_one():
     assert online.residual() > 0.5 / FORECAST_LAG ** 0.5 - 0.02 > offline[-1]
     online.reset()
     assert np.isnan(online.residual())
+
+
+def test_physics_shares_one_filter_run_with_the_residuals(monkeypatch):
+    import oipp_est.baselines.physics as physics
+    from oipp_est.calibration import CalibratedPredictor, ErrorModel
+    from oipp_est.forecast import answers_with_residuals
+
+    obs = observe_many(flights(), EKFConfig())
+    queries = [(o, end) for o in obs for end in (5, 20, 45, 69)]
+    pred = PhysicsPredictor()
+    alone, residual = pred.predict_many(queries, 0.5), query_residuals(queries)
+    runs = []
+    real = physics.run_filter_batch
+    monkeypatch.setattr(physics, "run_filter_batch", lambda t, p, ekf: runs.append(len(t)) or real(t, p, ekf))
+    batch, shared = pred.predict_with_residuals(queries, 0.5)
+    assert runs == [3]  # one run of each of the three throws, for the rollout and the forecasts
+    np.testing.assert_array_equal(batch.points, alone.points)
+    np.testing.assert_array_equal(batch.cov, alone.cov)
+    np.testing.assert_array_equal(shared, residual)
+    # another filter than the predictor's: two runs, the residuals of that filter
+    runs.clear()
+    other = EKFConfig.preset("sim")
+    _, foreign = answers_with_residuals(pred, queries, 0.5, other)
+    assert len(runs) == 2
+    np.testing.assert_array_equal(foreign, query_residuals(queries, other))
+    # a calibrated EKF-physics reads its residuals from the same run
+    runs.clear()
+    model = ErrorModel((0.0, float("inf")), np.eye(2)[None] * 1e-2, (10,), scale_exponent=1.0, scale_reference=0.02)
+    out = CalibratedPredictor(pred, model).predict_many(queries, 0.5)
+    assert runs == [3]
+    np.testing.assert_array_equal(out.cov, model.covariance(alone.time_to_impact, residual))

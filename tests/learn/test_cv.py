@@ -225,7 +225,7 @@ def test_cv_coverage_is_cross_fitted(cv_run):
     for f in range(3):
         other = fold != f
         model = fit_error_model(pts[other], tti[other], truth[other], truth_tti=z["truth_tti"][other],
-                                residual=residual[other])
+                                residual=residual[other], groups=z["obj"][other])
         np.testing.assert_allclose(z["dpe__cov_cv"][fold == f], model.covariance(tti[fold == f], residual[fold == f]))
         np.testing.assert_allclose(z["dpe__tti_var_cv"][fold == f], model.time_variance(tti[fold == f],
                                                                                         residual[fold == f]))

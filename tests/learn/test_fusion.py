@@ -121,14 +121,40 @@ def test_inner_groups_and_split_hold_objects_out():
         inner_groups(("a",), 2, seed=0)
 
 
-def test_train_load_and_online(flights, tmp_path):
+def test_the_error_model_is_matched_out_of_object():
+    """Labelled with their objects, the blended residuals' error model is the out-of-object
+    matched one of :func:`fit_error_model`, not the one matched on its own rows."""
+    from oipp_est.calibration import fit_error_model
+
+    rng = np.random.default_rng(3)
+    q = 3000
+    tau = rng.uniform(0.0, 1.2, q)
+    objects = rng.choice(["ball", "carpet", "leaf", "box"], q)
+    scale = np.select([objects == "carpet", objects == "leaf"], [0.4, 0.2], 0.05)[:, None]
+    net = ImpactBatch(np.c_[scale * rng.normal(size=(q, 2)), np.zeros(q)], tau)
+    phys = ImpactBatch(np.c_[scale * rng.normal(size=(q, 2)), np.zeros(q)], tau)
+    table = fit_table(net, phys, np.zeros((q, 3)), tau, groups=objects)
+    fused = combine(net, phys, table, 0.0)
+    expect = fit_error_model(fused.points, tau, np.zeros((q, 3)), edges=table.edges, truth_tti=tau,
+                             predicted_tti=fused.time_to_impact, groups=objects)
+    np.testing.assert_allclose(table.error.cov, expect.cov)
+    assert not np.allclose(fit_table(net, phys, np.zeros((q, 3)), tau).error.cov, expect.cov)
+
+
+def test_train_load_and_online(flights, tmp_path, monkeypatch):
+    import oipp_learn.train as train
+
     split = make_split(flights, ("ball", "box", "leaf"), (), seed=0)
     inner = inner_split(split, ("leaf",))
     assert inner.seen == ("ball", "box") and "leaf" not in inner.train
     data = prepare_data(flights, split, TINY, seed=0, observe=lambda trs: observe_many(trs, EKFConfig()))
     out = tmp_path / "fusion.pt"
+    fitted = []
+    monkeypatch.setattr(train, "fit_table", lambda *a, **kw: fitted.append(kw["groups"]) or fit_table(*a, **kw))
     summary = train_model(data, "recommended", TINY, out, seed=0, progress=False)
     assert summary["model"] == FUSION_NAME and len(summary["inner"]) == 2 and summary["fit_queries"] > 0
+    # the fit's answers are labelled with the held-out objects they come from
+    assert len(fitted[0]) == summary["fit_queries"] and set(fitted[0]) == {"ball", "box", "leaf"}
     assert {o for g in summary["inner"] for o in g["held_out"]} == {"ball", "box", "leaf"}
     pred = load_predictor(str(out), expect_model="recommended")
     assert isinstance(pred, FusionPredictor)
