@@ -2,7 +2,7 @@
 
 Data: the seen objects' *train* throws, augmented (``augment_copies`` rigid copies each),
 run through the causal EKF (``oipp_est.ekf.observe_many``; :func:`default_observe` runs the
-default ``EKFConfig()``, the one ``oipp evaluate`` uses, or a given config); validation on the
+format's preset, the one ``oipp evaluate`` uses for it, or a given config); validation on the
 seen objects' *val* throws (not augmented). The split (objects and throw ids) and the filter
 config (as a dict of its fields, :class:`FilterObserve`) are stored in the checkpoint, and the
 checkpoint's predictor filters with that config.
@@ -188,16 +188,21 @@ class FilterObserve:
 
 
 def default_observe(fmt: str, config: EKFConfig | None = None) -> tuple[FilterObserve, str]:
-    """The causal EKF of ``oipp_est.ekf`` (default configuration unless ``config``), for every
-    format, and the text that names it (cache key, ``data["ekf"]`` of the checkpoint).
+    """The causal EKF of ``oipp_est.ekf`` for ``fmt``'s throws (the format's preset,
+    :func:`oipp_est.data.formats.ekf_config`: ``sim`` for the simulator, ``real`` for the
+    recordings; ``config`` instead where given), and the text that names it (cache key,
+    ``data["ekf"]`` of the checkpoint: ``default`` for the format's preset, else ``custom``).
 
-    The default is what ``oipp evaluate`` and the catching simulation run, so the learned
-    models see at prediction time the same kind of states they were trained on (``fmt`` is
-    recorded with the run but does not change the filter). With another ``config`` the
-    checkpoint stores it and its predictor filters with it.
+    The format's preset is what ``oipp evaluate``, ``oipp cv`` and the catching simulation
+    filter that format's throws with, so the learned models see at prediction time the same
+    kind of states they were trained on. The checkpoint stores the filter and its predictor
+    filters with it.
     """
-    config = EKFConfig() if config is None else config
-    label = "default" if config == EKFConfig() else "custom"
+    from oipp_est.data.formats import ekf_config
+
+    own = ekf_config(fmt)
+    config = own if config is None else config
+    label = "default" if config == own else "custom"
     return FilterObserve(config), f"{label} ({fmt} data): {config!r}"
 
 

@@ -4,9 +4,10 @@
 [--seen A,B] [--unseen C,D|all] [--resume] [--seed S] [--split-seed S] [--plane-height H]
 [--cache DIR] [--ekf-preset NAME]`` trains one model (see :mod:`oipp_learn.train`); the object split defaults to
 ``oipp_est.data.split.default_split_objects`` with split seed 0, the same split as
-``oipp evaluate``'s default. The models train on the states of the default filter
-(``EKFConfig()``, the ``real`` preset, for every format) unless ``--ekf-preset`` names another
-preset; the checkpoint stores that filter and its predictor reads the states of it.
+``oipp evaluate``'s default. The models train on the states of the format's filter preset (the
+one ``oipp evaluate`` and ``oipp catch`` filter that format with: ``sim`` for the simulator,
+``real`` for the recordings) unless ``--ekf-preset`` names another; the checkpoint stores that
+filter and its predictor reads the states of it.
 
 ``--model A,B`` and ``--seed 0,1,2`` train every model with every seed (one run each, the
 training data prepared once per seed): ``--out`` then names each checkpoint with ``{model}``
@@ -126,6 +127,7 @@ def register(subparsers) -> None:
     p.add_argument("--plane-height", type=float, default=None, help="override the config's plane, m")
     p.add_argument("--cache", default=None, help="folder caching the EKF states of the training throws")
     p.add_argument("--ekf-preset", default=None, choices=("real", "sim"),
-                   help="EKF preset whose states the models train on and read (default: the default filter, real)")
+                   help="EKF preset whose states the models train on and read "
+                        "(default: the format's, sim for sim data, else real)")
     add_parallel_flags(p, "the training runs")
     p.set_defaults(func=run_train)

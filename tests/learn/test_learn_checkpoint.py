@@ -176,10 +176,10 @@ def test_shipped_checkpoints_store_their_filter_config():
     from oipp_learn.checkpoint import read_checkpoint
     from oipp_learn.predictor import shipped_checkpoint
 
-    # the two whose answer is a rollout of the filter's state read the simulator's tuning
-    on_sim = {"residual", "oipp-fusion"}
+    # trained on the simulator, all of them read its filter preset, the one evaluate and catch run on sim data
+    trained_with = EKFConfig.preset("sim")
+    assert trained_with != EKFConfig()
     for name in [*sorted(MODEL_SPECS), "oipp-fusion"]:
-        trained_with = EKFConfig.preset("sim") if name in on_sim else EKFConfig()
         payload = read_checkpoint(shipped_checkpoint(name))
         assert payload["format_version"] == FORMAT_VERSION
         assert payload["filter_config"] == asdict(trained_with)  # what they were trained with

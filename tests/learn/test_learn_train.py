@@ -163,7 +163,9 @@ def test_a_checkpoint_trained_with_another_filter_config_filters_with_it(flights
     sim = EKFConfig.preset("sim")
     assert sim != EKFConfig()
     split = make_split(flights, ("ball", "box"), ("leaf",), seed=0)
-    observe, key = default_observe("sim", sim)
+    assert default_observe("sim")[0].config == sim and default_observe("oipp")[0].config == EKFConfig()
+    assert default_observe("sim")[1].startswith("default (sim data)")  # the format's own preset
+    observe, key = default_observe("oipp", sim)
     data = prepare_data(flights, split, TINY, seed=0, observe=observe, observe_key=key)
     assert data.filter_config == sim
     out = tmp_path / "sim.pt"
@@ -183,5 +185,5 @@ def test_a_checkpoint_trained_with_another_filter_config_filters_with_it(flights
     as_default = LearnedPredictor(model, window).predict_many(default_states, 0.63)  # the old, hard-coded filter
     assert not np.allclose(as_default.points, refiltered.points)
     with pytest.raises(ValueError, match="filter_config"):  # resuming with another filter is refused
-        plain = prepare_data(flights, split, TINY, seed=0, observe=default_observe("sim")[0], observe_key="x")
+        plain = prepare_data(flights, split, TINY, seed=0, observe=default_observe("oipp")[0], observe_key="x")
         train_model(plain, "dpe", replace(TINY, max_epochs=3), out, seed=0, resume=True, progress=False)
