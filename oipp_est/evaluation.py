@@ -411,9 +411,8 @@ def evaluate(predictors: Mapping[str, Predictor], groups: Mapping[str, Sequence[
     (:func:`calibrate`: for the calibration's objects and for any other) and
     ``result["predictors"][name]`` gets ``"coverage"`` and ``"sigma"`` per group and band of k
     (:func:`coverage_summary`), ``"error_model"`` and ``"error_model_unseen"`` (their
-    ``as_dict``) and, where the predictor
-    gives a covariance, ``"coverage_native"`` and ``"sigma_native"``. Without calibration
-    queries only the native entries appear.
+    ``as_dict``) and, where the predictor gives a covariance, ``"coverage_native"`` and
+    ``"sigma_native"``. Without calibration queries only the native entries appear.
 
     ``executor`` and ``throws_per_task`` are :func:`predict_all`'s: the predictions are its
     tasks (per predictor and slice of throws); the result does not depend on the executor.

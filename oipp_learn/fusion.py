@@ -25,7 +25,10 @@ objects the network has not seen: the seen objects are dealt into ``fusion_group
 and for each group a network trained without it predicts every train and validation throw of
 that group (inner leave-objects-out). The shipped network is then trained on all seen objects
 as usual. Both members read the states of the filter the network was trained on (the
-checkpoint's stored ``filter_config``; the default ``EKFConfig()`` for the shipped model).
+checkpoint's stored ``filter_config``; the simulator's ``sim`` preset for the shipped model).
+The error model is matched out of object: each held-out object's residuals are measured
+against the moment of the other objects' (:func:`oipp_est.calibration.fit_error_model`
+``groups``).
 
 A checkpoint of this model is a normal checkpoint of its network whose ``model`` is
 ``"oipp-fusion"`` and which carries the fitted table under ``"fusion"``.

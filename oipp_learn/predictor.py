@@ -14,13 +14,13 @@ another.
 Queries with fewer than ``history`` samples are left-padded by repeating their first sample.
 
 Every model reads the states of the filter its training states came from: the checkpoint's
-stored ``filter_config`` (``oipp_learn.checkpoint.filter_config_of``; the default ``EKFConfig()``
-of ``oipp_learn.train.default_observe`` for the shipped models), which :func:`load_predictor`
-hands to the predictor as its ``filter_config``. Queries whose observation was made with another
-filter configuration (``Observation.filter_config``, e.g. the ``sim`` preset that
-``oipp evaluate --format sim`` uses for the classical predictors) are filtered again with the
-predictor's own first, once per observation, so that a model always reads the kind of states it
-was trained on.
+stored ``filter_config`` (``oipp_learn.checkpoint.filter_config_of``; the ``sim`` preset that
+``oipp_learn.train.default_observe`` picks for simulated throws, for the shipped models), which
+:func:`load_predictor` hands to the predictor as its ``filter_config``. Queries whose
+observation was made with another filter configuration (``Observation.filter_config``, e.g. a
+real recording filtered with the ``real`` preset and asked of a shipped model) are filtered
+again with the predictor's own first, once per observation, so that a model always reads the
+kind of states it was trained on.
 """
 
 from __future__ import annotations
