@@ -71,21 +71,22 @@ def fold_checkpoint(out_dir: str | Path, fold: int, name: str) -> Path:
 
 
 def check_checkpoint(path: str | Path, split: Split, cfg=None, seed: int | None = None,
-                     model: str | None = None) -> bool:
+                     model: str | None = None, filter_config=None) -> bool:
     """Whether ``path`` is a reusable checkpoint of this fold (False when it does not exist).
 
     Raises
     ------
     FoldMismatchError
         When the file exists but its stored split differs from ``split`` (or, where given, its
-        training config from ``cfg``, its seed from ``seed``, its model from ``model``).
+        training config from ``cfg``, its seed from ``seed``, its model from ``model``, the
+        filter its training states came from from ``filter_config``, an ``EKFConfig``).
     oipp_est.types.CheckpointError
         When the file is not a readable checkpoint.
     """
     path = Path(path)
     if not path.is_file():
         return False
-    from oipp_learn.checkpoint import load_checkpoint
+    from oipp_learn.checkpoint import filter_config_of, load_checkpoint
     from oipp_learn.train import split_to_dict
 
     _, _, payload = load_checkpoint(path)
@@ -103,11 +104,14 @@ def check_checkpoint(path: str | Path, split: Split, cfg=None, seed: int | None 
         raise FoldMismatchError(f"{path}: checkpoint trained with another config (differs in {diff}); {hint}")
     if seed is not None and payload.get("seed") != seed:
         raise FoldMismatchError(f"{path}: checkpoint trained with seed {payload.get('seed')}, expected {seed}; {hint}")
+    if filter_config is not None and (stored := filter_config_of(payload, path)) != filter_config:
+        raise FoldMismatchError(f"{path}: checkpoint trained on the states of another filter ({stored!r}), "
+                                f"expected {filter_config!r}; {hint}")
     return True
 
 
 def train_fold_model(data_fn, split: Split, name: str, cfg, out: str | Path, seed: int = 0,
-                     progress: bool = True, expect_model: str | None = None) -> dict:
+                     progress: bool = True, expect_model: str | None = None, filter_config=None) -> dict:
     """Train ``name`` for one fold, or reuse its checkpoint (see :func:`check_checkpoint`).
 
     Parameters
@@ -126,6 +130,8 @@ def train_fold_model(data_fn, split: Split, name: str, cfg, out: str | Path, see
         Training seed.
     expect_model : str, optional
         Model name stored in the checkpoint (default ``name``; an alias stores its target).
+    filter_config : EKFConfig, optional
+        The filter of the fold's training states (checked against a stored checkpoint).
 
     Returns
     -------
@@ -133,7 +139,7 @@ def train_fold_model(data_fn, split: Split, name: str, cfg, out: str | Path, see
         ``{"path", "reused", "summary"}`` (summary None when reused).
     """
     out = Path(out)
-    if check_checkpoint(out, split, cfg, seed, expect_model or name):
+    if check_checkpoint(out, split, cfg, seed, expect_model or name, filter_config):
         return {"path": str(out), "reused": True, "summary": None}
     from oipp_learn.train import train_model
 

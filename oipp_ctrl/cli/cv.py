@@ -233,7 +233,7 @@ def _fold_model(name: str, kind: str, fold: int, split, qs, plane: float, ds, cf
             info = {"path": str(path), "reused": True, "summary": None}
         else:
             info = cv.train_fold_model(lambda: data, split, name, cfg, path, seed=seed, progress=progress,
-                                       expect_model=expect_model)
+                                       expect_model=expect_model, filter_config=data.filter_config)
         predictor = registry.make_predictor(name, checkpoints={name: str(path)})
     elif kind == "svr":
         predictor = registry.make_predictor("svr", train=augment(subset(ds, split, "train", "seen"), rng=seed),
@@ -324,7 +324,7 @@ def _run(args: argparse.Namespace, executor) -> int:
             if name in learned_names:
                 try:  # a stale --out-dir is a user error (one line) before anything runs
                     reusable = cv.check_checkpoint(cv.fold_checkpoint(out_dir, f, name), split, cfg, args.seed,
-                                                   aliases.get(name, name))
+                                                   aliases.get(name, name), observe.config)
                 except cv.FoldMismatchError as exc:
                     raise SystemExit(str(exc)) from exc
                 if not reusable:

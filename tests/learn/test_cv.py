@@ -11,6 +11,7 @@ import torch
 from oipp_ctrl.cli import main
 from oipp_est.calibration import fit_error_model
 from oipp_est.data.store import save_dataset
+from oipp_est.ekf import EKFConfig
 from oipp_learn.checkpoint import read_checkpoint
 from oipp_learn.cv import (
     FoldMismatchError,
@@ -134,6 +135,8 @@ def test_fold_checkpoint_is_reused_and_another_split_refused(flights, tmp_path):
         check_checkpoint(out, split, TINY, seed=5)
     with pytest.raises(FoldMismatchError, match="model"):
         check_checkpoint(out, split, TINY, 0, model="oipp-dpe")
+    with pytest.raises(FoldMismatchError, match="another filter"):  # trained on truth states, not this filter's
+        check_checkpoint(out, split, TINY, 0, model="dpe", filter_config=EKFConfig.preset("sim"))
     assert out.read_bytes() == data and not check_checkpoint(tmp_path / "none.pt", split)
     payload = torch.load(out, weights_only=True)
     del payload["train_config"]["fusion_late"]  # a checkpoint written before that field existed
