@@ -105,10 +105,18 @@ def test_training_throws_go_only_to_the_builds_that_read_them(monkeypatch):
 
 @pytest.mark.slow
 def test_the_same_results_in_one_process_and_in_two():
+    """The catches are the same to the trial. The mean errors and misses are compared to 1e-4:
+    a network's batched float32 rollout has once (in one CI run of several) given a mean point
+    error 1.4e-5 apart in the driver process (NAE: 0.0950794 against 0.0950807 m), the
+    catches unchanged."""
     names = ["oracle", "newton", "svr", "nae"]
     one, two = _benchmark(names, jobs=1).result, _benchmark(names, jobs=2).result
-    for key in ("results", "bound", "prediction_errors", "details"):
+    for key in ("results", "bound"):
         assert one[key] == two[key]
+    for key in ("prediction_errors", "details"):
+        assert one[key].keys() == two[key].keys()
+        for name in one[key]:
+            assert one[key][name] == pytest.approx(two[key][name], rel=1e-4, abs=1e-9), (key, name)
 
 
 def _main_job_svr_inputs():
