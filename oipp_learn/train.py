@@ -38,9 +38,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from oipp_est.data.formats import PAPER_PLANE_HEIGHT
+from oipp_est.data.formats import PAPER_PLANE_HEIGHT, ekf_config
 from oipp_est.ekf import EKFConfig, observe_many
-from oipp_est.forecast import query_residuals
+from oipp_est.forecast import answers_with_residuals
 from oipp_est.outputs import write_json
 from oipp_est.progress import progress as progress_bar
 from oipp_est.types import DataError, Dataset, ImpactBatch, Observation, Split, Trajectory
@@ -198,8 +198,6 @@ def default_observe(fmt: str, config: EKFConfig | None = None) -> tuple[FilterOb
     kind of states they were trained on. The checkpoint stores the filter and its predictor
     filters with it.
     """
-    from oipp_est.data.formats import ekf_config
-
     own = ekf_config(fmt)
     config = own if config is None else config
     label = "default" if config == own else "custom"
@@ -474,10 +472,11 @@ def train_fusion(data: PreparedData, cfg: TrainConfig, out: str | Path, seed: in
         obs = cached_observe(trajs, data.observe, f"{data.dataset.name}|{data.observe_key}|", data.cache_dir)
         queries, truth, tti = fit_queries(trajs, obs, cfg.plane_height, cfg.history)
         nets.append(net.predict_many(queries, cfg.plane_height))
-        lates.append(late.predict_many(queries, cfg.plane_height))
+        late_answers, residual = answers_with_residuals(late, queries, cfg.plane_height, data.filter_config)
+        lates.append(late_answers)
         truths.append(truth)
         ttis.append(tti)
-        residuals.append(query_residuals(queries, data.filter_config))
+        residuals.append(residual)
         objects.extend(o.object_name for o, _ in queries)
     net_all, late_all = (ImpactBatch(np.concatenate([b.points for b in batch]),
                                      np.concatenate([b.time_to_impact for b in batch])) for batch in (nets, lates))

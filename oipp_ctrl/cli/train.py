@@ -64,8 +64,8 @@ def _train_run(data, model: str, cfg, out: Path, seed: int, resume: bool, overwr
 def run_train(args: argparse.Namespace) -> int:
     """Entry point of ``oipp train``."""
     from oipp_ctrl.parallel import Pipeline
+    from oipp_est.data.formats import ekf_config
     from oipp_est.data.split import describe_split, make_split
-    from oipp_est.ekf import EKFConfig
     from oipp_learn.train import TrainConfig, default_observe, prepare_data
 
     models, seeds = args.model, args.seed
@@ -84,7 +84,7 @@ def run_train(args: argparse.Namespace) -> int:
     ds = result.dataset
     split = make_split(ds, names(args.seen), names(args.unseen), seed=args.split_seed)
     print(describe_split(ds, split, names(args.seen), names(args.unseen)))
-    observe, key = default_observe(args.format, None if args.ekf_preset is None else EKFConfig.preset(args.ekf_preset))
+    observe, key = default_observe(args.format, ekf_config(args.format, args.ekf_preset))
     summaries: dict[tuple[str, int], dict] = {}
     with open_executor(args) as executor:
         alone = executor.kind == "inline"
