@@ -37,6 +37,8 @@ from oipp_ctrl.catching import (
     ThrowCase,
     ThrowPredictions,
     bound_rates,
+    handover_name,
+    handover_predictions,
     oracle_predictions,
     predict_cases,
     prediction_errors,
@@ -172,7 +174,7 @@ _NO_TRAINING_DATA = frozenset({"newton", "ekf-physics"})
 
 def _schedule(names, controllers, cases, observations, starts, config: CatchConfig, kwargs: dict,
               robot: RobotConfig, protocol: dict, executor: Executor, prebuilt: Mapping[str, Predictor],
-              progress: bool = True, throws_per_task: int = THROWS_PER_TASK):
+              progress: bool = True, throws_per_task: int = THROWS_PER_TASK, handovers: Sequence[float] = ()):
     """Predictions of every predictor per chunk of throws, then each chunk's closed loops as
     soon as its predictions are ready.
 
@@ -181,8 +183,10 @@ def _schedule(names, controllers, cases, observations, starts, config: CatchConf
     observations and starts of each chunk and each chunk's predictions are put in the
     executor's store once and shared by the tasks that read them.
     The closed loops of a fast predictor run while a slow one (SVR fit, NAE rollouts) is still
-    predicting. Returns ``(predictions, predict_seconds, outputs)``, reduced over the chunks in
-    order: the content does not depend on the executor.
+    predicting. Each predictor's handover variants (:func:`oipp_ctrl.catching.handover_predictions`,
+    one per time in ``handovers`` and side) are made from its chunk's predictions here and caught
+    like a predictor of their own. Returns ``(predictions, predict_seconds, outputs)``, reduced
+    over the chunks in order: the content does not depend on the executor.
     """
     from oipp_ctrl import report
     from oipp_ctrl.parallel import Pipeline, chunks, release_freed_memory, span
@@ -215,23 +219,33 @@ def _schedule(names, controllers, cases, observations, starts, config: CatchConf
             own_obs[key] = [ex.put(own[sl]) for sl in parts]
         return own_obs[key]
 
-    preds = {n: [None] * len(parts) for n in names}
-    seconds = dict.fromkeys(names, 0.0)
-    outs = {f"{n}/{c}": [None] * len(parts) for n in names for c in controllers}
+    derived = handover_names(names, handovers)
+    every = list(names) + [d for ds in derived.values() for d, _, _ in ds]
+    preds = {n: [None] * len(parts) for n in every}
+    seconds = dict.fromkeys(every, 0.0)
+    outs = {f"{n}/{c}": [None] * len(parts) for n in every for c in controllers}
 
     builds = sum(n not in prebuilt and n != "oracle" for n in names)
-    total = builds + len(names) * len(parts) * (1 + len(controllers))
+    total = builds + len(names) * len(parts) * (1 + len(controllers)) + (len(every) - len(names)) * len(parts) * len(
+        controllers)
     with Pipeline(ex, desc="predict + catch", progress=progress, unit="job", total=total) as pipe:
+        def catch(name: str, j: int) -> None:
+            ref = ex.put(preds[name][j])
+            for c in controllers:
+                key = f"{name}/{c}"
+                pipe.submit(_catch_job, c, case_refs[j], ref, start_refs[j], robot, protocol, int(j == 0),
+                            task={"predictor": name, "controller": c, "throws": span(parts[j])},
+                            then=lambda out, key=key: outs[key].__setitem__(j, out))
+
         def predicted(name: str, j: int):
             def then(value) -> None:
                 preds[name][j], sec = value
                 seconds[name] += sec
-                ref = ex.put(preds[name][j])
-                for c in controllers:
-                    key = f"{name}/{c}"
-                    pipe.submit(_catch_job, c, case_refs[j], ref, start_refs[j], robot, protocol, int(j == 0),
-                                task={"predictor": name, "controller": c, "throws": span(parts[j])},
-                                then=lambda out, key=key: outs[key].__setitem__(j, out))
+                catch(name, j)
+                for variant, at, truth_early in derived.get(name, ()):
+                    preds[variant][j] = [handover_predictions(case, p, at, truth_early)
+                                         for case, p in zip(cases[parts[j]], preds[name][j], strict=True)]
+                    catch(variant, j)
             return then
 
         def ready(name: str, predictor, ref) -> None:
@@ -280,9 +294,19 @@ def _schedule(names, controllers, cases, observations, starts, config: CatchConf
                             task={"predictor": name, "build": "by name"}, then=built(name))
         if not reading:
             let_go()
-    predictions = {n: [p for part in preds[n] for p in part] for n in names}
-    outputs = {k: _merge_outputs(outs[k]) for k in report.keys(names, controllers)}
-    return predictions, {n: seconds[n] for n in names}, outputs
+    predictions = {n: [p for part in preds[n] for p in part] for n in every}
+    outputs = {k: _merge_outputs(outs[k]) for k in report.keys(every, controllers)}
+    return predictions, {n: seconds[n] for n in every}, outputs
+
+
+def handover_names(names: Sequence[str], handovers: Sequence[float]) -> dict[str, list[tuple[str, float, bool]]]:
+    """Per predictor (the oracle has none) its handover variants ``(name, time s, truth early)``:
+    for each time, truth early then truth late (:func:`oipp_ctrl.catching.handover_name`)."""
+    for at in handovers:
+        if not (np.isfinite(at) and at >= 0):
+            raise ValueError(f"handover times must be finite and >= 0 s, got {at}")
+    return {n: [(handover_name(n, float(at), early), float(at), early) for at in handovers for early in (True, False)]
+            for n in names if n != "oracle" and handovers}
 
 
 def training_throws(ds: Dataset, split: Split, seed: int) -> tuple[Dataset, Dataset]:
@@ -353,7 +377,8 @@ def catch_benchmark(ds: Dataset, split: Split, groups: Mapping[str, Sequence[str
                     controllers: Sequence[str], protocol: dict, robot: RobotConfig, config: CatchConfig,
                     ekf: EKFConfig, *, checkpoints: Mapping[str, str] | None = None, seed: int = 0, jobs: int = 1,
                     predictors: Mapping[str, Predictor] | None = None, progress: bool = True,
-                    executor: Executor | None = None, throws_per_task: int = THROWS_PER_TASK) -> CatchRun:
+                    executor: Executor | None = None, throws_per_task: int = THROWS_PER_TASK,
+                    handovers: Sequence[float] = ()) -> CatchRun:
     """Closed-loop catching of the test throws of ``groups`` (``{"seen"|"unseen": objects}``).
 
     Parameters
@@ -390,16 +415,23 @@ def catch_benchmark(ds: Dataset, split: Split, groups: Mapping[str, Sequence[str
         Throws per prediction and per closed-loop task (:data:`THROWS_PER_TASK`; 0: one task per
         predictor and pair). Results depend on it only in the last bits of batch-dependent
         predictors (the SVR), never on the executor.
+    handovers : sequence of float
+        Times before the impact, s: every predictor but the oracle is also caught with the truth
+        until that time and its own answers after (``<name>+truth-early@<t>``), and with its own
+        answers until then and the truth after (``<name>+truth-late@<t>``); see
+        :func:`oipp_ctrl.catching.handover_predictions`.
 
     Raises
     ------
     oipp_ctrl.registry.UnknownControllerError
-        For an unknown controller; :class:`NoCatchCasesError` when no test throw is usable.
+        For an unknown controller; :class:`NoCatchCasesError` when no test throw is usable;
+        ValueError for a negative or non-finite handover time.
     """
     from oipp_ctrl.registry import check_controllers
     from oipp_est.ekf import observe_many
 
     check_controllers(controllers)
+    handover_names(names, handovers)  # bad times raise before any work
     cases, trajs, starts = catch_cases(ds, split, groups, config)
     if not cases:
         raise NoCatchCasesError("no usable test throws for catching")
@@ -416,13 +448,13 @@ def catch_benchmark(ds: Dataset, split: Split, groups: Mapping[str, Sequence[str
     with contextlib.nullcontext(executor) if executor is not None else open_executor(jobs) as ex:
         predictions, pred_seconds, outputs = _schedule(
             names, controllers, cases, observations, starts, config, kwargs, robot, protocol, ex, predictors,
-            progress, throws_per_task)
+            progress, throws_per_task, handovers)
     run_seconds = time.perf_counter() - t_run
     result = {
         "radii": list(config.radii),
         "results": {k: success_rates(cases, outputs[k]["miss"], config.radii) for k in outputs},
         "bound": bound_rates(cases, starts, robot, config.radii),
-        "prediction_errors": {p: prediction_errors(cases, predictions[p]) for p in names},
+        "prediction_errors": {p: prediction_errors(cases, predictions[p]) for p in predictions},
         "details": {k: {"fallbacks": o["fallbacks"], "solves": o["solves"],
                         "mean_miss": float(np.mean(np.concatenate(o["miss"])))} for k, o in outputs.items()},
         "timing": {"predict_seconds": pred_seconds, "wall_seconds": run_seconds, "executor": ex.kind,

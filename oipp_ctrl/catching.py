@@ -27,6 +27,7 @@ Open choices fixed here (and in :class:`CatchConfig`):
 
 from __future__ import annotations
 
+import math
 import warnings
 import zlib
 from collections.abc import Callable, Sequence
@@ -177,6 +178,33 @@ def oracle_predictions(case: ThrowCase) -> ThrowPredictions:
     """The true impact point and time from the first tick on (the oracle predictor)."""
     k = case.ticks.size
     return ThrowPredictions(np.tile(case.impact, (k, 1)), case.t_impact - case.t_ticks, np.ones(k, dtype=bool))
+
+
+def handover_name(name: str, at: float, truth_early: bool) -> str:
+    """Result name of ``name`` with the truth before (``truth-early``) or from (``truth-late``)
+    ``at`` s before the impact, e.g. ``ekf-physics+truth-early@0.25``."""
+    return f"{name}+truth-{'early' if truth_early else 'late'}@{at:g}"
+
+
+def handover_predictions(case: ThrowCase, pred: ThrowPredictions, at: float, truth_early: bool) -> ThrowPredictions:
+    """``pred`` with the oracle's answers at some ticks: a reference for where prediction error costs catches.
+
+    With ``truth_early`` the ticks whose true time to impact is at least ``at`` s get the truth
+    (perfect early prediction, the predictor's own answers for the last ``at`` s); otherwise
+    the ticks below ``at`` s do (the predictor's answers early, perfect late prediction). The
+    truth is the true point and time to go with a zero covariance (where ``pred`` has one).
+    """
+    if not (math.isfinite(at) and at >= 0):
+        raise ValueError(f"handover time must be finite and >= 0 s, got {at}")
+    true_ttg = case.t_impact - case.t_ticks
+    use = true_ttg >= at if truth_early else true_ttg < at
+    points, ttg = pred.points.copy(), pred.time_to_go.copy()
+    points[use], ttg[use] = case.impact, true_ttg[use]
+    cov = None
+    if pred.cov is not None:
+        cov = pred.cov.copy()
+        cov[use] = 0.0
+    return ThrowPredictions(points, ttg, pred.valid | use, cov)
 
 
 def trial_starts(cases: Sequence[ThrowCase], config: CatchConfig) -> list[np.ndarray]:

@@ -3,7 +3,9 @@
 Every file a command writes goes to a temporary file beside its target and is renamed over it,
 so that a kill leaves the old file or the new one, never half of one. A JSON result (a dict)
 carries :data:`SCHEMA_KEY` (the layout's version, :data:`SCHEMA_VERSION`, raised when a layout
-changes incompatibly) and :data:`VERSION_KEY` (the installed ``oipp`` version); the layouts are
+changes incompatibly), :data:`VERSION_KEY` (the installed ``oipp`` version) and
+:data:`LIBRARIES_KEY` (the installed releases of the libraries the numbers depend on: the same
+command gives the same bytes with the same releases, not across them); the layouts are
 documented in ``docs/outputs.md``.
 """
 
@@ -23,6 +25,12 @@ SCHEMA_KEY = "schema_version"
 VERSION_KEY = "oipp_version"
 """Key of the package version in a JSON result."""
 
+LIBRARIES_KEY = "libraries"
+"""Key of the library releases in a JSON result."""
+
+RESULT_LIBRARIES = ("numpy", "scipy", "numba", "torch", "scikit-learn", "filterpy", "casadi", "osqp")
+"""Distributions whose release a result's numbers depend on (round-off in the filter, the fits, the solvers)."""
+
 
 def package_version() -> str:
     """The installed version of the ``oipp`` distribution (``"unknown"`` when not installed)."""
@@ -32,6 +40,19 @@ def package_version() -> str:
         return metadata.version("oipp")
     except metadata.PackageNotFoundError:
         return "unknown"
+
+
+def library_versions() -> dict[str, str]:
+    """The installed release of each of :data:`RESULT_LIBRARIES` (``"missing"`` where absent)."""
+    from importlib import metadata
+
+    out = {}
+    for name in RESULT_LIBRARIES:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = "missing"
+    return out
 
 
 def write_text(path: str | Path, text: str) -> Path:
@@ -48,9 +69,9 @@ def write_text(path: str | Path, text: str) -> Path:
 
 
 def stamped(payload: dict) -> dict:
-    """``payload`` with the schema and package version first (a new dict; the input is unchanged)."""
-    return {SCHEMA_KEY: SCHEMA_VERSION, VERSION_KEY: package_version(),
-            **{k: v for k, v in payload.items() if k not in (SCHEMA_KEY, VERSION_KEY)}}
+    """``payload`` with the schema, package and library versions first (a new dict; the input is unchanged)."""
+    stamps = {SCHEMA_KEY: SCHEMA_VERSION, VERSION_KEY: package_version(), LIBRARIES_KEY: library_versions()}
+    return {**stamps, **{k: v for k, v in payload.items() if k not in stamps}}
 
 
 def write_json(path: str | Path, payload: Any, *, default=None, indent: int = 2, stamp: bool = True,

@@ -19,6 +19,7 @@ from pathlib import Path
 
 from oipp_ctrl.cli.common import (
     add_checkpoint_flag,
+    add_handover_flag,
     add_parallel_flags,
     count,
     name_list,
@@ -54,6 +55,7 @@ def register(subparsers) -> None:
     p.add_argument("--plane-height", type=float, default=None, help="catching plane, m (default per format)")
     p.add_argument("--seen", default=None, help="seen objects A,B (default: the documented split)")
     p.add_argument("--unseen", default=None, help="unseen objects C,D or 'all'")
+    add_handover_flag(p)
     add_checkpoint_flag(p)
     p.add_argument("--seed", type=int, default=0, help="seed of split, predictors and start positions")
     add_parallel_flags(p, "the predictions and closed loops", THROWS_PER_TASK)
@@ -102,7 +104,7 @@ def run_catch(args) -> int:
         with open_executor(args) as executor:
             run = catch_benchmark(ds, split, groups, chosen, controllers, protocol, robot, config, ekf,
                                   checkpoints=checkpoints, seed=args.seed, executor=executor,
-                                  throws_per_task=args.throws_per_task)
+                                  throws_per_task=args.throws_per_task, handovers=args.handover)
     except NoCatchCasesError as exc:
         raise SystemExit(str(exc)) from exc
     result, cases, starts, predictions, outputs = run.result, run.cases, run.starts, run.predictions, run.outputs
@@ -110,7 +112,7 @@ def run_catch(args) -> int:
         "data": args.data, "format": args.format, "protocol": args.protocol, "plane_height": h,
         "predictors": list(chosen), "controllers": list(controllers), "checkpoints": checkpoints,
         "seen": list(groups["seen"]), "unseen": list(groups["unseen"]), "seed": args.seed,
-        "throws_per_task": args.throws_per_task,
+        "throws_per_task": args.throws_per_task, "handover": list(args.handover),
         "throws_with_trials": {g: sum(c.group == g for c in cases) for g in ("seen", "unseen")},
         "catch": dataclasses.asdict(config), "robot": dataclasses.asdict(robot), "controllers_config": protocol,
         "ekf": dataclasses.asdict(ekf),

@@ -117,6 +117,24 @@ def int_list(text: str) -> tuple[int, ...]:
     return values
 
 
+def seconds_list(text: str) -> tuple[float, ...]:
+    """An argparse type: ``"0.25"`` or ``"0.25,0.4"`` as a tuple of finite times >= 0 s (at least one)."""
+    try:
+        values = tuple(float(part) for part in text.split(",") if part.strip())
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated times in s, got {text!r}") from None
+    if not values or not all(math.isfinite(v) and v >= 0 for v in values):
+        raise argparse.ArgumentTypeError(f"expected one or more finite times >= 0 s, got {text!r}")
+    return values
+
+
+def add_handover_flag(p: argparse.ArgumentParser) -> None:
+    """``--handover T[,T..]``: also catch with the truth before / from T s before the impact."""
+    p.add_argument("--handover", type=seconds_list, default=(), metavar="T[,T..]",
+                   help="also catch with each predictor's answers and the truth swapped at T s before the impact: "
+                        "<name>+truth-early@T (truth until T, the predictor after) and <name>+truth-late@T")
+
+
 def add_parallel_flags(p: argparse.ArgumentParser, what: str, throws_per_task: int | None = None) -> None:
     """``--jobs N`` and ``--ray [ADDRESS]`` (:mod:`oipp_ctrl.parallel`) of a command whose tasks are ``what``;
     with ``throws_per_task``, also ``--throws-per-task`` (its default)."""

@@ -42,6 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from oipp_ctrl.cli.common import (
+    add_handover_flag,
     add_parallel_flags,
     load_reporting_exclusions,
     name_list,
@@ -84,6 +85,7 @@ def register(subparsers) -> None:
     p.add_argument("--controllers", type=name_list, default="mpc", help="controllers of --catch, comma-separated")
     p.add_argument("--trials", type=positive_int, default=None,
                    help="catching trials per object (default: the protocol's)")
+    add_handover_flag(p)
     p.add_argument("--calibrated", action=argparse.BooleanOptionalAction, default=True,
                    help="catch with every predictor wrapped in its fold's cross-fitted error model (default on)")
     p.add_argument("--forecast-scale", action=argparse.BooleanOptionalAction, default=True,
@@ -481,7 +483,8 @@ def _run(args: argparse.Namespace, executor) -> int:
             try:
                 run_f = catch_benchmark(ds, split, {"unseen": unseen}, catch_names, controllers, protocol, robot,
                                         catch_cfg, ekf, seed=args.seed, predictors=ready, progress=False,
-                                        executor=ex, throws_per_task=args.throws_per_task)
+                                        executor=ex, throws_per_task=args.throws_per_task,
+                                        handovers=args.handover)
             except NoCatchCasesError:
                 print(f"fold {f}: no throw usable for catching")
                 continue
@@ -512,7 +515,7 @@ def _run(args: argparse.Namespace, executor) -> int:
         "ekf_preset": preset, "ekf": dataclasses.asdict(ekf), "observe": observe_key,
         "catch": args.catch, "controllers": list(controllers) if args.catch else [], "trials": args.trials,
         "calibrated": bool(args.calibrated), "forecast_scale": bool(args.forecast_scale),
-        "throws_per_task": args.throws_per_task,
+        "throws_per_task": args.throws_per_task, "handover": list(args.handover),
         "splits": [fi["split"] for fi in fold_info],
         "excluded": [list(e) for e in loaded.excluded], "seconds": round(time.perf_counter() - start, 1),
     }

@@ -62,6 +62,7 @@ def test_json_layout_is_the_issues(run):
     assert res["schema_version"] == 1 and res["oipp_version"]
     config = json.loads((out / "c.config.json").read_text())
     assert config.pop("schema_version") == 1 and config.pop("oipp_version") == res["oipp_version"]
+    assert config.pop("libraries") == res["libraries"]
     assert config == res["config"]
     assert config["seen"] == ["ball"] and config["unseen"] == ["box"]
     assert config["catch"]["trials_per_object"] == 3 and config["throws_with_trials"] == {"seen": 1, "unseen": 2}
@@ -139,3 +140,23 @@ def test_output_files_are_optional(tiny_data, tmp_path, capsys, monkeypatch):
     assert main(["catch", "--data", str(tiny_data), "--format", "oipp", "--predictors", "oracle", "--controllers",
                  "pid", "--trials", "2", "--seen", "ball", "--unseen", "box", "--json", "c.json"]) == 0
     assert sorted(p.name for p in tmp_path.iterdir()) == ["c.config.json", "c.json"]
+
+
+def test_handover_rows_are_in_the_table_and_the_json(tiny_data, tmp_path, capsys):
+    assert main(["catch", "--data", str(tiny_data), "--format", "oipp", "--predictors", "oracle,ekf-physics",
+                 "--controllers", "pid", "--trials", "2", "--seen", "ball", "--unseen", "box", "--handover", "0.25",
+                 "--json", str(tmp_path / "c.json")]) == 0
+    out = capsys.readouterr().out
+    assert "| ekf-physics+truth-early@0.25 | pid |" in out and "| ekf-physics+truth-late@0.25 | pid |" in out
+    result = json.loads((tmp_path / "c.json").read_text())
+    assert set(result["results"]) == {"oracle/pid", "ekf-physics/pid", "ekf-physics+truth-early@0.25/pid",
+                                      "ekf-physics+truth-late@0.25/pid"}
+    assert result["config"]["handover"] == [0.25]
+
+
+@pytest.mark.parametrize("bad", ["-0.1", "x", "inf", ""])
+def test_a_bad_handover_time_is_refused(tiny_data, tmp_path, capsys, bad):
+    with pytest.raises(SystemExit) as exc:
+        main(["catch", "--data", str(tiny_data), "--format", "oipp", "--predictors", "oracle", f"--handover={bad}"])
+    assert exc.value.code == 2
+    assert "argument --handover" in capsys.readouterr().err

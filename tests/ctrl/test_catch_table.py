@@ -103,6 +103,29 @@ def test_training_throws_go_only_to_the_builds_that_read_them(monkeypatch):
     assert len(got["svr"]) > 0 and got["my-fit"] is got["svr"]
 
 
+def test_handovers_are_caught_as_predictors_of_their_own():
+    """At 0 s before the impact the truth-early variant is the oracle and the truth-late one the
+    predictor, trial by trial; a time between changes the misses of both."""
+    run = _benchmark(["oracle", "newton"], handovers=(0.0, 0.3))
+    out = run.outputs
+    names = ["newton+truth-early@0", "newton+truth-late@0", "newton+truth-early@0.3", "newton+truth-late@0.3"]
+    assert [k for k in out if k.startswith("newton+")] == [f"{n}/pid" for n in names]
+    assert not any(k.startswith("oracle+") for k in out)
+    for n in names:
+        assert n in run.predictions and n in run.result["prediction_errors"] and f"{n}/pid" in run.result["results"]
+
+    def miss(key):
+        return np.concatenate(out[key]["miss"])
+
+    np.testing.assert_array_equal(miss("newton+truth-early@0/pid"), miss("oracle/pid"))
+    np.testing.assert_array_equal(miss("newton+truth-late@0/pid"), miss("newton/pid"))
+    assert not np.array_equal(miss("newton+truth-early@0.3/pid"), miss("oracle/pid"))
+    assert not np.array_equal(miss("newton+truth-early@0.3/pid"), miss("newton/pid"))
+    assert run.result["prediction_errors"]["newton+truth-early@0"]["point"] == pytest.approx(0.0, abs=1e-12)
+    with pytest.raises(ValueError, match="handover"):
+        _benchmark(["newton"], handovers=(-1.0,))
+
+
 @pytest.mark.slow
 def test_the_same_results_in_one_process_and_in_two():
     """The catches are the same to the trial. The mean errors and misses are compared to 1e-4:
@@ -140,10 +163,27 @@ def test_the_shipped_svr_fit_is_the_one_of_the_main_job():
 
 
 @pytest.mark.slow
-def test_the_shipped_svr_fit_is_a_fresh_fit_to_the_bit(monkeypatch):
+def test_the_shipped_svr_fit_answers_as_a_fresh_fit(monkeypatch):
+    """A fresh fit with the libraries it was made with is the file to the bit; with other numpy /
+    scipy / numba releases its training inputs differ at round-off (the scalers' means by ~1e-12
+    relative) and libsvm stops at other dual coefficients, within its tolerance: the answers
+    differ by 0.4 mm and 0.06 ms at most (measured). Held to 2 mm and 0.5 ms."""
     from oipp_est.baselines import svr
 
     monkeypatch.setattr(svr, "KNOWN_FITS", [])
     train, val, ekf = _main_job_svr_inputs()
     fresh = svr.SVRPredictor.fit(train, val, svr.SVRConfig(seed=0), ekf)
-    assert fresh.to_dict() == svr.SVRPredictor.load(catch_table.shipped_svr_fit()).to_dict()
+    shipped = svr.SVRPredictor.load(catch_table.shipped_svr_fit())
+    a, b = fresh.to_dict(), shipped.to_dict()
+    assert a.keys() == b.keys() and fresh.config == shipped.config
+    for scaler in ("x_scaler", "y_scaler"):
+        for field in ("mean", "scale"):
+            np.testing.assert_allclose(a[scaler][field], b[scaler][field], rtol=1e-9)
+    obs = observe_many(list(val)[:40], ekf, covariances=False)
+    queries = [(o, k) for o in obs for k in range(15, o.t.size - 1, 5)]
+    got, want = fresh.predict_many(queries, 0.63), shipped.predict_many(queries, 0.63)
+    np.testing.assert_array_equal(np.isfinite(got.points), np.isfinite(want.points))
+    ok = np.isfinite(want.points).all(axis=1)
+    assert ok.mean() > 0.9
+    np.testing.assert_allclose(got.points[ok], want.points[ok], atol=2e-3, rtol=0)
+    np.testing.assert_allclose(got.time_to_impact[ok], want.time_to_impact[ok], atol=5e-4, rtol=0)

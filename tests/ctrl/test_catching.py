@@ -9,6 +9,8 @@ from oipp_ctrl.catching import (
     CatchConfig,
     ThrowPredictions,
     bound_rates,
+    handover_name,
+    handover_predictions,
     oracle_predictions,
     predict_cases,
     prediction_errors,
@@ -168,6 +170,44 @@ def test_target_smoothing_keeps_a_steady_prediction_and_lags_a_step_by_tau():
     np.testing.assert_array_equal(out.valid, valid)
     with pytest.raises(ValueError):
         CatchConfig(target_smoothing=-1.0)
+
+
+@pytest.mark.parametrize("with_cov", [False, True])
+def test_a_handover_gives_the_truth_on_its_side_of_the_time_and_the_predictions_on_the_other(with_cov):
+    _, cases = _cases(CatchConfig())
+    case = cases[0]
+    k = case.ticks.size
+    rng = np.random.default_rng(3)
+    cov = np.tile(np.eye(2) * 0.04, (k, 1, 1)) if with_cov else None
+    valid = np.arange(k) >= 5
+    pred = ThrowPredictions(case.impact + rng.normal(0.0, 0.3, (k, 2)), rng.uniform(0.1, 1.0, k), valid, cov)
+    true_ttg = case.t_impact - case.t_ticks
+    at = float(np.median(true_ttg))
+    early = handover_predictions(case, pred, at, truth_early=True)
+    late = handover_predictions(case, pred, at, truth_early=False)
+    first = true_ttg >= at
+    assert 0 < first.sum() < k
+    for out, truth in ((early, first), (late, ~first)):
+        np.testing.assert_array_equal(out.points[truth], np.tile(case.impact, (truth.sum(), 1)))
+        np.testing.assert_array_equal(out.time_to_go[truth], true_ttg[truth])
+        np.testing.assert_array_equal(out.points[~truth], pred.points[~truth])
+        np.testing.assert_array_equal(out.time_to_go[~truth], pred.time_to_go[~truth])
+        np.testing.assert_array_equal(out.valid, valid | truth)
+        if with_cov:
+            assert (out.cov[truth] == 0).all()
+            np.testing.assert_array_equal(out.cov[~truth], cov[~truth])
+        else:
+            assert out.cov is None
+    assert pred.points[first].std() > 0  # the input is untouched
+    # at 0 s the truth-early variant is the oracle, the truth-late one the predictor
+    zero = handover_predictions(case, pred, 0.0, truth_early=True)
+    np.testing.assert_array_equal(zero.points, oracle_predictions(case).points)
+    np.testing.assert_array_equal(handover_predictions(case, pred, 0.0, truth_early=False).points, pred.points)
+    assert handover_name("ekf-physics", 0.25, True) == "ekf-physics+truth-early@0.25"
+    assert handover_name("dpe", 0.4, False) == "dpe+truth-late@0.4"
+    for bad in (-0.1, np.inf, np.nan):
+        with pytest.raises(ValueError, match="handover time"):
+            handover_predictions(case, pred, bad, truth_early=True)
 
 
 def _uneven_cases(config, n=4):

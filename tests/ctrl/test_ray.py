@@ -228,6 +228,7 @@ def test_sweep_table_on_a_two_by_two_grid(catch_data, tmp_path, capsys):
     assert res["throws"] == 3 and res["score"]["radii"] == [0.05, 0.10, 0.15, 0.20]
     config = json.loads((out / "s.config.json").read_text())
     assert config.pop("schema_version") == 1 and config.pop("oipp_version") == res["oipp_version"]
+    assert config.pop("libraries") == res["libraries"]
     assert config == res["config"] and config["grid"] == {"pid.kp": [2.0, 8.0], "pid.ki": [0.0, 0.3]}
     table = (out / "s.md").read_text()
     assert table in printed
