@@ -28,6 +28,7 @@ from __future__ import annotations
 import ast
 import dataclasses
 import re
+import sys
 from collections.abc import Mapping
 from dataclasses import asdict
 from pathlib import Path
@@ -66,6 +67,23 @@ def filter_config_dict(config: EKFConfig | Mapping | None) -> dict | None:
     raise TypeError(f"filter_config must be an EKFConfig, a dict of its fields or None, got {type(config).__name__}")
 
 
+def _canonical(obj: Any) -> Any:
+    """``obj`` rebuilt for a file that depends on its content only: every dict, list and tuple a new
+    one (no container shared between two places) and every string interned (equal strings one
+    object). Pickle writes a second reference to an object it has written as a back-reference,
+    so without this a payload read back from a resume state (new string objects) and the same
+    payload built fresh (the code's interned literals) are written as different bytes."""
+    if isinstance(obj, dict):
+        return {_canonical(k): _canonical(v) for k, v in obj.items()}
+    if isinstance(obj, list):
+        return [_canonical(v) for v in obj]
+    if isinstance(obj, tuple):
+        return tuple(_canonical(v) for v in obj)
+    if type(obj) is str:
+        return sys.intern(obj)
+    return obj
+
+
 def save_checkpoint(path: str | Path, model: ImpactNet, window: WindowConfig, name: str | None = None,
                     filter_config: EKFConfig | Mapping | None = None, **meta: Any) -> Path:
     """Write ``model`` with its window geometry and ``meta`` (train_config, split, data, history...).
@@ -96,7 +114,7 @@ def save_checkpoint(path: str | Path, model: ImpactNet, window: WindowConfig, na
         **meta,
     }
     tmp = path.with_suffix(path.suffix + ".tmp")
-    torch.save(payload, tmp)
+    torch.save(_canonical(payload), tmp)
     tmp.replace(path)
     return path
 

@@ -88,6 +88,27 @@ def test_same_config_gives_the_same_checkpoint_bytes(flights, tmp_path, name):
     assert c["best_val_ie"] != a["best_val_ie"]
 
 
+@pytest.mark.parametrize("name", ["dpe", "recommended"])
+def test_a_resumed_run_writes_the_bytes_of_an_uninterrupted_one(flights, tmp_path, name):
+    """Stopped after 1 epoch and resumed to 2, or resumed once finished, the checkpoint is the
+    uninterrupted run's byte for byte (its history read back from the resume state pickles as
+    the fresh one does)."""
+    split = make_split(flights, ("ball", "box"), ("leaf",), seed=0)
+    cfg = replace(TINY, max_epochs=2, fusion_groups=2) if name == "recommended" else replace(TINY, max_epochs=2)
+    data = prepare_data(flights, split, cfg, seed=0, observe=truth_observe)
+    whole = tmp_path / "whole" / "m.pt"
+    train_model(data, name, cfg, whole, seed=0, progress=False)
+    parts = tmp_path / "parts" / "m.pt"
+    if name == "dpe":
+        train_model(data, name, replace(cfg, max_epochs=1), parts, seed=0, progress=False)
+        train_model(data, name, cfg, parts, seed=0, resume=True, progress=False)
+        assert parts.read_bytes() == whole.read_bytes()
+    train_model(data, name, cfg, whole, seed=0, resume=True, progress=False)  # finished: refitted, rewritten
+    again = tmp_path / "again" / "m.pt"
+    train_model(data, name, cfg, again, seed=0, progress=False)
+    assert whole.read_bytes() == again.read_bytes()
+
+
 def test_the_safety_time_cap_is_reported_as_such(flights, tmp_path):
     split = make_split(flights, ("ball", "box"), ("leaf",), seed=0)
     cfg = replace(TINY, max_epochs=50, max_minutes=1e-9)
