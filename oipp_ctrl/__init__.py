@@ -20,7 +20,8 @@ _NAMES = {
     "HedgeConfig": "hedge", "HedgeController": "hedge",
     "ControlInput": "interface", "Controller": "interface",
     "CatchConfig": "catching", "prepare_case": "catching", "predict_cases": "catching",
-    "oracle_predictions": "catching", "trial_starts": "catching", "simulate_throw": "catching",
+    "oracle_predictions": "catching", "handover_predictions": "catching", "trial_starts": "catching",
+    "simulate_throw": "catching",
     "run_controller": "catching", "success_rates": "catching",
     "Catcher": "runtime", "CatcherConfig": "runtime", "Command": "runtime",
 }

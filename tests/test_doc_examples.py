@@ -35,12 +35,13 @@ API = ROOT / "docs" / "api.md"
 def test_the_api_page_covers_every_task():
     text = API.read_text()
     for task in ("Load a recording", "Predict the impact point", "Give any predictor a calibrated",
-                 "Control one step", "Run a closed loop", "Plug in your own predictor", "Plug in your own controller"):
+                 "Control one step", "Run a closed loop", "Plug in your own predictor", "Plug in your own controller",
+                 "Find where prediction errors cost catches"):
         assert f"## {task}" in text
-    assert len(python_blocks(API)) == 7
+    assert len(python_blocks(API)) == 8
 
 
-@pytest.mark.parametrize("index", range(7))
+@pytest.mark.parametrize("index", range(8))
 def test_api_examples_run(index, capsys):
     block = python_blocks(API)[index]
     assert len(block.strip().splitlines()) <= 40, "an API example stays short"
