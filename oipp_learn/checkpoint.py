@@ -75,9 +75,9 @@ def _canonical(obj: Any) -> Any:
     payload built fresh (the code's interned literals) are written as different bytes."""
     if isinstance(obj, dict):
         return {_canonical(k): _canonical(v) for k, v in obj.items()}
-    if isinstance(obj, list):
+    if type(obj) is list:
         return [_canonical(v) for v in obj]
-    if isinstance(obj, tuple):
+    if type(obj) is tuple:  # a named tuple keeps its type (and its sharing)
         return tuple(_canonical(v) for v in obj)
     if type(obj) is str:
         return sys.intern(obj)
