@@ -37,6 +37,7 @@ from oipp_ctrl.catching import (
     ThrowCase,
     ThrowPredictions,
     bound_rates,
+    check_handover_time,
     handover_name,
     handover_predictions,
     oracle_predictions,
@@ -226,8 +227,7 @@ def _schedule(names, controllers, cases, observations, starts, config: CatchConf
     outs = {f"{n}/{c}": [None] * len(parts) for n in every for c in controllers}
 
     builds = sum(n not in prebuilt and n != "oracle" for n in names)
-    total = builds + len(names) * len(parts) * (1 + len(controllers)) + (len(every) - len(names)) * len(parts) * len(
-        controllers)
+    total = builds + len(parts) * (len(names) + len(every) * len(controllers))  # predictions, then closed loops
     with Pipeline(ex, desc="predict + catch", progress=progress, unit="job", total=total) as pipe:
         def catch(name: str, j: int) -> None:
             ref = ex.put(preds[name][j])
@@ -303,10 +303,9 @@ def handover_names(names: Sequence[str], handovers: Sequence[float]) -> dict[str
     """Per predictor (the oracle has none) its handover variants ``(name, time s, truth early)``:
     for each time, truth early then truth late (:func:`oipp_ctrl.catching.handover_name`)."""
     for at in handovers:
-        if not (np.isfinite(at) and at >= 0):
-            raise ValueError(f"handover times must be finite and >= 0 s, got {at}")
+        check_handover_time(at)
     return {n: [(handover_name(n, float(at), early), float(at), early) for at in handovers for early in (True, False)]
-            for n in names if n != "oracle" and handovers}
+            for n in names if n != "oracle"}
 
 
 def training_throws(ds: Dataset, split: Split, seed: int) -> tuple[Dataset, Dataset]:

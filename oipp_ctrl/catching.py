@@ -186,6 +186,12 @@ def handover_name(name: str, at: float, truth_early: bool) -> str:
     return f"{name}+truth-{'early' if truth_early else 'late'}@{at:g}"
 
 
+def check_handover_time(at: float) -> None:
+    """Raise ValueError unless ``at`` (s before the impact) is finite and >= 0."""
+    if not (math.isfinite(at) and at >= 0):
+        raise ValueError(f"handover time must be finite and >= 0 s, got {at}")
+
+
 def handover_predictions(case: ThrowCase, pred: ThrowPredictions, at: float, truth_early: bool) -> ThrowPredictions:
     """``pred`` with the oracle's answers at some ticks: a reference for where prediction error costs catches.
 
@@ -194,8 +200,7 @@ def handover_predictions(case: ThrowCase, pred: ThrowPredictions, at: float, tru
     the ticks below ``at`` s do (the predictor's answers early, perfect late prediction). The
     truth is the true point and time to go with a zero covariance (where ``pred`` has one).
     """
-    if not (math.isfinite(at) and at >= 0):
-        raise ValueError(f"handover time must be finite and >= 0 s, got {at}")
+    check_handover_time(at)
     true_ttg = case.t_impact - case.t_ticks
     use = true_ttg >= at if truth_early else true_ttg < at
     points, ttg = pred.points.copy(), pred.time_to_go.copy()

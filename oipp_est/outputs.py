@@ -32,27 +32,24 @@ RESULT_LIBRARIES = ("numpy", "scipy", "numba", "torch", "scikit-learn", "filterp
 """Distributions whose release a result's numbers depend on (round-off in the filter, the fits, the solvers)."""
 
 
-def package_version() -> str:
-    """The installed version of the ``oipp`` distribution (``"unknown"`` when not installed)."""
+def _installed_version(distribution: str, absent: str) -> str:
+    """The installed version of ``distribution``, or ``absent`` when it is not installed."""
     from importlib import metadata
 
     try:
-        return metadata.version("oipp")
+        return metadata.version(distribution)
     except metadata.PackageNotFoundError:
-        return "unknown"
+        return absent
+
+
+def package_version() -> str:
+    """The installed version of the ``oipp`` distribution (``"unknown"`` when not installed)."""
+    return _installed_version("oipp", "unknown")
 
 
 def library_versions() -> dict[str, str]:
     """The installed release of each of :data:`RESULT_LIBRARIES` (``"missing"`` where absent)."""
-    from importlib import metadata
-
-    out = {}
-    for name in RESULT_LIBRARIES:
-        try:
-            out[name] = metadata.version(name)
-        except metadata.PackageNotFoundError:
-            out[name] = "missing"
-    return out
+    return {name: _installed_version(name, "missing") for name in RESULT_LIBRARIES}
 
 
 def write_text(path: str | Path, text: str) -> Path:
