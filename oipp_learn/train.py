@@ -15,8 +15,9 @@ error (m) of a fixed random sample of ``val_windows`` validation windows is meas
 prediction code itself; the learning rate is multiplied by ``lr_factor`` after ``lr_patience``
 epochs without improvement (``ReduceLROnPlateau``), the best weights are kept and training
 stops after ``patience`` epochs without improvement or after ``max_epochs``: both count
-epochs, so the same config, data and seed give the same checkpoint, byte for byte, on any
-machine at any load. ``max_minutes`` (0 = none, the shipped configs) is only a safety stop:
+epochs, so the same config, data and seed give the same checkpoint, byte for byte, at any
+load, and, on the portable kernels of :mod:`oipp_learn.kernels`, on any x86-64 machine with
+the same library releases. ``max_minutes`` (0 = none, the shipped configs) is only a safety stop:
 when it ends a run, the run is reported as cut short by the clock (``stop_reason``
 ``"safety time cap"``, a warning), since its result then depends on the machine's speed.
 
@@ -46,6 +47,7 @@ from oipp_est.progress import progress as progress_bar
 from oipp_est.types import DataError, Dataset, ImpactBatch, Observation, Split, Trajectory
 from oipp_learn.checkpoint import filter_config_dict, filter_config_of, load_checkpoint, save_checkpoint
 from oipp_learn.fusion import FUSION_NAME, RECOMMENDED, fit_queries, fit_table, inner_groups, inner_split
+from oipp_learn.kernels import not_portable_message, training_kernels
 from oipp_learn.losses import LossConfig, TorchBatch, compute_loss
 from oipp_learn.models import ImpactNet, build_model
 from oipp_learn.predictor import LearnedPredictor, predict_windows
@@ -302,15 +304,28 @@ def train_model(
     """Train ``model_name`` on ``data``; write the checkpoint ``out`` and its companions.
 
     Returns the run summary (also written as ``out.json``). ``"oipp-fusion"`` (alias
-    ``"recommended"``) is trained by :func:`train_fusion`.
+    ``"recommended"``) is trained by :func:`_train_fusion`.
 
     An existing run at ``out`` is continued with ``resume`` (which refuses another seed,
     split or model than the stored ones; a run that already ended stays as it is) and started
     again only with ``overwrite``; otherwise :class:`FileExistsError`. The resume state is
     written to a temporary file and renamed, so a kill never leaves a torn state.
+
+    The run is on portable kernels (:mod:`oipp_learn.kernels`: oneDNN off; MKL and ATen as the
+    environment set them, recorded as the summary's ``kernels``, with a warning where they
+    make the checkpoint depend on the processor).
     """
-    if model_name in (FUSION_NAME, RECOMMENDED):
-        return train_fusion(data, cfg, out, seed=seed, resume=resume, progress=progress, overwrite=overwrite)
+    with training_kernels() as kernels:
+        if not kernels["portable"]:
+            warnings.warn(not_portable_message(kernels), RuntimeWarning, stacklevel=2)
+        if model_name in (FUSION_NAME, RECOMMENDED):
+            return _train_fusion(data, cfg, out, seed, resume, progress, overwrite, kernels)
+        return _train_network(data, model_name, cfg, out, seed, resume, progress, overwrite, kernels)
+
+
+def _train_network(data: PreparedData, model_name: str, cfg: TrainConfig, out: str | Path, seed: int, resume: bool,
+                   progress: bool, overwrite: bool, kernels: dict) -> dict:
+    """:func:`train_model` of one network; ``kernels``: :func:`oipp_learn.kernels.kernel_report` of the run."""
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     side = out.with_name(out.name + ".state.pt")
@@ -416,6 +431,7 @@ def train_model(
         "stop_reason": stop_reason,
         "minutes": (time.monotonic() - t0) / 60,
         "best_val_ie": best,
+        "kernels": kernels,
     }
     save_checkpoint(out, model, cfg.window(), filter_config=data.filter_config, train_config=asdict(cfg),
                     split=split_to_dict(data.split), data=data.source, history=history, epoch=len(history),
@@ -426,8 +442,8 @@ def train_model(
     return summary
 
 
-def train_fusion(data: PreparedData, cfg: TrainConfig, out: str | Path, seed: int = 0, resume: bool = False,
-                 progress: bool = True, overwrite: bool = False) -> dict:
+def _train_fusion(data: PreparedData, cfg: TrainConfig, out: str | Path, seed: int, resume: bool, progress: bool,
+                  overwrite: bool, kernels: dict) -> dict:
     """Train ``oipp-fusion`` (:mod:`oipp_learn.fusion`): inner leave-objects-out members, the
     blend fitted on their out-of-object answers, then the members on every seen object.
 
@@ -435,6 +451,7 @@ def train_fusion(data: PreparedData, cfg: TrainConfig, out: str | Path, seed: in
     ``cfg.fusion_late`` a model name, that network (trained the same way). Writes ``out`` (the
     fusion checkpoint), ``out.json`` and the members' own runs under ``<out stem>.members/``
     (``inner<g>.pt``, ``late_inner<g>.pt``, ``net.pt``, ``late.pt``, each resumable).
+    ``kernels``: the :func:`~oipp_learn.kernels.kernel_report` of the run, for its summary.
     """
     from oipp_est.baselines.physics import PhysicsConfig, PhysicsPredictor
     from oipp_est.data.split import subset
@@ -499,6 +516,7 @@ def train_fusion(data: PreparedData, cfg: TrainConfig, out: str | Path, seed: in
         "source": data.source, "inner": inner, "fit_queries": n_fit,
         "table": table.as_dict(), "epochs": payload["run"]["epochs"], "stop_reason": payload["run"]["stop_reason"],
         "best_val_ie": payload["run"]["best_val_ie"], "minutes": (time.monotonic() - t0) / 60,
+        "kernels": kernels,
     }
     write_json(out.with_suffix(".json"), summary, default=str)
     return summary

@@ -8,6 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from oipp_learn.kernels import request_portable
+
+request_portable()  # before any torch operation: the tests train on portable kernels, as oipp train does
+
 SHARED_DATA = Path(os.environ.get("OIPP_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
 """The real recordings: ``../shared/data`` beside the project root (override: OIPP_SHARED_DATA)."""
 

@@ -247,6 +247,9 @@ def _fold_model(name: str, kind: str, fold: int, split, qs, plane: float, ds, cf
 
 def run(args: argparse.Namespace) -> int:
     """Execute ``oipp cv`` (its tasks on the executor of ``--jobs`` / ``--ray``)."""
+    from oipp_learn.kernels import request_portable
+
+    request_portable()  # before the first torch operation, here and in the workers
     with open_executor(args) as executor:
         return _run(args, executor)
 
@@ -381,7 +384,7 @@ def _run(args: argparse.Namespace, executor) -> int:
             if info is not None:
                 training.setdefault(name, {})[str(f)] = {
                     "checkpoint": info["path"], "reused": info["reused"],
-                    **({k: info["summary"][k] for k in ("epochs", "stop_reason", "best_val_ie", "minutes")
+                    **({k: info["summary"][k] for k in ("epochs", "stop_reason", "best_val_ie", "minutes", "kernels")
                         if k in info["summary"]} if info["summary"] else {})}
             q = len(qs.queries)
             preds[name]["points"].append(np.asarray(batch.points, dtype=float).reshape(q, 3))

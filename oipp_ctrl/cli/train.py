@@ -63,6 +63,9 @@ def _train_run(data, model: str, cfg, out: Path, seed: int, resume: bool, overwr
 
 def run_train(args: argparse.Namespace) -> int:
     """Entry point of ``oipp train``."""
+    from oipp_learn.kernels import request_portable
+
+    request_portable()  # before the first torch operation, here and in the workers
     from oipp_ctrl.parallel import Pipeline
     from oipp_est.data.formats import ekf_config
     from oipp_est.data.split import describe_split, make_split
