@@ -26,10 +26,11 @@ import hashlib, sys, tempfile, contextlib
 from dataclasses import replace
 import oipp_learn.train as train
 from oipp_est.data.split import make_split
+from oipp_learn.kernels import kernel_report
 from tests.learn.conftest import flights
 from tests.synth import TINY, truth_observe
 if sys.argv[1] == "native":  # oneDNN left on: the kernels of the processor
-    train.training_kernels = lambda: contextlib.nullcontext(train.kernel_report())
+    train.training_kernels = lambda: contextlib.nullcontext(kernel_report())
 ds = flights.__wrapped__()
 cfg = replace(TINY, max_epochs=3, windows_per_epoch=64, batch_size=16)
 data = train.prepare_data(ds, make_split(ds, ("ball", "box"), ("leaf",), seed=0), cfg, seed=0, observe=truth_observe)
