@@ -14,6 +14,10 @@ training data prepared once per seed): ``--out`` then names each checkpoint with
 and ``{seed}`` (e.g. ``runs/{model}-s{seed}.pt``). The runs are tasks on ``--jobs N`` processes
 or on Ray (``--ray [ADDRESS]``, :mod:`oipp_ctrl.parallel`); each gives the checkpoint it gives
 alone. On a Ray cluster of several machines ``--out`` must lie in a folder every machine sees.
+
+Training runs on portable CPU kernels (:mod:`oipp_learn.kernels`: the command sets
+``MKL_CBWR=COMPATIBLE`` and ``ATEN_CPU_CAPABILITY=avx2`` unless the environment has them), so
+that another x86-64 machine gives the same checkpoint; each run's JSON records its ``kernels``.
 """
 
 from __future__ import annotations
