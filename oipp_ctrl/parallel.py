@@ -66,6 +66,15 @@ RAY_RETRIES = 1
 ONE_THREAD_ENV = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1"}
 """Environment of the worker processes: one math thread each."""
 
+
+def ray_worker_env() -> dict[str, str]:
+    """Environment of every Ray worker of this driver: :data:`ONE_THREAD_ENV` plus the training
+    kernels' variables (:mod:`oipp_learn.kernels`) where this process has them, so that the nodes
+    of a cluster started elsewhere train on the kernels the command chose."""
+    from oipp_learn.kernels import KERNELS_ENV, PORTABLE_ENV
+
+    return {**ONE_THREAD_ENV, **{k: os.environ[k] for k in (*PORTABLE_ENV, KERNELS_ENV) if k in os.environ}}
+
 _LOOPBACK_ENV = "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"
 """Ray >= 2.61 turns a node address of 127.0.0.1 into the machine's external one unless this is 0
 (the single-machine mode, which also makes every Ray server listen on loopback only)."""
@@ -451,7 +460,7 @@ def start_local_ray(num_cpus: int | None = None) -> float:
         # address="local": a new instance even where another Ray runs on this machine (never join that one)
         ray.init(address="local", num_cpus=num_cpus or os.cpu_count() or 1, _node_ip_address="127.0.0.1",
                  include_dashboard=False,
-                 logging_level=logging.WARNING, runtime_env={"env_vars": dict(ONE_THREAD_ENV)})
+                 logging_level=logging.WARNING, runtime_env={"env_vars": ray_worker_env()})
     return time.perf_counter() - t0
 
 
@@ -463,7 +472,7 @@ def _connect(address: str) -> None:
     local = host in ("127.0.0.1", "localhost")  # a cluster on loopback: this driver joins it on loopback too
     try:
         with loopback_only() if local else contextlib.nullcontext():
-            ray.init(address=address, logging_level=logging.WARNING, runtime_env={"env_vars": dict(ONE_THREAD_ENV)})
+            ray.init(address=address, logging_level=logging.WARNING, runtime_env={"env_vars": ray_worker_env()})
     except (ConnectionError, RuntimeError, ValueError, TimeoutError) as exc:
         raise ExecutorError(f"--ray {address}: cannot join the Ray cluster there ({_first_line(exc)})") from exc
 

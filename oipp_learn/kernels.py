@@ -7,11 +7,17 @@ such a difference into other weights (measured: a 60-epoch DPE run 0.1560 m agai
 best validation IE on two machines). Training therefore runs on kernels that do not depend on
 the processor:
 
-- oneDNN off for the run (:func:`training_kernels`; about 10 % slower);
+- oneDNN off for the run (:func:`training_kernels`);
 - MKL in its conditional-numerical-reproducibility mode ``COMPATIBLE``, the mode it documents
-  as giving the same results on every x86-64 processor, Intel or not (about 1.5-2 times slower
-  training; its ``AVX2`` mode is not honoured on non-Intel processors);
+  as giving the same results on every x86-64 processor, Intel or not (its ``AVX2`` mode is not
+  honoured on non-Intel processors);
 - ATen's capability pinned to AVX2.
+
+The price is speed: DPE trains about 2.8 times slower than on the processor's own kernels
+(oneDNN off about 1.6 times, ``COMPATIBLE`` the rest). ``OIPP_KERNELS=native`` (``oipp train
+--kernels native``, also ``oipp cv``) chooses the processor's own kernels instead, for a run
+that need not give the same bytes elsewhere: nothing is set or switched off, and the run
+records ``requested: native`` without a warning.
 
 MKL reads its mode once, at its first call, and ATen its capability at its first dispatch, so
 both are environment variables (:data:`PORTABLE_ENV`) that must be set before the process's
@@ -32,6 +38,11 @@ from pathlib import Path
 PORTABLE_ENV: dict[str, str] = {"MKL_CBWR": "COMPATIBLE", "ATEN_CPU_CAPABILITY": "avx2"}
 """Environment of portable kernels: MKL's reproducibility mode and ATen's capability."""
 
+KERNELS_ENV: str = "OIPP_KERNELS"
+"""Environment variable choosing the training kernels: one of :data:`KERNEL_CHOICES` (unset: portable)."""
+KERNEL_CHOICES: tuple[str, ...] = ("portable", "native")
+"""``portable``: the same bytes on every x86-64 machine; ``native``: the processor's own, faster kernels."""
+
 MKL_MODES: dict[int, str] = {0: "off", 1: "unset", 2: "AUTO", 3: "COMPATIBLE", 4: "SSE2", 6: "SSSE3", 7: "SSE4_1",
                              8: "SSE4_2", 9: "AVX", 10: "AVX2", 12: "AVX512", 14: "AVX512_E1"}
 """MKL's ``mkl_cbwr_get(MKL_CBWR_BRANCH)`` codes (``mkl_cbwr.h``) -> the names of ``MKL_CBWR``."""
@@ -40,9 +51,20 @@ _MKL_BRANCH = 1
 """``MKL_CBWR_BRANCH``: the code path part of MKL's mode."""
 
 
+def kernel_choice() -> str:
+    """The training kernels :data:`KERNELS_ENV` asks for (``portable`` where unset); ValueError
+    naming the variable for a value outside :data:`KERNEL_CHOICES`."""
+    choice = os.environ.get(KERNELS_ENV, "portable").strip().lower() or "portable"
+    if choice not in KERNEL_CHOICES:
+        raise ValueError(f"{KERNELS_ENV}={os.environ[KERNELS_ENV]!r}: expected one of {', '.join(KERNEL_CHOICES)}")
+    return choice
+
+
 def request_portable() -> None:
-    """Put :data:`PORTABLE_ENV` into the environment (values already there are kept); effective
-    only before the process's first torch operation."""
+    """Put :data:`PORTABLE_ENV` into the environment (values already there are kept) unless
+    :func:`kernel_choice` is ``native``; effective only before the process's first torch operation."""
+    if kernel_choice() == "native":
+        return
     for key, value in PORTABLE_ENV.items():
         os.environ.setdefault(key, value)
 
@@ -75,13 +97,17 @@ def kernel_report() -> dict:
 
 @contextlib.contextmanager
 def training_kernels() -> Iterator[dict]:
-    """oneDNN off for the block (restored after it); yields :func:`kernel_report` of it."""
+    """The kernels of a training block: oneDNN off (restored after it) unless
+    :func:`kernel_choice` is ``native``; yields :func:`kernel_report` of it with ``requested``
+    (the choice) added."""
     import torch
 
+    choice = kernel_choice()
     before = torch.backends.mkldnn.enabled
-    torch.backends.mkldnn.enabled = False
+    if choice == "portable":
+        torch.backends.mkldnn.enabled = False
     try:
-        yield kernel_report()
+        yield {**kernel_report(), "requested": choice}
     finally:
         torch.backends.mkldnn.enabled = before
 
@@ -91,4 +117,5 @@ def not_portable_message(report: dict) -> str:
     return (f"training kernels are not portable (MKL mode {report['mkl']}, ATen {report['aten']}): the checkpoint "
             "is reproducible on this machine only; set "
             + " ".join(f"{k}={v}" for k, v in PORTABLE_ENV.items())
-            + " before the first torch operation (oipp train and oipp cv do)")
+            + f" before the first torch operation (oipp train and oipp cv do), or {KERNELS_ENV}=native to choose "
+            "the processor's own kernels without this warning")

@@ -313,10 +313,11 @@ def train_model(
 
     The run is on portable kernels (:mod:`oipp_learn.kernels`: oneDNN off; MKL and ATen as the
     environment set them, recorded as the summary's ``kernels``, with a warning where they
-    make the checkpoint depend on the processor).
+    make the checkpoint depend on the processor), or on the processor's own where
+    ``OIPP_KERNELS=native`` asks for them (recorded, no warning).
     """
     with training_kernels() as kernels:
-        if not kernels["portable"]:
+        if kernels["requested"] == "portable" and not kernels["portable"]:
             warnings.warn(not_portable_message(kernels), RuntimeWarning, stacklevel=2)
         if model_name in (FUSION_NAME, RECOMMENDED):
             return _train_fusion(data, cfg, out, seed, resume, progress, overwrite, kernels)

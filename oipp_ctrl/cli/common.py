@@ -150,6 +150,14 @@ def add_parallel_flags(p: argparse.ArgumentParser, what: str, throws_per_task: i
                             "the same results with any --jobs or --ray")
 
 
+def add_kernels_flag(p: argparse.ArgumentParser) -> None:
+    """``--kernels portable|native`` of a command that trains (:mod:`oipp_learn.kernels`)."""
+    p.add_argument("--kernels", choices=("portable", "native"), default=None,
+                   help="training kernels: portable (the same checkpoint on every x86-64 machine; the default, "
+                        "unless OIPP_KERNELS says otherwise) or native (this processor's own, about 2-3 times "
+                        "faster, reproducible on this machine only)")
+
+
 def open_executor(args: argparse.Namespace):
     """:func:`oipp_ctrl.parallel.open_executor` of the command's ``--jobs`` and ``--ray``."""
     from oipp_ctrl.parallel import open_executor as opened

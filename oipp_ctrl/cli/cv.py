@@ -36,6 +36,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import os
 import time
 from pathlib import Path
 
@@ -43,6 +44,7 @@ import numpy as np
 
 from oipp_ctrl.cli.common import (
     add_handover_flag,
+    add_kernels_flag,
     add_parallel_flags,
     load_reporting_exclusions,
     name_list,
@@ -91,6 +93,7 @@ def register(subparsers) -> None:
     p.add_argument("--forecast-scale", action=argparse.BooleanOptionalAction, default=True,
                    help="scale the cross-fitted covariances by each query's forecast residual "
                         "(oipp_est.forecast; default on; --no-forecast-scale: by lead time only)")
+    add_kernels_flag(p)
     add_parallel_flags(p, "the fold trainings, predictions and catching", THROWS_PER_TASK)
     p.set_defaults(func=run)
 
@@ -247,8 +250,10 @@ def _fold_model(name: str, kind: str, fold: int, split, qs, plane: float, ds, cf
 
 def run(args: argparse.Namespace) -> int:
     """Execute ``oipp cv`` (its tasks on the executor of ``--jobs`` / ``--ray``)."""
-    from oipp_learn.kernels import request_portable
+    from oipp_learn.kernels import KERNELS_ENV, request_portable
 
+    if args.kernels is not None:
+        os.environ[KERNELS_ENV] = args.kernels  # the workers inherit the choice
     request_portable()  # before the first torch operation, here and in the workers
     with open_executor(args) as executor:
         return _run(args, executor)

@@ -17,16 +17,18 @@ alone. On a Ray cluster of several machines ``--out`` must lie in a folder every
 
 Training runs on portable CPU kernels (:mod:`oipp_learn.kernels`: the command sets
 ``MKL_CBWR=COMPATIBLE`` and ``ATEN_CPU_CAPABILITY=avx2`` unless the environment has them), so
-that another x86-64 machine gives the same checkpoint; each run's JSON records its ``kernels``.
+that another x86-64 machine gives the same checkpoint; ``--kernels native`` chooses the
+processor's own, faster ones instead; each run's JSON records its ``kernels``.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 from dataclasses import replace
 from pathlib import Path
 
-from oipp_ctrl.cli.common import add_parallel_flags, int_list, names, open_executor
+from oipp_ctrl.cli.common import add_kernels_flag, add_parallel_flags, int_list, names, open_executor
 from oipp_est.data.formats import FORMATS
 from oipp_learn.specs import ALIASES, LEARNED_MODELS
 
@@ -67,8 +69,10 @@ def _train_run(data, model: str, cfg, out: Path, seed: int, resume: bool, overwr
 
 def run_train(args: argparse.Namespace) -> int:
     """Entry point of ``oipp train``."""
-    from oipp_learn.kernels import request_portable
+    from oipp_learn.kernels import KERNELS_ENV, request_portable
 
+    if args.kernels is not None:
+        os.environ[KERNELS_ENV] = args.kernels  # the workers inherit the choice
     request_portable()  # before the first torch operation, here and in the workers
     from oipp_ctrl.parallel import Pipeline
     from oipp_est.data.formats import ekf_config
@@ -136,5 +140,6 @@ def register(subparsers) -> None:
     p.add_argument("--ekf-preset", default=None, choices=("real", "sim"),
                    help="EKF preset whose states the models train on and read "
                         "(default: the format's, sim for sim data, else real)")
+    add_kernels_flag(p)
     add_parallel_flags(p, "the training runs")
     p.set_defaults(func=run_train)
