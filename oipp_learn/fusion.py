@@ -8,10 +8,10 @@ the state is known well). The fusion answers every query with both and blends th
 .. math::
 
     \\hat r = w(\\tau) \\, r_{net} + (1 - w(\\tau)) \\, r_{phys}, \\qquad
-    w = \\mathrm{clip}_{[0,1]} \\frac{E[e_p \\cdot e_p] - E[e_n \\cdot e_p]}
-                                     {E[e_n \\cdot e_n] + E[e_p \\cdot e_p] - 2 E[e_n \\cdot e_p]}
+    w = \\arg\\min_{0 \\le w \\le 1} \\; \\frac{1}{Q} \\sum_q \\lVert w \\, e_{n,q} + (1 - w) \\, e_{p,q} \\rVert
 
-the variance-minimising weight of two correlated estimates (Bates and Granger), fitted per
+the weight that minimises the mean error of the blend over the fitting queries (the mean IE
+that the project scores; ``e`` the members' errors), fitted per
 bin of the physics rollout's predicted time to impact ``tau`` (:data:`FUSION_EDGES`) and
 interpolated linearly between bin centres; the time to impact is blended the same way with its own weights. The
 covariance of the blended point and the variance of the blended time are the
@@ -41,6 +41,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
+from scipy.optimize import minimize_scalar
 
 from oipp_est.baselines.physics import PhysicsConfig, PhysicsPredictor
 from oipp_est.calibration import ErrorModel, fit_error_model
@@ -77,7 +78,14 @@ def _borrowed(bins: np.ndarray, n_bins: int, b: int, min_count: int) -> np.ndarr
 
 
 def blend_weight(e_net: np.ndarray, e_phys: np.ndarray) -> float:
-    """Variance-minimising weight of the first of two correlated estimates (see module docstring).
+    """Weight ``w`` in [0, 1] of the first of two estimates that minimises the mean norm of the
+    blended error ``w e_net + (1 - w) e_phys`` (see module docstring).
+
+    The mean norm, not the mean square: pooled over objects whose errors differ in scale, the
+    square lets the few objects with the largest errors choose the weight for all (on the real
+    recordings' leave-objects-out folds its weights made the pooled IE worse than the physics
+    member's alone at 0.01-0.2 s to impact). The objective is convex in ``w``; it is minimised
+    by bounded scalar search to ``1e-6``.
 
     Parameters
     ----------
@@ -85,12 +93,19 @@ def blend_weight(e_net: np.ndarray, e_phys: np.ndarray) -> float:
         Errors of the two estimates on the same queries.
     """
     e_net, e_phys = np.reshape(e_net, (len(e_net), -1)), np.reshape(e_phys, (len(e_phys), -1))
-    a, b = float(np.mean(np.sum(e_net**2, axis=1))), float(np.mean(np.sum(e_phys**2, axis=1)))
-    c = float(np.mean(np.sum(e_net * e_phys, axis=1)))
-    den = a + b - 2.0 * c
-    if den <= 1e-12:  # identical errors: either will do
+    gap = e_net - e_phys
+    if not np.any(gap):  # identical errors: either will do
         return 0.5
-    return float(np.clip((b - c) / den, 0.0, 1.0))
+
+    def mean_error(w: float) -> float:
+        return float(np.mean(np.linalg.norm(e_phys + w * gap, axis=1)))
+
+    best = minimize_scalar(mean_error, bounds=(0.0, 1.0), method="bounded", options={"xatol": 1e-6})
+    w = float(best.x)
+    for end in (0.0, 1.0):  # the bounded search never returns an end exactly
+        if mean_error(end) <= mean_error(w):
+            w = end
+    return w
 
 
 @dataclass(frozen=True)

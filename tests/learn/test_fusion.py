@@ -39,8 +39,26 @@ def test_blend_weight_by_hand():
     assert blend_weight(z, 2 * z) == 1.0
     rng = np.random.default_rng(0)
     e1, e2 = rng.normal(0, 1, 200_000), rng.normal(0, 2, 200_000)  # independent, variances 1 and 4
-    assert blend_weight(e1, e2) == pytest.approx(0.8, abs=0.01)
+    assert blend_weight(e1, e2) == pytest.approx(0.8, abs=0.01)  # Gaussian: the variance-minimising weight
     assert blend_weight(e1, e1) == 0.5
+
+
+def test_blend_weight_minimises_the_mean_error_not_the_mean_square():
+    """The network exact on 3 of 4 queries and 3 off on the fourth, physics 1 off on all: the
+    mean error 1 - w/4 is least at w = 1 (0.75), where the squared form's weight 1/7 gives 27/28."""
+    e_net, e_phys = np.array([0.0, 0.0, 0.0, 3.0]), np.ones(4)
+    assert blend_weight(e_net, e_phys) == 1.0
+    a, b, c = np.mean(e_net**2), np.mean(e_phys**2), np.mean(e_net * e_phys)
+    assert (b - c) / (a + b - 2 * c) == pytest.approx(1 / 7)  # the variance-minimising weight
+    w = 1 / 7
+    assert np.mean(np.abs(w * e_net + (1 - w) * e_phys)) == pytest.approx(27 / 28)
+    # 2-D: the minimiser of a convex mean norm inside (0, 1), against a grid
+    rng = np.random.default_rng(1)
+    e_n, e_p = rng.standard_t(2, (400, 2)), rng.normal(0, 1.5, (400, 2))
+    grid = np.linspace(0, 1, 100_001)
+    means = [np.mean(np.linalg.norm(e_p + g * (e_n - e_p), axis=1)) for g in grid[::100]]
+    coarse = grid[::100][int(np.argmin(means))]
+    assert 0 < blend_weight(e_n, e_p) < 1 and abs(blend_weight(e_n, e_p) - coarse) <= 1e-3
 
 
 def _table(pw, tw) -> FusionTable:
