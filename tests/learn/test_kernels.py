@@ -50,6 +50,20 @@ def _checkpoint_hash(mode: str, extra: dict[str, str]) -> str:
     return done.stdout.split()[-1]
 
 
+def _one_epoch(flights):
+    """A one-epoch config and its training data on the synthetic flights."""
+    cfg = replace(TINY, max_epochs=1)
+    return cfg, train.prepare_data(flights, make_split(flights, ("ball", "box"), ("leaf",), seed=0), cfg, seed=0,
+                                   observe=truth_observe)
+
+
+def _train_without_warnings(data, cfg, out) -> dict:
+    """A DPE run whose warnings are errors; its summary."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        return train.train_model(data, "dpe", cfg, out, seed=0, progress=False)
+
+
 @pytest.mark.parametrize("mode", ["portable", "native"])
 def test_portable_training_gives_the_same_bytes_on_an_older_processor(mode):
     """Portable: the same checkpoint with oneDNN and MKL held to SSE4; native (oneDNN on), the
@@ -66,12 +80,8 @@ def test_the_tests_train_on_portable_kernels():
 
 
 def test_a_run_records_its_kernels_and_warns_when_they_are_not_portable(flights, tmp_path, monkeypatch):
-    cfg = replace(TINY, max_epochs=1)
-    data = train.prepare_data(flights, make_split(flights, ("ball", "box"), ("leaf",), seed=0), cfg, seed=0,
-                              observe=truth_observe)
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        summary = train.train_model(data, "dpe", cfg, tmp_path / "a.pt", seed=0, progress=False)
+    cfg, data = _one_epoch(flights)
+    summary = _train_without_warnings(data, cfg, tmp_path / "a.pt")
     assert summary["kernels"]["portable"]
     assert json.loads((tmp_path / "a.json").read_text())["kernels"] == summary["kernels"]
     unpinned = {"onednn": False, "mkl": "AUTO", "aten": "AVX512", "portable": False, "requested": "portable"}
@@ -95,12 +105,8 @@ def test_native_kernels_leave_onednn_on_and_train_without_a_warning(flights, tmp
     with kernels.training_kernels() as report:
         assert torch.backends.mkldnn.enabled and report["onednn"] and report["requested"] == "native"
         assert not report["portable"]
-    cfg = replace(TINY, max_epochs=1)
-    data = train.prepare_data(flights, make_split(flights, ("ball", "box"), ("leaf",), seed=0), cfg, seed=0,
-                              observe=truth_observe)
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        summary = train.train_model(data, "dpe", cfg, tmp_path / "n.pt", seed=0, progress=False)
+    cfg, data = _one_epoch(flights)
+    summary = _train_without_warnings(data, cfg, tmp_path / "n.pt")
     assert summary["kernels"]["requested"] == "native"
 
 
