@@ -60,9 +60,14 @@ def kernel_choice() -> str:
     return choice
 
 
-def request_portable() -> None:
+def request_portable(choice: str | None = None) -> None:
     """Put :data:`PORTABLE_ENV` into the environment (values already there are kept) unless
-    :func:`kernel_choice` is ``native``; effective only before the process's first torch operation."""
+    :func:`kernel_choice` is ``native``; effective only before the process's first torch operation.
+
+    ``choice`` (one of :data:`KERNEL_CHOICES`; None: the environment's) is first written to
+    :data:`KERNELS_ENV`, so that worker processes started after it inherit it."""
+    if choice is not None:
+        os.environ[KERNELS_ENV] = choice
     if kernel_choice() == "native":
         return
     for key, value in PORTABLE_ENV.items():

@@ -152,7 +152,9 @@ def add_parallel_flags(p: argparse.ArgumentParser, what: str, throws_per_task: i
 
 def add_kernels_flag(p: argparse.ArgumentParser) -> None:
     """``--kernels portable|native`` of a command that trains (:mod:`oipp_learn.kernels`)."""
-    p.add_argument("--kernels", choices=("portable", "native"), default=None,
+    from oipp_learn.kernels import KERNEL_CHOICES
+
+    p.add_argument("--kernels", choices=KERNEL_CHOICES, default=None,
                    help="training kernels: portable (the same checkpoint on every x86-64 machine; the default, "
                         "unless OIPP_KERNELS says otherwise) or native (this processor's own, about 2-3 times "
                         "faster, reproducible on this machine only)")

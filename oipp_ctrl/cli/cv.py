@@ -36,7 +36,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import os
 import time
 from pathlib import Path
 
@@ -250,11 +249,9 @@ def _fold_model(name: str, kind: str, fold: int, split, qs, plane: float, ds, cf
 
 def run(args: argparse.Namespace) -> int:
     """Execute ``oipp cv`` (its tasks on the executor of ``--jobs`` / ``--ray``)."""
-    from oipp_learn.kernels import KERNELS_ENV, request_portable
+    from oipp_learn.kernels import request_portable
 
-    if args.kernels is not None:
-        os.environ[KERNELS_ENV] = args.kernels  # the workers inherit the choice
-    request_portable()  # before the first torch operation, here and in the workers
+    request_portable(args.kernels)  # before the first torch operation, here and in the workers
     with open_executor(args) as executor:
         return _run(args, executor)
 

@@ -24,7 +24,6 @@ processor's own, faster ones instead; each run's JSON records its ``kernels``.
 from __future__ import annotations
 
 import argparse
-import os
 from dataclasses import replace
 from pathlib import Path
 
@@ -69,11 +68,9 @@ def _train_run(data, model: str, cfg, out: Path, seed: int, resume: bool, overwr
 
 def run_train(args: argparse.Namespace) -> int:
     """Entry point of ``oipp train``."""
-    from oipp_learn.kernels import KERNELS_ENV, request_portable
+    from oipp_learn.kernels import request_portable
 
-    if args.kernels is not None:
-        os.environ[KERNELS_ENV] = args.kernels  # the workers inherit the choice
-    request_portable()  # before the first torch operation, here and in the workers
+    request_portable(args.kernels)  # before the first torch operation, here and in the workers
     from oipp_ctrl.parallel import Pipeline
     from oipp_est.data.formats import ekf_config
     from oipp_est.data.split import describe_split, make_split
