@@ -22,7 +22,7 @@ _NAMES = {
     "SVRConfig": "baselines.svr", "SVRPredictor": "baselines.svr",
     "PhysicsConfig": "baselines.physics", "PhysicsPredictor": "baselines.physics",
     "ErrorModel": "calibration", "fit_error_model": "calibration", "coverage": "calibration",
-    "CalibratedPredictor": "calibration", "gaussian_nll": "calibration",
+    "CalibratedPredictor": "calibration", "gaussian_nll": "calibration", "physics_leads": "calibration",
     "query_residuals": "forecast", "ForecastResidualOnline": "forecast",
     "EvalConfig": "evaluation", "evaluate": "evaluation", "build_queries": "evaluation",
     "trajectory_impact": "impact",

@@ -2,8 +2,10 @@
 
 A point predictor says where the object will cross the plane but not how sure it is. An
 :class:`ErrorModel` fills that in from data: the residuals ``truth - point`` (horizontal,
-m) of held-out queries are binned by the predictor's *own* predicted time to impact (the
-only lead-time measure available online), and each bin keeps their second moment about
+m) of held-out queries are binned by a predicted time to impact, the *lead* (:data:`LEADS`:
+the predictor's own, or the EKF-physics rollout's of the same history, which is the closer
+one for most predictors: on the real recordings' unseen objects its mean error at k = 30 is
+20 ms, a DPE network's 73, Newton's 60), and each bin keeps their second moment about
 zero (the mean residual is not removed, so a bias widens the ellipse instead of being
 forgotten), scaled so that its ``level`` ellipse holds that share of the bin's residuals
 (:data:`MATCHED_LEVEL`; ``level=None`` keeps the plain second moment). The scaling matters
@@ -15,7 +17,7 @@ object's residuals are scored against the moment of the others, so that an ellip
 for an object the fit never saw. Given the true times to impact too, each bin also keeps the
 variance of the time-to-impact residual, matched the same way to its ``level`` interval.
 :class:`CalibratedPredictor` answers with the base predictor's points and times and the
-model's covariance and time variance at that time.
+model's covariance and time variance at the query's lead.
 
 Coverage of the level-``alpha`` ellipse is the share of queries whose squared Mahalanobis
 distance ``r^T Sigma^-1 r`` is at most the chi-square(2) quantile, which has the closed form
@@ -34,13 +36,13 @@ import numpy as np
 from scipy.special import erfinv
 
 from oipp_est.forecast import FORECAST_LAG, FORECAST_START, answers_with_residuals, query_residuals
-from oipp_est.types import ImpactBatch, ImpactEstimate, Observation, Predictor, Query
+from oipp_est.types import LEADS, ImpactBatch, ImpactEstimate, Observation, Predictor, Query
 
 CHI2_95_2D: float = 5.991464547107979
 """95 % quantile of the chi-square distribution with 2 degrees of freedom, ``-2 ln 0.05``."""
 
 TTI_EDGES: tuple[float, ...] = (0.0, 0.1, 0.2, 0.3, 0.45, 0.6, 0.8, float("inf"))
-"""Bin edges of the predictor's own predicted time to impact, s."""
+"""Bin edges of the lead (a predicted time to impact), s."""
 MATCHED_LEVEL: float = 0.95
 """Coverage the fitted ellipses are matched to on their fit rows."""
 SCALE_EXPONENTS: tuple[float, ...] = (0.0, 0.5, 1.0, 1.5, 2.0, 2.5, 3.0)
@@ -100,7 +102,7 @@ class ErrorModel:
     Attributes
     ----------
     edges : (n + 1,) float
-        Bin edges of the predicted time to impact, s (strictly increasing; the last may be inf).
+        Bin edges of the lead, s (strictly increasing; the last may be inf).
     cov : (n, 2, 2) float
         Residual covariance (truth - point) per bin, m^2: the second moment about zero (the mean
         residual is not removed), matched to its coverage where fitted so, with the fit's floor added.
@@ -126,6 +128,9 @@ class ErrorModel:
     """Samples of the forecast residual the model was fitted with."""
     scale_start: int = FORECAST_START
     """Earliest start sample of those forecasts."""
+    lead: str = "own"
+    """The time to impact the bins are read at (:data:`LEADS`): ``"own"``, the predictor's;
+    ``"physics"``, the EKF-physics rollout's of the same query."""
 
     def __post_init__(self) -> None:
         edges = _check_edges(self.edges, "ErrorModel.edges")
@@ -152,6 +157,8 @@ class ErrorModel:
         if int(self.scale_lag) < 1 or int(self.scale_start) < 0:
             raise ValueError(f"ErrorModel scale: lag {self.scale_lag!r} must be >= 1 and start "
                              f"{self.scale_start!r} >= 0")
+        if self.lead not in LEADS:
+            raise ValueError(f"ErrorModel.lead must be one of {LEADS}, got {self.lead!r}")
         object.__setattr__(self, "edges", edges)
         object.__setattr__(self, "cov", cov)
         object.__setattr__(self, "counts", counts)
@@ -170,7 +177,7 @@ class ErrorModel:
                 and same_var and self.scale_exponent == other.scale_exponent
                 and self.tti_scale_exponent == other.tti_scale_exponent
                 and self.scale_reference == other.scale_reference and self.scale_lag == other.scale_lag
-                and self.scale_start == other.scale_start)
+                and self.scale_start == other.scale_start and self.lead == other.lead)
 
     __hash__ = None  # mutable array inside
 
@@ -192,7 +199,7 @@ class ErrorModel:
                              self.scale_reference)
 
     def covariance(self, tti: np.ndarray, residual=None) -> np.ndarray:
-        """Covariance ``(Q, 2, 2)`` m^2 at predicted times to impact ``tti (Q,)`` s, scaled by
+        """Covariance ``(Q, 2, 2)`` m^2 at leads ``tti (Q,)`` s (see :attr:`lead`), scaled by
         :meth:`scale` of the queries' forecast residuals ``residual (Q,)`` m where the model
         reads them (None: unscaled).
 
@@ -204,7 +211,7 @@ class ErrorModel:
         return cov
 
     def time_variance(self, tti: np.ndarray, residual=None) -> np.ndarray | None:
-        """Time-to-impact variance ``(Q,)`` s^2 at predicted times ``tti (Q,)`` s (bins as
+        """Time-to-impact variance ``(Q,)`` s^2 at leads ``tti (Q,)`` s (bins as
         :meth:`covariance`), scaled by the forecast residuals ``residual (Q,)`` m with the
         exponent ``tti_scale_exponent`` (None: unscaled); None for a model fitted without the
         true times."""
@@ -225,6 +232,8 @@ class ErrorModel:
         if self.scaled:
             out["scale"] = {"exponent": self.scale_exponent, "tti_exponent": self.tti_scale_exponent,
                             "reference": self.scale_reference, "lag": self.scale_lag, "start": self.scale_start}
+        if self.lead != "own":
+            out["lead"] = self.lead
         return out
 
     @classmethod
@@ -257,7 +266,10 @@ class ErrorModel:
         except (AttributeError, TypeError, ValueError) as exc:
             raise ValueError(f"ErrorModel.scale: expected {{exponent, tti_exponent, reference, lag, start}} "
                              f"numbers, got {scale!r}") from exc
-        return cls(edges, cov, tuple(counts), tti_var, gamma, ref, gamma_t, lag, start)
+        lead = d.get("lead", "own")
+        if lead not in LEADS:
+            raise ValueError(f"ErrorModel.lead: expected one of {LEADS}, got {lead!r}")
+        return cls(edges, cov, tuple(counts), tti_var, gamma, ref, gamma_t, lag, start, lead)
 
 
 def _rows(name: str, values, q: int | None = None) -> np.ndarray:
@@ -318,7 +330,8 @@ def _mean_nll(res: np.ndarray, cov: np.ndarray) -> float:
 def fit_error_model(points, tti, truth, edges: Sequence[float] = TTI_EDGES, min_count: int = 10,
                     floor: float = 1e-6, level: float | None = MATCHED_LEVEL, truth_tti=None,
                     predicted_tti=None, residual=None, exponents: Sequence[float] = SCALE_EXPONENTS,
-                    lag: int = FORECAST_LAG, start: int = FORECAST_START, groups=None) -> ErrorModel:
+                    lag: int = FORECAST_LAG, start: int = FORECAST_START, groups=None,
+                    lead: str = "own") -> ErrorModel:
     """Fit an :class:`ErrorModel` to held-out predictions.
 
     Parameters
@@ -326,7 +339,8 @@ def fit_error_model(points, tti, truth, edges: Sequence[float] = TTI_EDGES, min_
     points : (Q, 2) or (Q, 3) float
         Predicted impact points, m (only x, y are used).
     tti : (Q,) float
-        The predictor's own predicted times to impact, s.
+        The rows' leads, s: the predictor's own predicted times to impact, or the EKF-physics
+        rollout's (then ``lead="physics"`` and ``predicted_tti`` the predictor's own).
     truth : (Q, 2) or (Q, 3) float
         True impact points, m.
     edges : (n + 1,) float
@@ -364,10 +378,14 @@ def fit_error_model(points, tti, truth, edges: Sequence[float] = TTI_EDGES, min_
         ellipses are sized for a group that is not among the fit rows, as an unseen object is
         not (a bin holding one group only is matched within it). The moment itself is still
         that of all the bin's rows.
+    lead : str
+        What ``tti`` is (:data:`LEADS`), stored in the model for its users.
 
     Rows with a non-finite point, time or truth are ignored; ValueError when none is left.
     """
     edges = _check_edges(edges, "fit_error_model edges")
+    if lead not in LEADS:
+        raise ValueError(f"fit_error_model: lead must be one of {LEADS}, got {lead!r}")
     if int(min_count) < 1:
         raise ValueError(f"min_count must be >= 1, got {min_count}")
     if not floor >= 0.0:
@@ -432,7 +450,8 @@ def fit_error_model(points, tti, truth, edges: Sequence[float] = TTI_EDGES, min_
 
         gamma_t, t_var = _least(trials, time_fit)
     ref = median if (gamma > 0 or gamma_t > 0) else 0.0
-    return ErrorModel(edges, cov, tuple(int(c) for c in counts), t_var, gamma, ref, gamma_t, int(lag), int(start))
+    return ErrorModel(edges, cov, tuple(int(c) for c in counts), t_var, gamma, ref, gamma_t, int(lag), int(start),
+                      lead)
 
 
 def _least(exponents: Sequence[float], fit) -> tuple[float, np.ndarray]:
@@ -535,9 +554,23 @@ def sigma_radius(cov) -> np.ndarray:
         return np.sqrt(0.5 * (c[..., 0, 0] + c[..., 1, 1]))
 
 
+def physics_leads(queries: Sequence[Query], plane_height: float, ekf=None, lag: int = FORECAST_LAG,
+                  start: int = FORECAST_START) -> tuple[np.ndarray, np.ndarray]:
+    """The physics lead and the forecast residual of every query, from one filter run:
+    ``(tti (Q,) s, residual (Q,) m)``, the EKF-physics rollout's predicted time to impact
+    under ``ekf`` (default ``EKFConfig()``) and :func:`oipp_est.forecast.query_residuals`."""
+    from oipp_est.baselines.physics import PhysicsConfig, PhysicsPredictor
+    from oipp_est.ekf import EKFConfig
+
+    batch, residual = PhysicsPredictor(PhysicsConfig(ekf=ekf or EKFConfig())).predict_with_residuals(
+        queries, plane_height, lag, start)
+    return np.asarray(batch.time_to_impact, dtype=float), residual
+
+
 class CalibratedPredictor:
-    """A Predictor whose covariance comes from an ErrorModel evaluated at its own predicted time to impact
-    (and, for a model that reads it, at the query's forecast residual).
+    """A Predictor whose covariance comes from an ErrorModel evaluated at each query's lead
+    (its own predicted time to impact, or the EKF-physics rollout's for a model with
+    ``lead="physics"``) and, for a model that reads it, at the query's forecast residual.
 
     Points and times to impact (and a predicted path, where the base gives one) are the base
     predictor's; its own covariance, if any, is replaced.
@@ -551,8 +584,8 @@ class CalibratedPredictor:
     name : str, optional
         Predictor name (default: the base's name with ``+cal``).
     ekf : EKFConfig, optional
-        Filter of the forecast residuals of a scaled model (default ``EKFConfig()``, the one
-        the residuals of the fit rows are computed with by ``oipp cv``).
+        Filter of the forecast residuals and of the physics lead (default ``EKFConfig()``,
+        the one the residuals of the fit rows are computed with by ``oipp cv``).
     """
 
     def __init__(self, base: Predictor, model: ErrorModel, name: str | None = None, ekf=None) -> None:
@@ -562,6 +595,17 @@ class CalibratedPredictor:
         self.model = model
         self.name = name or f"{getattr(base, 'name', type(base).__name__)}+cal"
         self.ekf = ekf
+        self._physics = self._lead_predictor() if model.lead == "physics" else None
+
+    def _lead_predictor(self):
+        """The EKF-physics predictor of the lead: the base itself where it is one on this filter."""
+        from oipp_est.baselines.physics import PhysicsConfig, PhysicsPredictor
+        from oipp_est.ekf import EKFConfig
+
+        ekf = self.ekf or EKFConfig()
+        if isinstance(self.base, PhysicsPredictor) and self.base.config.ekf == ekf:
+            return self.base
+        return PhysicsPredictor(PhysicsConfig(ekf=ekf))
 
     def _residuals(self, queries: Sequence[Query]) -> np.ndarray | None:
         if not self.model.scaled:
@@ -569,21 +613,29 @@ class CalibratedPredictor:
         return query_residuals(queries, self.ekf, self.model.scale_lag, self.model.scale_start)
 
     def predict_many(self, queries: Sequence[Query], plane_height: float) -> ImpactBatch:
-        """The base's points and times, the model's covariance and time variance at each time."""
-        if self.model.scaled:
+        """The base's points and times, the model's covariance and time variance at each lead."""
+        model, residual, phys = self.model, None, None
+        if self._physics is not None:
+            phys, residual = self._physics.predict_with_residuals(queries, plane_height, model.scale_lag,
+                                                                  model.scale_start)
+            batch = phys if self._physics is self.base else self.base.predict_many(queries, plane_height)
+        elif model.scaled:
             batch, residual = answers_with_residuals(self.base, queries, plane_height, self.ekf,
-                                                     self.model.scale_lag, self.model.scale_start)
+                                                     model.scale_lag, model.scale_start)
         else:
-            batch, residual = self.base.predict_many(queries, plane_height), None
+            batch = self.base.predict_many(queries, plane_height)
         tti = np.asarray(batch.time_to_impact, dtype=float)
-        return ImpactBatch(batch.points, tti, self.model.covariance(tti, residual).reshape(-1, 2, 2),
-                           self.model.time_variance(tti, residual))
+        lead = tti if phys is None else np.asarray(phys.time_to_impact, dtype=float)
+        residual = residual if model.scaled else None
+        return ImpactBatch(batch.points, tti, model.covariance(lead, residual).reshape(-1, 2, 2),
+                           model.time_variance(lead, residual))
 
     def predict(self, obs: Observation, end: int, plane_height: float) -> ImpactEstimate:
         """The base's estimate of one query with the model's covariance and time variance."""
         est = self.base.predict(obs, end, plane_height)
-        tti = np.array([est.time_to_impact])
+        lead_est = est if self._physics is None else self._physics.predict(obs, end, plane_height)
+        lead = np.array([lead_est.time_to_impact])
         residual = self._residuals([(obs, end)])
-        var = self.model.time_variance(tti, residual)
-        return replace(est, cov=self.model.covariance(tti, residual)[0],
+        var = self.model.time_variance(lead, residual)
+        return replace(est, cov=self.model.covariance(lead, residual)[0],
                        tti_var=None if var is None else float(var[0]))

@@ -12,7 +12,8 @@ paired Wilcoxon signed-rank test (``scipy.stats.wilcoxon``) on the same queries.
 
 Coverage: given calibration queries (:func:`validation_queries`: the seen objects' validation
 throws, queried exactly like the test throws), each predictor gets an
-:class:`oipp_est.calibration.ErrorModel` fitted on its own validation predictions (scaled by
+:class:`oipp_est.calibration.ErrorModel` fitted on its own validation predictions (binned by
+each query's physics lead, :attr:`EvalConfig.calibration_lead`; scaled by
 the queries' forecast residuals, :mod:`oipp_est.forecast`, where that fits them better; matched
 within the validation objects for queries of those objects, out of object for queries of
 others, :func:`calibrate`), and the share of test queries inside the 95 % ellipse of that
@@ -37,12 +38,13 @@ from oipp_est.calibration import (
     fit_error_model,
     gaussian_nll,
     interval_coverage,
+    physics_leads,
     sigma_radius,
 )
 from oipp_est.ekf import EKFConfig, observe_many
 from oipp_est.forecast import query_residuals
 from oipp_est.impact import trajectory_impact
-from oipp_est.types import Dataset, ImpactBatch, Predictor, Query, Split, Trajectory
+from oipp_est.types import LEADS, Dataset, ImpactBatch, Predictor, Query, Split, Trajectory
 
 DEFAULT_KS = (1, 2, 3, *range(5, 81, 5))
 """Steps to impact of the IE curve."""
@@ -68,6 +70,13 @@ class EvalConfig:
     """Significance level of the Wilcoxon tests."""
     level: float = 0.95
     """Probability level of the coverage ellipses."""
+    calibration_lead: str = "physics"
+    """What the fitted error models are binned by (:data:`oipp_est.types.LEADS`): the EKF-physics
+    rollout's predicted time to impact of each query, or the predictor's own."""
+
+    def __post_init__(self) -> None:
+        if self.calibration_lead not in LEADS:
+            raise ValueError(f"EvalConfig.calibration_lead must be one of {LEADS}, got {self.calibration_lead!r}")
 
 
 @dataclass(frozen=True)
@@ -246,24 +255,30 @@ def coverage_summary(batch: ImpactBatch, qs: QuerySet, cov: np.ndarray | None = 
     return out
 
 
-def calibrate(answers: ImpactBatch, calibration: QuerySet, residual: np.ndarray | None = None
-              ) -> tuple[ErrorModel, ErrorModel]:
+def calibrate(answers: ImpactBatch, calibration: QuerySet, residual: np.ndarray | None = None,
+              lead: np.ndarray | None = None) -> tuple[ErrorModel, ErrorModel]:
     """Two error models of one predictor's ``answers`` to the ``calibration`` queries: matched
     within the calibration's objects (for queries of those objects) and out of object (for
     queries of any other object; :func:`oipp_est.calibration.fit_error_model` ``groups``).
-    ``residual`` (Q,) m: the calibration queries' forecast residuals. ValueError without a
-    finite answer."""
-    fit = dict(truth_tti=calibration.truth_tti, residual=residual)
-    return (fit_error_model(answers.points, answers.time_to_impact, calibration.truth, **fit),
-            fit_error_model(answers.points, answers.time_to_impact, calibration.truth, groups=calibration.obj, **fit))
+    ``residual`` (Q,) m: the calibration queries' forecast residuals; ``lead`` (Q,) s: their
+    physics lead (:func:`oipp_est.calibration.physics_leads`; None: the models are binned by
+    the answers' own times). ValueError without a finite answer."""
+    own = answers.time_to_impact
+    fit = dict(truth_tti=calibration.truth_tti, residual=residual, predicted_tti=own,
+               lead="own" if lead is None else "physics")
+    at = own if lead is None else lead
+    return (fit_error_model(answers.points, at, calibration.truth, **fit),
+            fit_error_model(answers.points, at, calibration.truth, groups=calibration.obj, **fit))
 
 
 def calibrated_uncertainty(models: tuple[ErrorModel, ErrorModel], batch: ImpactBatch, qs: QuerySet,
-                           fit_objects, residual: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
+                           fit_objects, residual: np.ndarray | None = None,
+                           lead: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray | None]:
     """Covariance ``(Q, 2, 2)`` and time variance ``(Q,)`` (None without true times in the
     fit) of ``batch`` from :func:`calibrate`'s models: the within-object one for the queries
-    of ``fit_objects``, the out-of-object one for the others."""
-    tti = np.asarray(batch.time_to_impact, dtype=float)
+    of ``fit_objects``, the out-of-object one for the others; read at the queries' physics
+    ``lead`` (Q,) s where the models were fitted with one, else at the batch's own times."""
+    tti = np.asarray(batch.time_to_impact if lead is None else lead, dtype=float)
     foreign = ~np.isin(qs.obj, np.asarray(list(fit_objects), dtype=str))
     res = np.full(tti.shape, np.nan) if residual is None else np.asarray(residual, dtype=float)
     cov = np.empty((tti.size, 2, 2))
@@ -427,19 +442,22 @@ def evaluate(predictors: Mapping[str, Predictor], groups: Mapping[str, Sequence[
     batches = answers["test"]
     errors = {name: batch_errors(b, qs) for name, b in batches.items()}
     res = summarise(errors, qs, config)
-    residual = cal_residual = None
-    if "calibration" in answers:
+    residual = cal_residual = lead = cal_lead = None
+    if "calibration" in answers and config.calibration_lead == "physics":
+        lead, residual = physics_leads(qs.queries, config.plane_height, ekf)
+        cal_lead, cal_residual = physics_leads(calibration.queries, config.plane_height, ekf)
+    elif "calibration" in answers:
         residual, cal_residual = query_residuals(qs.queries, ekf), query_residuals(calibration.queries, ekf)
     for name, batch in batches.items():
         entry = res["predictors"][name]
         cov = var = None
         if "calibration" in answers:
             try:
-                models = calibrate(answers["calibration"][name], calibration, cal_residual)
+                models = calibrate(answers["calibration"][name], calibration, cal_residual, cal_lead)
             except ValueError:  # no finite validation answer: nothing to calibrate with
                 models = None
             if models is not None:
-                cov, var = calibrated_uncertainty(models, batch, qs, calibration.obj, residual)
+                cov, var = calibrated_uncertainty(models, batch, qs, calibration.obj, residual, lead)
                 entry["error_model"], entry["error_model_unseen"] = (m.as_dict() for m in models)
         entry.update(coverage_summary(batch, qs, cov, var, config.level))
     res["coverage_level"] = config.level

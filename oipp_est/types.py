@@ -24,6 +24,10 @@ DT = 1.0 / SAMPLE_RATE
 STATE_DIM = 9
 """Dimension of the estimator state s_t = [p(3), v(3), a(3)] (paper Sec. III-A)."""
 
+LEADS: tuple[str, ...] = ("own", "physics")
+"""What a calibrated error model is binned by (:class:`oipp_est.calibration.ErrorModel`): the
+predictor's own predicted time to impact, or the EKF-physics rollout's of the same query."""
+
 
 class DataError(ValueError):
     """Malformed input data; the message names the file, field and index at fault."""

@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 
 from oipp_est.calibration import TTI_EDGES, ErrorModel, fit_error_model
+from oipp_est.evaluation import K_BANDS
 from oipp_est.types import Dataset, Split
 
 DEFAULT_RESAMPLES = 2000
@@ -177,6 +178,41 @@ def bootstrap_ci(values, level: float = 0.95, resamples: int = DEFAULT_RESAMPLES
     return {"mean": mean, "lo": float(min(lo_q, mean)), "hi": float(max(hi_q, mean)), "n": n}
 
 
+def coverage_by_object_ci(inside: np.ndarray, k: np.ndarray, obj: np.ndarray,
+                          bands: Sequence[tuple[str, int, int]] = K_BANDS, level: float = 0.95,
+                          resamples: int = DEFAULT_RESAMPLES, seed: int = 0) -> dict:
+    """Per band of k, the share of queries inside their region with a bootstrap interval over *objects*.
+
+    ``inside (Q,)`` is 1 / 0 for a query inside / outside its ellipse (or interval) and NaN
+    where it has none. The share is pooled over the band's queries; the interval resamples
+    whole objects (as many as there are, with replacement) and pools again, so that it shows
+    how much the share could move with other objects of the same kind, the unit the coverage
+    of an unseen object varies by. Returns ``{band: {"mean", "lo", "hi", "objects"}}`` for
+    the bands with a usable query (NaN bounds with one object); generators seeded by
+    ``(seed, band index)``.
+    """
+    inside, k, obj = np.asarray(inside, dtype=float), np.asarray(k), np.asarray(obj)
+    if not 0.0 < level < 1.0 or resamples < 1:
+        raise ValueError(f"bootstrap needs 0 < level < 1 and resamples >= 1, got {level}, {resamples}")
+    out = {}
+    for b, (name, lo, hi) in enumerate(bands):
+        sel = (k >= lo) & (k <= hi) & np.isfinite(inside)
+        names = np.unique(obj[sel])
+        if not names.size:
+            continue
+        hits = np.array([inside[sel & (obj == o)].sum() for o in names])
+        n = np.array([(sel & (obj == o)).sum() for o in names], dtype=float)
+        mean = float(hits.sum() / n.sum())
+        lo_q = hi_q = float("nan")
+        if names.size > 1:
+            pick = np.random.default_rng([seed, b]).integers(0, names.size, (resamples, names.size))
+            shares = hits[pick].sum(axis=1) / n[pick].sum(axis=1)
+            tail = 0.5 * (1.0 - level)
+            lo_q, hi_q = (float(v) for v in np.quantile(shares, [tail, 1.0 - tail]))
+        out[name] = {"mean": mean, "lo": lo_q, "hi": hi_q, "objects": int(names.size)}
+    return out
+
+
 def ie_by_k(err: np.ndarray, k: np.ndarray, ks: Sequence[int], mask: np.ndarray | None = None,
             level: float = 0.95, resamples: int = DEFAULT_RESAMPLES, seed: int = 0, tag: str = "") -> dict:
     """``{str(k): bootstrap_ci(err at k)}`` for the ks with queries among ``mask``.
@@ -197,11 +233,16 @@ def cross_fit_error_models(points: np.ndarray, tti: np.ndarray, truth: np.ndarra
                            edges: Sequence[float] = TTI_EDGES, min_count: int = 10,
                            truth_tti: np.ndarray | None = None,
                            residual: np.ndarray | None = None,
-                           groups: np.ndarray | None = None) -> dict[int, ErrorModel]:
+                           groups: np.ndarray | None = None, predicted_tti: np.ndarray | None = None,
+                           lead: str = "own") -> dict[int, ErrorModel]:
     """One :class:`ErrorModel` per fold, each fitted on the rows of the *other* folds only (with
     their true times to impact, when given, for the time variance, their forecast residuals,
     when given, for the covariance's per-throw scale, and their labels ``groups (Q,)``, e.g.
     the objects, when given, for out-of-group matching).
+
+    ``tti (Q,)`` is the rows' lead, s (``lead``, :data:`oipp_est.calibration.LEADS`); with the
+    physics lead, ``predicted_tti (Q,)`` gives the predictor's own times, whose error the time
+    variance describes (:func:`oipp_est.calibration.fit_error_model`).
 
     A fold whose other folds have no finite row gets no model (missing key).
     """
@@ -212,9 +253,11 @@ def cross_fit_error_models(points: np.ndarray, tti: np.ndarray, truth: np.ndarra
         true_t = None if truth_tti is None else np.asarray(truth_tti)[other]
         res = None if residual is None else np.asarray(residual)[other]
         labels = None if groups is None else np.asarray(groups)[other]
+        own = None if predicted_tti is None else np.asarray(predicted_tti)[other]
         try:
             models[int(f)] = fit_error_model(points[other], tti[other], truth[other], edges, min_count,
-                                             truth_tti=true_t, residual=res, groups=labels)
+                                             truth_tti=true_t, residual=res, groups=labels, predicted_tti=own,
+                                             lead=lead)
         except ValueError:
             continue
     return models

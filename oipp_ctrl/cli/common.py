@@ -135,6 +135,15 @@ def add_handover_flag(p: argparse.ArgumentParser) -> None:
                         "<name>+truth-early@T (truth until T, the predictor after) and <name>+truth-late@T")
 
 
+def add_lead_flag(p: argparse.ArgumentParser) -> None:
+    """``--calibration-lead physics|own``: the time to impact the error models are binned by."""
+    from oipp_est.types import LEADS
+
+    p.add_argument("--calibration-lead", choices=LEADS, default="physics",
+                   help="bin the fitted error models by the EKF-physics rollout's time to impact of each query "
+                        "(physics, the default: the closest lead for most predictors) or by the predictor's own (own)")
+
+
 def add_parallel_flags(p: argparse.ArgumentParser, what: str, throws_per_task: int | None = None) -> None:
     """``--jobs N`` and ``--ray [ADDRESS]`` (:mod:`oipp_ctrl.parallel`) of a command whose tasks are ``what``;
     with ``throws_per_task``, also ``--throws-per-task`` (its default)."""

@@ -19,16 +19,17 @@ several machines ``--out-dir`` must be a folder every machine sees. Example::
 
 The cross-fitted error models scale their covariance by each query's forecast residual
 (:mod:`oipp_est.forecast`) where that fits the other folds better (``--no-forecast-scale``:
-by lead time only). Per predictor the JSON has, per band of k, the coverage, the mean 1-sigma
-radius (``sigma``), the mean Gaussian negative log-likelihood of the true points (``nll``) and
-the coverage per object (``coverage_objects``), each also with ``_native`` for the predictor's
-own covariance.
+by lead time only). They are binned by the EKF-physics rollout's time to impact of each query
+(``--calibration-lead physics``, the default) or by the predictor's own (``own``). Per
+predictor the JSON has, per band of k, the coverage, the mean 1-sigma radius (``sigma``), the
+mean Gaussian negative log-likelihood of the true points (``nll``) and the coverage per object
+(``coverage_objects``), each also with ``_native`` for the predictor's own covariance.
 
 Writes the JSON (run config under ``"config"`` and beside it as ``<json>.config.json``), the
-per-query arrays ``<json>.queries.npz`` (``fold, k, obj, label, truth, truth_tti, residual``
-and per predictor ``<name>__points, __tti, __err, __cov_cv, __tti_var_cv`` and, where it has
-one, ``__cov_native``), the IE-vs-k plot ``<json>.png`` and the Markdown table ``<json>.md``
-(also printed).
+per-query arrays ``<json>.queries.npz`` (``fold, k, obj, label, truth, truth_tti, residual``,
+``lead`` with the physics lead, and per predictor ``<name>__points, __tti, __err, __cov_cv,
+__tti_var_cv`` and, where it has one, ``__cov_native``), the IE-vs-k plot ``<json>.png`` and
+the Markdown table ``<json>.md`` (also printed).
 """
 
 from __future__ import annotations
@@ -44,6 +45,7 @@ import numpy as np
 from oipp_ctrl.cli.common import (
     add_handover_flag,
     add_kernels_flag,
+    add_lead_flag,
     add_parallel_flags,
     load_reporting_exclusions,
     name_list,
@@ -92,6 +94,7 @@ def register(subparsers) -> None:
     p.add_argument("--forecast-scale", action=argparse.BooleanOptionalAction, default=True,
                    help="scale the cross-fitted covariances by each query's forecast residual "
                         "(oipp_est.forecast; default on; --no-forecast-scale: by lead time only)")
+    add_lead_flag(p)
     add_kernels_flag(p)
     add_parallel_flags(p, "the fold trainings, predictions and catching", THROWS_PER_TASK)
     p.set_defaults(func=run)
@@ -259,7 +262,7 @@ def run(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace, executor) -> int:
     from oipp_ctrl import registry
     from oipp_ctrl.parallel import Pipeline
-    from oipp_est.calibration import CalibratedPredictor
+    from oipp_est.calibration import CalibratedPredictor, chi2_quantile_2d, mahalanobis2, physics_leads
     from oipp_est.data.split import subset
     from oipp_est.evaluation import (
         DEFAULT_KS,
@@ -311,7 +314,8 @@ def _run(args: argparse.Namespace, executor) -> int:
         print(f"fold {f}: unseen {', '.join(objs)}")
     preset = args.ekf_preset or format_profile(args.format).ekf_preset
     ekf = ekf_config(args.format, preset)
-    eval_cfg = EvalConfig(plane_height=h, ks=tuple(args.ks or DEFAULT_KS), history=args.history)
+    eval_cfg = EvalConfig(plane_height=h, ks=tuple(args.ks or DEFAULT_KS), history=args.history,
+                          calibration_lead=args.calibration_lead)
     out_dir = Path(args.out_dir)
     cache = out_dir / "cache"
     observe, observe_key = default_observe(args.format)
@@ -375,7 +379,8 @@ def _run(args: argparse.Namespace, executor) -> int:
                             task={"fold": f, "work": "prepare training data"}, then=prepared(f))
 
     # in fold and model order: the same arrays and JSON wherever the tasks ran
-    meta = {"fold": [], "k": [], "obj": [], "label": [], "truth": [], "truth_tti": [], "residual": []}
+    meta = {"fold": [], "k": [], "obj": [], "label": [], "truth": [], "truth_tti": [], "residual": [], "lead": []}
+    physics_lead = args.calibration_lead == "physics"
     preds = {n: {"points": [], "tti": [], "cov": [], "err": []} for n in ie_names}
     fold_predictors: list[dict] = []
     fold_info, training = [], {}
@@ -403,8 +408,10 @@ def _run(args: argparse.Namespace, executor) -> int:
         meta["label"].append(qs.throw)
         meta["truth"].append(qs.truth)
         meta["truth_tti"].append(qs.truth_tti)
-        meta["residual"].append(query_residuals(qs.queries, ekf) if args.forecast_scale
-                                else np.full(len(qs.queries), np.nan))
+        fold_lead, fold_residual = (physics_leads(qs.queries, h, ekf) if physics_lead
+                                    else (np.full(len(qs.queries), np.nan), query_residuals(qs.queries, ekf)))
+        meta["lead"].append(fold_lead)
+        meta["residual"].append(fold_residual if args.forecast_scale else np.full(len(qs.queries), np.nan))
         fold_predictors.append(built)
         fold_info.append({"fold": f, "unseen": list(split.unseen), "seen": list(split.seen),
                           "unseen_throws": len(subset(ds, split, "test", "unseen")), "queries": len(qs.queries),
@@ -416,6 +423,7 @@ def _run(args: argparse.Namespace, executor) -> int:
     truth_tti = np.concatenate(meta["truth_tti"])
     residuals = np.concatenate(meta["residual"])
     residual = residuals if args.forecast_scale else None
+    physics_tti = np.concatenate(meta["lead"])
     if fold.size == 0:
         raise SystemExit("no query (no unseen throw crosses the plane with enough history)")
 
@@ -429,17 +437,18 @@ def _run(args: argparse.Namespace, executor) -> int:
     error_models: dict[str, dict[int, object]] = {}
     everywhere = np.ones(fold.size, dtype=bool)
     arrays = {"fold": fold, "k": k, "obj": obj, "label": np.concatenate(meta["label"]), "truth": truth,
-              "truth_tti": truth_tti, "residual": residuals}
+              "truth_tti": truth_tti, "residual": residuals, **({"lead": physics_tti} if physics_lead else {})}
     for name in ie_names:
         pts = np.concatenate(preds[name]["points"])
         tti = np.concatenate(preds[name]["tti"])
         cov_native = np.concatenate(preds[name]["cov"])
         err = np.concatenate(preds[name]["err"])
-        models = cv.cross_fit_error_models(pts, tti, truth, fold, truth_tti=truth_tti, residual=residual,
-                                           groups=obj)
+        lead = physics_tti if physics_lead else tti
+        models = cv.cross_fit_error_models(pts, lead, truth, fold, truth_tti=truth_tti, residual=residual,
+                                           groups=obj, predicted_tti=tti, lead=args.calibration_lead)
         error_models[name] = models
-        cov_cf = cv.cross_fitted_covariance(models, tti, fold, residual)
-        var_cf = cv.cross_fitted_time_variance(models, tti, fold, residual)
+        cov_cf = cv.cross_fitted_covariance(models, lead, fold, residual)
+        var_cf = cv.cross_fitted_time_variance(models, lead, fold, residual)
         var_native = np.concatenate(preds[name]["tti_var"])
         entry = {"ie": cv.ie_by_k(err, k, eval_cfg.ks, None, level, resamples, args.seed),
                  "objects": {o: cv.ie_by_k(err, k, eval_cfg.ks, obj == o, level, resamples, args.seed, o)
@@ -455,6 +464,10 @@ def _run(args: argparse.Namespace, executor) -> int:
             entry["nll" + suffix] = band_nll(pts, cov, truth, k, everywhere)
             entry["coverage_objects" + suffix] = {o: band_coverage(pts, cov, truth, k, obj == o, eval_cfg.level)[0]
                                                   for o in sorted(set(obj.tolist()))}
+            d2 = mahalanobis2(pts, cov, truth)
+            inside = np.where(np.isfinite(d2), d2 <= chi2_quantile_2d(eval_cfg.level), np.nan)
+            entry["coverage_ci" + suffix] = cv.coverage_by_object_ci(inside, k, obj, level=level,
+                                                                    resamples=resamples, seed=args.seed)
         entry["tti_coverage"], entry["tti_sigma"] = band_tti_coverage(tti, var_cf, truth_tti, k, everywhere,
                                                                       eval_cfg.level)
         if np.isfinite(var_native).any():
@@ -520,6 +533,7 @@ def _run(args: argparse.Namespace, executor) -> int:
         "ekf_preset": preset, "ekf": dataclasses.asdict(ekf), "observe": observe_key,
         "catch": args.catch, "controllers": list(controllers) if args.catch else [], "trials": args.trials,
         "calibrated": bool(args.calibrated), "forecast_scale": bool(args.forecast_scale),
+        "calibration_lead": args.calibration_lead,
         "throws_per_task": args.throws_per_task, "handover": list(args.handover),
         "splits": [fi["split"] for fi in fold_info],
         "excluded": [list(e) for e in loaded.excluded], "seconds": round(time.perf_counter() - start, 1),

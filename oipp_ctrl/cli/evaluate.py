@@ -23,6 +23,7 @@ import numpy as np
 
 from oipp_ctrl.cli.common import (
     add_checkpoint_flag,
+    add_lead_flag,
     add_parallel_flags,
     load_reporting_exclusions,
     name_list,
@@ -57,6 +58,7 @@ def register(subparsers) -> None:
     p.add_argument("--ekf-preset", default=None,
                    help="EKF preset of observations and classical predictors (default: sim for sim data, else real)")
     p.add_argument("--seed", type=int, default=0, help="seed of split, augmentation and predictors")
+    add_lead_flag(p)
     add_parallel_flags(p, "the predictor builds and predictions", THROWS_PER_TASK)
     p.add_argument("--json", default=None, help="output JSON (optional)")
     p.add_argument("--plot", default=None, help="output PNG (optional)")
@@ -86,7 +88,8 @@ def run(args: argparse.Namespace) -> int:
     ekf = ekf_config(args.format, preset)
     groups = {"seen": list(subset(ds, split, "test", "seen")), "unseen": list(subset(ds, split, "test", "unseen"))}
     groups = {g: trs for g, trs in groups.items() if trs}
-    config = EvalConfig(plane_height=h, ks=tuple(args.ks or DEFAULT_KS), history=args.history)
+    config = EvalConfig(plane_height=h, ks=tuple(args.ks or DEFAULT_KS), history=args.history,
+                        calibration_lead=args.calibration_lead)
     calib = validation_queries(ds, split, config, ekf)
     if not calib.queries:
         print("no validation throws of seen objects: coverage only for predictors with their own covariance")
@@ -104,7 +107,7 @@ def run(args: argparse.Namespace) -> int:
         "ekf_preset": preset, "ekf": dataclasses.asdict(ekf),
         "test_throws": {g: len(trs) for g, trs in groups.items()},
         "calibration": {"throws": "seen objects' validation throws", "queries": len(calib.queries),
-                        "level": config.level},
+                        "level": config.level, "lead": config.calibration_lead},
         "excluded": [list(e) for e in loaded.excluded], "seconds": round(time.perf_counter() - start, 1),
     }
     written = []

@@ -380,6 +380,79 @@ def test_the_calibrated_predictor_scales_by_the_queries_forecast_residual():
     np.testing.assert_allclose(one.cov, batch.cov[1])
 
 
+def _flight_queries():
+    """A drag-and-lift flight filtered by the default EKF, asked at three ends."""
+    from oipp_est.dynamics import rk4_step
+    from oipp_est.ekf import EKFConfig, observe_many
+    from oipp_est.types import DT, Trajectory
+
+    xs = [np.array([0.0, 0.0, 1.6, 4.0, 0.3, 3.0, 0.08, 0.0, 0.0, 0.05])]
+    for _ in range(79):
+        xs.append(rk4_step(xs[-1], DT))
+    p = np.array(xs)[:, :3] + np.random.default_rng(1).normal(0, 0.002, (80, 3))
+    obs = observe_many([Trajectory(np.arange(80) * DT, p, "flight", 0)], EKFConfig())[0]
+    return obs, [(obs, end) for end in (20, 40, 60)]
+
+
+def test_the_physics_lead_reads_the_bins_at_the_rollouts_time_not_the_bases():
+    from oipp_est.baselines.physics import PhysicsPredictor
+    from oipp_est.calibration import physics_leads
+    from oipp_est.forecast import query_residuals
+
+    obs, queries = _flight_queries()
+    phys = PhysicsPredictor().predict_many(queries, 0.63).time_to_impact
+    lead, residual = physics_leads(queries, 0.63)
+    np.testing.assert_allclose(lead, phys)
+    np.testing.assert_allclose(residual, query_residuals(queries))
+    cov = np.stack([np.eye(2) * (b + 1) * 1e-3 for b in range(7)])
+    bins = np.searchsorted(TTI_EDGES, phys, side="right") - 1
+    assert len(set(bins)) == 3  # three different bins, none of them the base's (beyond 0.8 s)
+    base = _Fixed(np.full(80, 5.0))
+    for scaled in (False, True):
+        extra = {"scale_exponent": 2.0, "scale_reference": 0.01} if scaled else {}
+        model = ErrorModel(TTI_EDGES, cov, (1,) * 7, np.arange(1.0, 8.0) * 1e-4, lead="physics", **extra)
+        cal = CalibratedPredictor(base, model)
+        batch = cal.predict_many(queries, 0.63)
+        np.testing.assert_array_equal(batch.time_to_impact, np.full(3, 5.0))  # the base's own times
+        np.testing.assert_allclose(batch.cov, model.covariance(phys, residual if scaled else None))
+        np.testing.assert_allclose(batch.tti_var, model.time_variance(phys, residual if scaled else None))
+        one = cal.predict(obs, 40, 0.63)
+        np.testing.assert_allclose(one.cov, batch.cov[1])
+        assert one.tti_var == pytest.approx(batch.tti_var[1])
+    own = CalibratedPredictor(base, ErrorModel(TTI_EDGES, cov, (1,) * 7)).predict_many(queries, 0.63)
+    np.testing.assert_allclose(own.cov, np.stack([cov[6]] * 3))  # the own lead: the base's 5 s, the last bin
+    # EKF-physics as the base on the same filter: its answers are the lead, from the same filter run
+    model = ErrorModel(TTI_EDGES, cov, (1,) * 7, lead="physics")
+    batch = CalibratedPredictor(PhysicsPredictor(), model).predict_many(queries, 0.63)
+    np.testing.assert_allclose(batch.time_to_impact, phys)
+    np.testing.assert_allclose(batch.cov, cov[bins])
+
+
+def test_the_lead_is_stored_checked_and_fitted():
+    model = ErrorModel(TTI_EDGES, np.stack([np.eye(2)] * 7), (1,) * 7, lead="physics")
+    back = ErrorModel.from_dict(json.loads(json.dumps(model.as_dict())))
+    assert back == model and back.lead == "physics"
+    plain = ErrorModel(TTI_EDGES, model.cov, model.counts)
+    assert "lead" not in plain.as_dict() and ErrorModel.from_dict(plain.as_dict()).lead == "own"
+    assert plain != model
+    with pytest.raises(ValueError, match="ErrorModel.lead"):
+        ErrorModel(TTI_EDGES, model.cov, model.counts, lead="newton")
+    with pytest.raises(ValueError, match="ErrorModel.lead"):
+        ErrorModel.from_dict({**model.as_dict(), "lead": "tti"})
+    with pytest.raises(ValueError, match="lead must be one of"):
+        fit_error_model(np.zeros((3, 2)), np.ones(3), np.ones((3, 2)), lead="x")
+    # the bins follow the lead, the time variance the predictor's own times
+    lead = np.array([0.05] * 20 + [0.7] * 20)
+    truth = np.zeros((40, 2))
+    points = np.concatenate([np.full((20, 2), 0.01), np.full((20, 2), 0.3)])
+    own = lead + np.concatenate([np.full(20, 0.01), np.full(20, 0.1)])
+    fitted = fit_error_model(points, lead, truth, truth_tti=lead, predicted_tti=own, level=None, floor=0.0,
+                             min_count=1, lead="physics")
+    assert fitted.lead == "physics"
+    assert fitted.cov[0, 0, 0] == pytest.approx(1e-4) and fitted.cov[5, 0, 0] == pytest.approx(0.09)
+    assert fitted.tti_var[0] == pytest.approx(1e-4) and fitted.tti_var[5] == pytest.approx(1e-2)
+
+
 def test_gaussian_nll_by_hand_and_it_prefers_the_true_covariance(rng):
     nll = gaussian_nll(np.zeros((3, 2)), np.stack([np.eye(2), 4 * np.eye(2), np.eye(2)]),
                        np.array([[1.0, 0.0], [2.0, 0.0], [np.nan, 0.0]]))

@@ -126,31 +126,40 @@ def test_evaluate_reports_coverage_per_group_and_band(rng):
     assert "coverage" not in bare["predictors"]["newton"] and "coverage_native" in bare["predictors"]["ekf-physics"]
 
 
-def test_evaluate_coverage_is_the_share_inside_the_ellipse(rng):
+@pytest.mark.parametrize("lead", ["physics", "own"])
+def test_evaluate_coverage_is_the_share_inside_the_ellipse(rng, lead):
     from oipp_est.calibration import coverage, fit_error_model, interval_coverage
     from oipp_est.forecast import query_residuals
 
     ds = _dataset(rng, objects=(("heavy", 0.02), ("light", 0.4), ("medium", 0.1)), n=6)
-    cfg = EvalConfig(plane_height=PLANE, ks=(60, 30, 10))
+    cfg = EvalConfig(plane_height=PLANE, ks=(60, 30, 10), calibration_lead=lead)
     throws = list(ds)
     groups = {"unseen": throws[3:6] + throws[9:12] + throws[12:]}
     calib = build_queries({"val": throws[:3] + throws[6:9]}, cfg)
     pred = make_predictor("newton")
     res = evaluate({"newton": pred}, groups, cfg, calibration=calib)
+    physics = make_predictor("ekf-physics")
+
+    def lead_of(batch, queries):  # the bins are read at the physics rollout's time, or at newton's own
+        return physics.predict_many(queries, PLANE).time_to_impact if lead == "physics" else batch.time_to_impact
+
     vb = pred.predict_many(calib.queries, PLANE)
-    fit = dict(truth_tti=calib.truth_tti, residual=query_residuals(calib.queries))
-    within = fit_error_model(vb.points, vb.time_to_impact, calib.truth, **fit)
-    foreign = fit_error_model(vb.points, vb.time_to_impact, calib.truth, groups=calib.obj, **fit)
+    fit = dict(truth_tti=calib.truth_tti, residual=query_residuals(calib.queries), predicted_tti=vb.time_to_impact,
+               lead=lead)
+    at = lead_of(vb, calib.queries)
+    within = fit_error_model(vb.points, at, calib.truth, **fit)
+    foreign = fit_error_model(vb.points, at, calib.truth, groups=calib.obj, **fit)
     assert not np.allclose(within.cov, foreign.cov)
     assert res["predictors"]["newton"]["error_model_unseen"] == foreign.as_dict()
+    assert foreign.lead == lead
     qs = build_queries(groups, cfg)
     tb = pred.predict_many(qs.queries, PLANE)
     e = query_residuals(qs.queries)
+    at = lead_of(tb, qs.queries)
     # queries of the calibration's objects get the within-object model, the medium ones the other
     new = (qs.obj == "medium")[:, None, None]
-    cov = np.where(new, foreign.covariance(tb.time_to_impact, e), within.covariance(tb.time_to_impact, e))
-    tti = tb.time_to_impact
-    var = np.where(new[:, 0, 0], foreign.time_variance(tti, e), within.time_variance(tti, e))
+    cov = np.where(new, foreign.covariance(at, e), within.covariance(at, e))
+    var = np.where(new[:, 0, 0], foreign.time_variance(at, e), within.time_variance(at, e))
     sel = (qs.k >= 11) & (qs.k <= 30)
     expect = coverage(tb.points[sel], cov[sel], qs.truth[sel])
     assert res["predictors"]["newton"]["coverage"]["unseen"]["11-30"] == pytest.approx(expect)

@@ -18,6 +18,7 @@ from oipp_learn.cv import (
     best_per_k,
     bootstrap_ci,
     check_checkpoint,
+    coverage_by_object_ci,
     cross_fit_error_models,
     cross_fitted_covariance,
     fold_split,
@@ -76,6 +77,26 @@ def test_bootstrap_interval_contains_the_mean_and_shrinks(rng):
     with_nan = bootstrap_ci(np.append(small, np.nan), seed=1)
     assert with_nan["n"] == 40 and with_nan["mean"] == pytest.approx(a["mean"])
     assert np.isnan(bootstrap_ci([0.3])["lo"]) and bootstrap_ci([])["n"] == 0
+
+
+def test_coverage_interval_resamples_whole_objects():
+    # band 1-10: object a all 10 inside, b 1 of 30, c no usable query; band 61-80: a alone
+    obj = np.array(["a"] * 10 + ["b"] * 30 + ["c"] * 5 + ["a"] * 4)
+    k = np.array([5] * 45 + [70] * 4)
+    inside = np.concatenate([np.ones(10), np.r_[1.0, np.zeros(29)], np.full(5, np.nan), [1.0, 0.0, 1.0, 1.0]])
+    ci = coverage_by_object_ci(inside, k, obj, resamples=500, seed=3)
+    assert set(ci) == {"1-10", "61-80"}
+    assert ci["1-10"]["mean"] == pytest.approx(11 / 40) and ci["1-10"]["objects"] == 2
+    # two objects: a resample is {a, a} (1.0), {b, b} (1/30) or a mix (11/40), a quarter each
+    lo, hi = ci["1-10"]["lo"], ci["1-10"]["hi"]
+    assert lo == pytest.approx(1 / 30) and hi == pytest.approx(1.0)
+    assert ci["61-80"] == {"mean": 0.75, "lo": ci["61-80"]["lo"], "hi": ci["61-80"]["hi"], "objects": 1}
+    assert np.isnan(ci["61-80"]["lo"]) and np.isnan(ci["61-80"]["hi"])  # one object: no interval
+    assert coverage_by_object_ci(inside, k, obj, resamples=500, seed=3)["1-10"] == ci["1-10"]  # seeded
+    same = coverage_by_object_ci(np.tile([1.0, 1.0, 1.0, 0.0], 30), np.full(120, 20), np.repeat(list("abcdef"), 20))
+    assert same["11-30"]["lo"] == pytest.approx(0.75) and same["11-30"]["hi"] == pytest.approx(0.75)
+    with pytest.raises(ValueError, match="resamples"):
+        coverage_by_object_ci(inside, k, obj, resamples=0)
 
 
 def test_cross_fitted_calibration_never_uses_the_scored_fold(rng):
@@ -199,6 +220,10 @@ def test_cv_json_layout(cv_run):
         assert set(e["error_models"]) == {"0", "1", "2"}
         assert set(e["nll"]) == set(e["coverage"]) and all(np.isfinite(v) for v in e["nll"].values())
         assert set(e["coverage_objects"]) == {"ball", "box", "leaf"}
+        assert set(e["coverage_ci"]) == set(e["coverage"])
+        for band, c in e["coverage_ci"].items():  # the same share, with an interval over the three objects
+            assert c["mean"] == pytest.approx(e["coverage"][band]) and c["objects"] == 3
+            assert c["lo"] <= c["mean"] <= c["hi"]
         assert all(set(c) <= set(e["coverage"]) for c in e["coverage_objects"].values())
     assert "coverage_native" in res["predictors"]["ekf-physics"]
     assert "coverage_native" not in res["predictors"]["dpe"]
@@ -225,14 +250,18 @@ def test_cv_coverage_is_cross_fitted(cv_run):
     z = np.load(root / "cv.queries.npz")
     fold, tti, pts, truth, residual = z["fold"], z["dpe__tti"], z["dpe__points"], z["truth"], z["residual"]
     assert np.isfinite(residual).mean() > 0.5 and np.nanmin(residual) >= 0
+    lead = z["lead"]  # the default lead: the EKF-physics rollout's time to impact of each query
+    np.testing.assert_allclose(lead, z["ekf-physics__tti"])
+    assert res["config"]["calibration_lead"] == "physics"
     for f in range(3):
-        other = fold != f
-        model = fit_error_model(pts[other], tti[other], truth[other], truth_tti=z["truth_tti"][other],
-                                residual=residual[other], groups=z["obj"][other])
-        np.testing.assert_allclose(z["dpe__cov_cv"][fold == f], model.covariance(tti[fold == f], residual[fold == f]))
-        np.testing.assert_allclose(z["dpe__tti_var_cv"][fold == f], model.time_variance(tti[fold == f],
-                                                                                        residual[fold == f]))
+        other, own = fold != f, fold == f
+        model = fit_error_model(pts[other], lead[other], truth[other], truth_tti=z["truth_tti"][other],
+                                residual=residual[other], groups=z["obj"][other], predicted_tti=tti[other],
+                                lead="physics")
+        np.testing.assert_allclose(z["dpe__cov_cv"][own], model.covariance(lead[own], residual[own]))
+        np.testing.assert_allclose(z["dpe__tti_var_cv"][own], model.time_variance(lead[own], residual[own]))
         assert model.as_dict() == res["predictors"]["dpe"]["error_models"][str(f)]
+        assert model.lead == "physics"
         # every object scored in fold f is absent from the rows its calibration used
         assert not set(z["obj"][fold == f]) & set(z["obj"][other])
 
