@@ -188,3 +188,16 @@ def test_evaluate_command_outputs_are_optional(rng, tmp_path, capsys):
     assert set(res["predictors"]["newton"]["coverage"]) == {"seen", "unseen"}
     assert res["config"]["calibration"]["queries"] > 0
     assert sorted(p.name for p in tmp_path.iterdir()) == ["data", "only.json"]
+    # the error models are read at the physics lead unless asked for the predictor's own time
+    assert res["config"]["calibration"]["lead"] == "physics"
+    assert res["predictors"]["newton"]["error_model"]["lead"] == "physics"
+    own = tmp_path / "own.json"
+    assert main(["evaluate", "--data", str(tmp_path / "data"), "--format", "oipp", "--predictors", "newton",
+                 "--seen", "heavy", "--unseen", "light", "--ks", "60,10", "--json", str(own),
+                 "--calibration-lead", "own"]) == 0
+    res = json.loads(own.read_text())
+    assert res["config"]["calibration"]["lead"] == "own" and "lead" not in res["predictors"]["newton"]["error_model"]
+    with pytest.raises(SystemExit):
+        main(["evaluate", "--format", "sim", "--calibration-lead", "newton"])
+    with pytest.raises(ValueError, match="calibration_lead"):
+        EvalConfig(plane_height=PLANE, calibration_lead="newton")
