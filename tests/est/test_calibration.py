@@ -359,18 +359,24 @@ def test_a_scaled_model_round_trips_and_its_fields_are_checked(rng):
         ErrorModel.from_dict({**good.as_dict(), "scale": {"exponent": "x"}})
 
 
-def test_the_calibrated_predictor_scales_by_the_queries_forecast_residual():
+def _flight_queries(n: int, ends: tuple[int, ...]):
+    """A drag-and-lift flight of ``n`` samples filtered by the default EKF, asked at ``ends``."""
     from oipp_est.dynamics import rk4_step
     from oipp_est.ekf import EKFConfig, observe_many
-    from oipp_est.forecast import query_residuals
     from oipp_est.types import DT, Trajectory
 
     xs = [np.array([0.0, 0.0, 1.6, 4.0, 0.3, 3.0, 0.08, 0.0, 0.0, 0.05])]
-    for _ in range(59):
+    for _ in range(n - 1):
         xs.append(rk4_step(xs[-1], DT))
-    p = np.array(xs)[:, :3] + np.random.default_rng(1).normal(0, 0.002, (60, 3))
-    obs = observe_many([Trajectory(np.arange(60) * DT, p, "flight", 0)], EKFConfig())[0]
-    queries = [(obs, end) for end in (10, 30, 59)]
+    p = np.array(xs)[:, :3] + np.random.default_rng(1).normal(0, 0.002, (n, 3))
+    obs = observe_many([Trajectory(np.arange(n) * DT, p, "flight", 0)], EKFConfig())[0]
+    return obs, [(obs, end) for end in ends]
+
+
+def test_the_calibrated_predictor_scales_by_the_queries_forecast_residual():
+    from oipp_est.forecast import query_residuals
+
+    obs, queries = _flight_queries(60, (10, 30, 59))
     model = ErrorModel(TTI_EDGES, np.stack([np.eye(2) * 1e-2] * 7), (1,) * 7, scale_exponent=2.0,
                        scale_reference=0.01)
     batch = CalibratedPredictor(_Fixed(np.full(60, 0.5)), model).predict_many(queries, 0.63)
@@ -380,26 +386,12 @@ def test_the_calibrated_predictor_scales_by_the_queries_forecast_residual():
     np.testing.assert_allclose(one.cov, batch.cov[1])
 
 
-def _flight_queries():
-    """A drag-and-lift flight filtered by the default EKF, asked at three ends."""
-    from oipp_est.dynamics import rk4_step
-    from oipp_est.ekf import EKFConfig, observe_many
-    from oipp_est.types import DT, Trajectory
-
-    xs = [np.array([0.0, 0.0, 1.6, 4.0, 0.3, 3.0, 0.08, 0.0, 0.0, 0.05])]
-    for _ in range(79):
-        xs.append(rk4_step(xs[-1], DT))
-    p = np.array(xs)[:, :3] + np.random.default_rng(1).normal(0, 0.002, (80, 3))
-    obs = observe_many([Trajectory(np.arange(80) * DT, p, "flight", 0)], EKFConfig())[0]
-    return obs, [(obs, end) for end in (20, 40, 60)]
-
-
 def test_the_physics_lead_reads_the_bins_at_the_rollouts_time_not_the_bases():
     from oipp_est.baselines.physics import PhysicsPredictor
     from oipp_est.calibration import physics_leads
     from oipp_est.forecast import query_residuals
 
-    obs, queries = _flight_queries()
+    obs, queries = _flight_queries(80, (20, 40, 60))
     phys = PhysicsPredictor().predict_many(queries, 0.63).time_to_impact
     lead, residual = physics_leads(queries, 0.63)
     np.testing.assert_allclose(lead, phys)
