@@ -28,8 +28,8 @@ mean Gaussian negative log-likelihood of the true points (``nll``) and the cover
 Writes the JSON (run config under ``"config"`` and beside it as ``<json>.config.json``), the
 per-query arrays ``<json>.queries.npz`` (``fold, k, obj, label, truth, truth_tti, residual``,
 ``lead`` with the physics lead, and per predictor ``<name>__points, __tti, __err, __cov_cv,
-__tti_var_cv`` and, where it has one, ``__cov_native``), the IE-vs-k plot ``<json>.png`` and
-the Markdown table ``<json>.md`` (also printed).
+__tti_var_cv`` and, where it has one, ``__cov_native``), the IE-vs-k plot ``<json>.png``, the
+coverage plot ``<json>.coverage.png`` and the Markdown table ``<json>.md`` (also printed).
 """
 
 from __future__ import annotations
@@ -204,6 +204,42 @@ def plot(result: dict, path: str | Path) -> None:
                  f"({100 * result['ci']['level']:g} % bootstrap band)")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_coverage(result: dict, path: str | Path) -> None:
+    """Cross-fitted ellipse coverage per band of k, one marker per predictor, with the bootstrap
+    interval over objects as an error bar and the ellipses' level as a line."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    predictors = [(n, e) for n, e in result["predictors"].items() if e.get("coverage_ci")]
+    bands = [b for b in ("1-10", "11-30", "31-60", "61-80") if any(b in e["coverage_ci"] for _, e in predictors)]
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    width = 0.8 / max(len(predictors), 1)
+    for i, (name, e) in enumerate(predictors):
+        xs, mean, lo, hi = [], [], [], []
+        for j, band in enumerate(bands):
+            c = e["coverage_ci"].get(band)
+            if c is None or c["mean"] is None:
+                continue
+            xs.append(j - 0.4 + (i + 0.5) * width)
+            mean.append(c["mean"])
+            lo.append(c["mean"] - (c["mean"] if c["lo"] is None else c["lo"]))
+            hi.append((c["mean"] if c["hi"] is None else c["hi"]) - c["mean"])
+        ax.errorbar(xs, mean, yerr=[lo, hi], fmt="o", ms=4, capsize=2, color=f"C{i}", label=name)
+    level = result["coverage_level"]
+    ax.axhline(level, color="k", lw=1, ls="--", label=f"level {level:g}")
+    ax.set_xticks(range(len(bands)), [f"k {b}" for b in bands])
+    ax.set_ylabel(f"share inside the {100 * level:g} % ellipse")
+    ax.set_title(f"cross-fitted coverage on unseen objects ({100 * result['ci']['level']:g} % interval over objects)")
+    ax.grid(True, axis="y", alpha=0.3)
+    ax.legend(fontsize=8, ncol=4, loc="upper center", bbox_to_anchor=(0.5, -0.08))
     fig.tight_layout()
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
@@ -546,8 +582,10 @@ def _run(args: argparse.Namespace, executor) -> int:
     js.with_suffix(".config.json").write_text(json.dumps(result["config"], indent=1, default=_json_default) + "\n")
     np.savez_compressed(js.with_suffix(".queries.npz"), **arrays)
     plot(result, js.with_suffix(".png"))
+    plot_coverage(result, js.with_suffix(".coverage.png"))
     text = markdown(result)
     js.with_suffix(".md").write_text(text)
     print(text)
-    print(f"wrote {js}, {js.with_suffix('.png')}, {js.with_suffix('.md')} ({run_config['seconds']} s)")
+    print(f"wrote {js}, {js.with_suffix('.png')}, {js.with_suffix('.coverage.png')}, {js.with_suffix('.md')} "
+          f"({run_config['seconds']} s)")
     return 0

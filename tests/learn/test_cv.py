@@ -240,7 +240,7 @@ def test_cv_json_layout(cv_run):
     for key, per in c["objects"].items():  # the per-object rates pool to the group's (2 trials per object)
         for r, rate in c["results"][key]["unseen"].items():
             assert rate == pytest.approx(np.mean([per[o][r] for o in per]))
-    for suffix in (".png", ".md", ".queries.npz"):
+    for suffix in (".png", ".coverage.png", ".md", ".queries.npz"):
         assert (root / "cv.json").with_suffix(suffix).stat().st_size > 0
     assert "| ekf-physics |" in (root / "cv.md").read_text() and "Time to impact" in (root / "cv.md").read_text()
 
