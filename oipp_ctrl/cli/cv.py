@@ -298,7 +298,13 @@ def run(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace, executor) -> int:
     from oipp_ctrl import registry
     from oipp_ctrl.parallel import Pipeline
-    from oipp_est.calibration import CalibratedPredictor, chi2_quantile_2d, mahalanobis2, physics_leads
+    from oipp_est.calibration import (
+        CalibratedPredictor,
+        chi2_quantile_1d,
+        chi2_quantile_2d,
+        mahalanobis2,
+        physics_leads,
+    )
     from oipp_est.data.split import subset
     from oipp_est.evaluation import (
         DEFAULT_KS,
@@ -504,11 +510,15 @@ def _run(args: argparse.Namespace, executor) -> int:
             inside = np.where(np.isfinite(d2), d2 <= chi2_quantile_2d(eval_cfg.level), np.nan)
             entry["coverage_ci" + suffix] = cv.coverage_by_object_ci(inside, k, obj, level=level,
                                                                     resamples=resamples, seed=args.seed)
-        entry["tti_coverage"], entry["tti_sigma"] = band_tti_coverage(tti, var_cf, truth_tti, k, everywhere,
-                                                                      eval_cfg.level)
-        if np.isfinite(var_native).any():
-            entry["tti_coverage_native"], entry["tti_sigma_native"] = band_tti_coverage(
-                tti, var_native, truth_tti, k, everywhere, eval_cfg.level)
+        variances = {"": var_cf, **({"_native": var_native} if np.isfinite(var_native).any() else {})}
+        for suffix, var in variances.items():
+            entry["tti_coverage" + suffix], entry["tti_sigma" + suffix] = band_tti_coverage(
+                tti, var, truth_tti, k, everywhere, eval_cfg.level)
+            with np.errstate(invalid="ignore"):
+                usable = np.isfinite(tti) & np.isfinite(var) & (var > 0) & np.isfinite(truth_tti)
+                inside = np.where(usable, (truth_tti - tti) ** 2 <= chi2_quantile_1d(eval_cfg.level) * var, np.nan)
+            entry["tti_coverage_ci" + suffix] = cv.coverage_by_object_ci(inside, k, obj, level=level,
+                                                                        resamples=resamples, seed=args.seed)
         entry["error_models"] = {str(f): m.as_dict() for f, m in models.items()}
         if name in training:
             entry["training"] = training[name]

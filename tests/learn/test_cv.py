@@ -230,6 +230,7 @@ def test_cv_json_layout(cv_run):
     for e in res["predictors"].values():  # the time to impact's interval, from the cross-fitted models
         assert set(e["tti_coverage"]) == set(e["coverage"]) and all(0.0 <= v <= 1.0 for v in e["tti_coverage"].values())
         assert all(v > 0 for v in e["tti_sigma"].values())
+        assert {b: c["mean"] for b, c in e["tti_coverage_ci"].items()} == pytest.approx(e["tti_coverage"])
     assert all(not t["reused"] for t in res["predictors"]["dpe"]["training"].values())
     assert set(res["best"]) == {"60", "30", "10"}
     c = res["catch"]
