@@ -240,7 +240,7 @@ def cross_fit_error_models(points: np.ndarray, tti: np.ndarray, truth: np.ndarra
     when given, for the covariance's per-throw scale, and their labels ``groups (Q,)``, e.g.
     the objects, when given, for out-of-group matching).
 
-    ``tti (Q,)`` is the rows' lead, s (``lead``, :data:`oipp_est.calibration.LEADS`); with the
+    ``tti (Q,)`` is the rows' lead, s (``lead``, :data:`oipp_est.types.LEADS`); with the
     physics lead, ``predicted_tti (Q,)`` gives the predictor's own times, whose error the time
     variance describes (:func:`oipp_est.calibration.fit_error_model`).
 
