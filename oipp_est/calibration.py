@@ -523,28 +523,43 @@ def gaussian_nll(points, cov, truth) -> np.ndarray:
         return np.where(np.isfinite(d2), 0.5 * d2 + 0.5 * np.log(det) + math.log(2.0 * math.pi), np.nan)
 
 
-def coverage(points, cov, truth, level: float = 0.95) -> float:
-    """Share of the rows with a finite distance whose ``mahalanobis2 <= -2 ln(1 - level)``;
-    NaN when no row has one."""
+def inside_ellipse(points, cov, truth, level: float = 0.95) -> np.ndarray:
+    """Per row ``(Q,)``: 1 where ``mahalanobis2 <= -2 ln(1 - level)``, 0 where it is larger,
+    NaN where the distance is."""
     q = chi2_quantile_2d(level)
     d2 = mahalanobis2(points, cov, truth)
-    ok = np.isfinite(d2)
-    if not ok.any():
-        return float("nan")
-    return float(np.mean(d2[ok] <= q))
+    with np.errstate(invalid="ignore"):
+        return np.where(np.isfinite(d2), (d2 <= q).astype(float), np.nan)
+
+
+def coverage(points, cov, truth, level: float = 0.95) -> float:
+    """Share of the rows with a finite distance whose ``mahalanobis2 <= -2 ln(1 - level)``
+    (:func:`inside_ellipse`); NaN when no row has one."""
+    return _share(inside_ellipse(points, cov, truth, level))
+
+
+def inside_interval(tti, var, truth_tti, level: float = 0.95) -> np.ndarray:
+    """Per row ``(Q,)``: 1 where the true time to impact lies in ``tti +- sqrt(q var)`` (``q``
+    the chi-square(1) quantile of ``level``: 3.841 for 95 %), 0 outside, NaN where the time,
+    the true time or the variance is non-finite or the variance is not positive."""
+    tti, var, true_t = (np.asarray(a, dtype=float).reshape(-1) for a in (tti, var, truth_tti))
+    if not tti.size == var.size == true_t.size:
+        raise ValueError(f"interval_coverage: {tti.size} times, {var.size} variances, {true_t.size} true times")
+    with np.errstate(invalid="ignore"):
+        ok = np.isfinite(tti) & np.isfinite(var) & (var > 0) & np.isfinite(true_t)
+        return np.where(ok, ((true_t - tti) ** 2 <= chi2_quantile_1d(level) * var).astype(float), np.nan)
 
 
 def interval_coverage(tti, var, truth_tti, level: float = 0.95) -> float:
     """Share of the rows with a finite, positive variance whose true time to impact lies in
-    ``tti +- sqrt(q var)`` (``q`` the chi-square(1) quantile of ``level``: 3.841 for 95 %);
-    NaN when no row has one."""
-    tti, var, true_t = (np.asarray(a, dtype=float).reshape(-1) for a in (tti, var, truth_tti))
-    if not tti.size == var.size == true_t.size:
-        raise ValueError(f"interval_coverage: {tti.size} times, {var.size} variances, {true_t.size} true times")
-    ok = np.isfinite(tti) & np.isfinite(var) & (var > 0) & np.isfinite(true_t)
-    if not ok.any():
-        return float("nan")
-    return float(np.mean((true_t[ok] - tti[ok]) ** 2 <= chi2_quantile_1d(level) * var[ok]))
+    their interval (:func:`inside_interval`); NaN when no row has one."""
+    return _share(inside_interval(tti, var, truth_tti, level))
+
+
+def _share(inside: np.ndarray) -> float:
+    """Mean of the finite entries of a 1 / 0 / NaN array; NaN when none is finite."""
+    ok = np.isfinite(inside)
+    return float(np.mean(inside[ok])) if ok.any() else float("nan")
 
 
 def sigma_radius(cov) -> np.ndarray:

@@ -298,13 +298,7 @@ def run(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace, executor) -> int:
     from oipp_ctrl import registry
     from oipp_ctrl.parallel import Pipeline
-    from oipp_est.calibration import (
-        CalibratedPredictor,
-        chi2_quantile_1d,
-        chi2_quantile_2d,
-        mahalanobis2,
-        physics_leads,
-    )
+    from oipp_est.calibration import CalibratedPredictor, inside_ellipse, inside_interval, physics_leads
     from oipp_est.data.split import subset
     from oipp_est.evaluation import (
         DEFAULT_KS,
@@ -506,17 +500,14 @@ def _run(args: argparse.Namespace, executor) -> int:
             entry["nll" + suffix] = band_nll(pts, cov, truth, k, everywhere)
             entry["coverage_objects" + suffix] = {o: band_coverage(pts, cov, truth, k, obj == o, eval_cfg.level)[0]
                                                   for o in sorted(set(obj.tolist()))}
-            d2 = mahalanobis2(pts, cov, truth)
-            inside = np.where(np.isfinite(d2), d2 <= chi2_quantile_2d(eval_cfg.level), np.nan)
+            inside = inside_ellipse(pts, cov, truth, eval_cfg.level)
             entry["coverage_ci" + suffix] = cv.coverage_by_object_ci(inside, k, obj, level=level,
                                                                     resamples=resamples, seed=args.seed)
         variances = {"": var_cf, **({"_native": var_native} if np.isfinite(var_native).any() else {})}
         for suffix, var in variances.items():
             entry["tti_coverage" + suffix], entry["tti_sigma" + suffix] = band_tti_coverage(
                 tti, var, truth_tti, k, everywhere, eval_cfg.level)
-            with np.errstate(invalid="ignore"):
-                usable = np.isfinite(tti) & np.isfinite(var) & (var > 0) & np.isfinite(truth_tti)
-                inside = np.where(usable, (truth_tti - tti) ** 2 <= chi2_quantile_1d(eval_cfg.level) * var, np.nan)
+            inside = inside_interval(tti, var, truth_tti, eval_cfg.level)
             entry["tti_coverage_ci" + suffix] = cv.coverage_by_object_ci(inside, k, obj, level=level,
                                                                         resamples=resamples, seed=args.seed)
         entry["error_models"] = {str(f): m.as_dict() for f, m in models.items()}
