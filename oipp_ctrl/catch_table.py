@@ -33,9 +33,11 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from oipp_ctrl.catching import (
+    ADAPTED_SUFFIX,
     CatchConfig,
     ThrowCase,
     ThrowPredictions,
+    adapted_predictions,
     bound_rates,
     check_handover_time,
     handover_name,
@@ -55,6 +57,7 @@ from oipp_est.types import Dataset, Predictor, Split, Trajectory
 
 if TYPE_CHECKING:
     from oipp_ctrl.parallel import Executor
+    from oipp_est.adaptation import AdaptationPrior
     from oipp_est.ekf import EKFConfig
 
 
@@ -175,7 +178,8 @@ _NO_TRAINING_DATA = frozenset({"newton", "ekf-physics"})
 
 def _schedule(names, controllers, cases, observations, starts, config: CatchConfig, kwargs: dict,
               robot: RobotConfig, protocol: dict, executor: Executor, prebuilt: Mapping[str, Predictor],
-              progress: bool = True, throws_per_task: int = THROWS_PER_TASK, handovers: Sequence[float] = ()):
+              progress: bool = True, throws_per_task: int = THROWS_PER_TASK, handovers: Sequence[float] = (),
+              adaptations: Mapping[str, tuple] | None = None):
     """Predictions of every predictor per chunk of throws, then each chunk's closed loops as
     soon as its predictions are ready.
 
@@ -186,7 +190,9 @@ def _schedule(names, controllers, cases, observations, starts, config: CatchConf
     The closed loops of a fast predictor run while a slow one (SVR fit, NAE rollouts) is still
     predicting. Each predictor's handover variants (:func:`oipp_ctrl.catching.handover_predictions`,
     one per time in ``handovers`` and side) are made from its chunk's predictions here and caught
-    like a predictor of their own. Returns ``(predictions, predict_seconds, outputs)``, reduced
+    like a predictor of their own, and so is its few-shot correction (``<name>+adapted``,
+    :func:`oipp_ctrl.catching.adapted_predictions`) where ``adaptations`` holds its prior and
+    posteriors. Returns ``(predictions, predict_seconds, outputs)``, reduced
     over the chunks in order: the content does not depend on the executor.
     """
     from oipp_ctrl import report
@@ -221,7 +227,8 @@ def _schedule(names, controllers, cases, observations, starts, config: CatchConf
         return own_obs[key]
 
     derived = handover_names(names, handovers)
-    every = list(names) + [d for ds in derived.values() for d, _, _ in ds]
+    adaptations = {n: a for n, a in (adaptations or {}).items() if n in names and n != "oracle"}
+    every = list(names) + [d for ds in derived.values() for d, _, _ in ds] + [n + ADAPTED_SUFFIX for n in adaptations]
     preds = {n: [None] * len(parts) for n in every}
     seconds = dict.fromkeys(every, 0.0)
     outs = {f"{n}/{c}": [None] * len(parts) for n in every for c in controllers}
@@ -246,6 +253,13 @@ def _schedule(names, controllers, cases, observations, starts, config: CatchConf
                     preds[variant][j] = [handover_predictions(case, p, at, truth_early)
                                          for case, p in zip(cases[parts[j]], preds[name][j], strict=True)]
                     catch(variant, j)
+                if name in adaptations:
+                    prior, posteriors = adaptations[name]
+                    none = prior.posterior([])[:2]
+                    preds[name + ADAPTED_SUFFIX][j] = [
+                        adapted_predictions(case, p, obs, prior, *posteriors.get(case.label, none))
+                        for case, p, obs in zip(cases[parts[j]], preds[name][j], observations[parts[j]], strict=True)]
+                    catch(name + ADAPTED_SUFFIX, j)
             return then
 
         def ready(name: str, predictor, ref) -> None:
@@ -377,7 +391,8 @@ def catch_benchmark(ds: Dataset, split: Split, groups: Mapping[str, Sequence[str
                     ekf: EKFConfig, *, checkpoints: Mapping[str, str] | None = None, seed: int = 0, jobs: int = 1,
                     predictors: Mapping[str, Predictor] | None = None, progress: bool = True,
                     executor: Executor | None = None, throws_per_task: int = THROWS_PER_TASK,
-                    handovers: Sequence[float] = ()) -> CatchRun:
+                    handovers: Sequence[float] = (),
+                    adaptations: Mapping[str, tuple[AdaptationPrior, Mapping]] | None = None) -> CatchRun:
     """Closed-loop catching of the test throws of ``groups`` (``{"seen"|"unseen": objects}``).
 
     Parameters
@@ -419,6 +434,11 @@ def catch_benchmark(ds: Dataset, split: Split, groups: Mapping[str, Sequence[str
         until that time and its own answers after (``<name>+truth-early@<t>``), and with its own
         answers until then and the truth after (``<name>+truth-late@<t>``); see
         :func:`oipp_ctrl.catching.handover_predictions`.
+    adaptations : mapping, optional
+        ``{name: (prior, {throw label: (mean (B, 3), cov (B, 3, 3))})}``: the predictor is also
+        caught with every throw corrected by its object's few-shot posterior before that throw
+        (``<name>+adapted``, :func:`oipp_ctrl.catching.adapted_predictions`; a label without a
+        posterior gets the prior's, no correction).
 
     Raises
     ------
@@ -447,7 +467,7 @@ def catch_benchmark(ds: Dataset, split: Split, groups: Mapping[str, Sequence[str
     with contextlib.nullcontext(executor) if executor is not None else open_executor(jobs) as ex:
         predictions, pred_seconds, outputs = _schedule(
             names, controllers, cases, observations, starts, config, kwargs, robot, protocol, ex, predictors,
-            progress, throws_per_task, handovers)
+            progress, throws_per_task, handovers, adaptations)
     run_seconds = time.perf_counter() - t_run
     result = {
         "radii": list(config.radii),

@@ -37,6 +37,7 @@ import numpy as np
 
 from oipp_ctrl.interface import ControlInput, Controller
 from oipp_ctrl.robot import Robot, RobotConfig, reachable
+from oipp_est.adaptation import AdaptationPrior, track_frame
 from oipp_est.data.formats import PAPER_PLANE_HEIGHT
 from oipp_est.impact import trajectory_impact
 from oipp_est.types import DT, Observation, Predictor, Trajectory
@@ -186,6 +187,10 @@ def handover_name(name: str, at: float, truth_early: bool) -> str:
     return f"{name}+truth-{'early' if truth_early else 'late'}@{at:g}"
 
 
+ADAPTED_SUFFIX = "+adapted"
+"""Result name suffix of a predictor corrected by its object's few-shot posterior, e.g. ``ekf-physics+adapted``."""
+
+
 def check_handover_time(at: float) -> None:
     """Raise ValueError unless ``at`` (s before the impact) is finite and >= 0."""
     if not (math.isfinite(at) and at >= 0):
@@ -210,6 +215,33 @@ def handover_predictions(case: ThrowCase, pred: ThrowPredictions, at: float, tru
         cov = pred.cov.copy()
         cov[use] = 0.0
     return ThrowPredictions(points, ttg, pred.valid | use, cov)
+
+
+def adapted_predictions(case: ThrowCase, pred: ThrowPredictions, obs: Observation, prior: AdaptationPrior,
+                        mean: np.ndarray, cov: np.ndarray) -> ThrowPredictions:
+    """``pred`` corrected by an object's few-shot posterior (:mod:`oipp_est.adaptation`).
+
+    Each valid tick's point and time to go move by the posterior mean at its predicted time to
+    go (the point in the frame of the filter's velocity at the tick), and its covariance becomes
+    the adapted one; invalid ticks stay as they are.
+
+    Parameters
+    ----------
+    obs : Observation
+        The throw's observation (``states`` at ``case.ticks`` give the velocities).
+    prior : AdaptationPrior
+    mean, cov : (B, 3), (B, 3, 3) float
+        The posterior of the throw's object before the throw (:meth:`AdaptationPrior.posterior`).
+    """
+    frame = track_frame(obs.states[case.ticks, 3:6])
+    points, ttg, pcov, _ = prior.apply(pred.points, pred.time_to_go, frame, mean, cov)
+    keep = ~pred.valid
+    points[keep], ttg[keep] = pred.points[keep], pred.time_to_go[keep]
+    if pred.cov is not None:
+        pcov[keep] = pred.cov[keep]
+    else:
+        pcov[keep] = 0.0
+    return ThrowPredictions(points, ttg, pred.valid, pcov)
 
 
 def trial_starts(cases: Sequence[ThrowCase], config: CatchConfig) -> list[np.ndarray]:

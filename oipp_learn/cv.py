@@ -16,7 +16,9 @@ each throw gives one query, so resampling queries resamples throws), seeded.
 
 Cross-fitting (:func:`cross_fit_error_models`): the error model scoring fold ``f`` is fitted
 on the unseen-object predictions of the *other* folds only, so a calibration never sees the
-objects it is scored on.
+objects it is scored on. The few-shot adaptation (:func:`cross_fit_adaptation`,
+:mod:`oipp_est.adaptation`) is cross-fitted the same way: fold ``f``'s prior comes from the other
+folds' answers, and each of its objects is replayed throw by throw in recording order.
 
 The module imports no torch at import time; training imports :mod:`oipp_learn.train` when called.
 """
@@ -30,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from oipp_est.adaptation import AdaptationPrior, fit_adaptation_prior, replay, track_errors, track_frame
 from oipp_est.calibration import TTI_EDGES, ErrorModel, fit_error_model
 from oipp_est.evaluation import K_BANDS
 from oipp_est.types import Dataset, Split
@@ -292,6 +295,82 @@ def cross_fitted_time_variance(models: Mapping[int, ErrorModel], tti: np.ndarray
     a model or one fitted without true times), scaled by the rows' forecast residuals where
     the model reads them."""
     return _from_own_fold(models, tti, fold, (), ErrorModel.time_variance, residual)
+
+
+def throw_numbers(labels: Sequence[str]) -> np.ndarray:
+    """Recording order ``(Q,)`` float of throw labels ``object#throw.copy`` (``12.0`` for ``ball#12.0``).
+
+    Raises ValueError naming the first label that is not of that form.
+    """
+    out = np.empty(len(labels))
+    for i, label in enumerate(labels):
+        try:
+            out[i] = float(str(label).rsplit("#", 1)[1])
+        except (IndexError, ValueError):
+            raise ValueError(f"throw label {i} ({label!r}) is not of the form object#throw.copy") from None
+    return out
+
+
+def adaptation_prior(points: np.ndarray, tti: np.ndarray, truth: np.ndarray, truth_tti: np.ndarray,
+                     velocity: np.ndarray, obj: np.ndarray, throw: np.ndarray, window: int = 0) -> AdaptationPrior:
+    """:func:`oipp_est.adaptation.fit_adaptation_prior` of one predictor's answers (arguments as
+    :func:`cross_fit_adaptation`'s), the predictor's time to impact as the lead."""
+    errors = track_errors(points, tti, truth, truth_tti, track_frame(velocity))
+    return fit_adaptation_prior(errors, tti, obj, throw, window=window)
+
+
+def cross_fit_adaptation(points: np.ndarray, tti: np.ndarray, truth: np.ndarray, truth_tti: np.ndarray,
+                         velocity: np.ndarray, fold: np.ndarray, obj: np.ndarray, throw: np.ndarray,
+                         window: int = 0) -> tuple[dict[int, AdaptationPrior], dict[str, np.ndarray]]:
+    """Few-shot adaptation of one predictor's cv answers, cross-fitted by fold.
+
+    Fold ``f``'s :class:`~oipp_est.adaptation.AdaptationPrior` is fitted on the other folds'
+    answers; every object of fold ``f`` is then replayed in ``throw`` order, each throw answered
+    with the memory of the earlier ones (:func:`oipp_est.adaptation.replay`). A fold whose others
+    hold fewer than two objects keeps its answers (and gets no covariance).
+
+    Parameters
+    ----------
+    points, truth : (Q, 3) float
+        Predicted and true impact points, m.
+    tti, truth_tti : (Q,) float
+        Predicted and true times to impact, s (the predicted one is the lead).
+    velocity : (Q, >=2) float
+        Velocity at each query, m/s (its horizontal direction sets the query's frame).
+    fold, obj, throw : (Q,)
+        Fold, object and recording order (:func:`throw_numbers`) of each query.
+    window : int
+        Landed throws remembered per object (0: all).
+
+    Returns
+    -------
+    priors : {fold: AdaptationPrior}
+    adapted : dict
+        ``points (Q, 3)``, ``tti (Q,)``, ``cov (Q, 2, 2)``, ``tti_var (Q,)`` and ``n (Q,)``: the
+        corrected answers, their covariance and time variance, and the landed throws of the
+        query's object before its throw; ``posterior_mean (Q, B, 3)`` and ``posterior_cov
+        (Q, B, 3, 3)``: the posterior of its throw (zero and NaN in a fold without a prior).
+    """
+    frame = track_frame(velocity)
+    errors = track_errors(points, tti, truth, truth_tti, frame)
+    out = {"points": np.array(points, dtype=float), "tti": np.array(tti, dtype=float),
+           "cov": np.full((len(tti), 2, 2), np.nan), "tti_var": np.full(len(tti), np.nan),
+           "n": np.zeros(len(tti), dtype=int)}
+    n_bins = len(TTI_EDGES) - 1
+    out["posterior_mean"] = np.zeros((len(tti), n_bins, 3))
+    out["posterior_cov"] = np.full((len(tti), n_bins, 3, 3), np.nan)
+    priors = {}
+    for f in sorted(set(fold.tolist())):
+        fit, mine = fold != f, fold == f
+        if len(set(obj[fit].tolist())) < 2:
+            continue
+        prior = priors[int(f)] = adaptation_prior(points[fit], tti[fit], truth[fit], truth_tti[fit], velocity[fit],
+                                                  obj[fit], throw[fit], window)
+        mean, cov, n = replay(prior, errors[mine], tti[mine], obj[mine], throw[mine], window)
+        p, t, c, v = prior.apply(points[mine], tti[mine], frame[mine], mean, cov)
+        out["points"][mine], out["tti"][mine], out["cov"][mine], out["tti_var"][mine], out["n"][mine] = p, t, c, v, n
+        out["posterior_mean"][mine], out["posterior_cov"][mine] = mean, cov
+    return priors, out
 
 
 def best_per_k(ie: Mapping[str, Mapping[str, dict]]) -> dict:

@@ -32,6 +32,17 @@ def add_catcher_flags(p: argparse.ArgumentParser) -> None:
                         "machine's speed (default: none, the offline loop's commands)")
 
 
+def add_adapt_flags(p: argparse.ArgumentParser) -> None:
+    """``--adapt JSON --object NAME [--adapt-window N]``: the served catcher learns the thrown object."""
+    p.add_argument("--adapt", default=None, metavar="JSON",
+                   help="few-shot adaptation to the thrown object (oipp_est.adaptation): its prior, a file of "
+                        "AdaptationPrior.as_dict() or the JSON of oipp cv --adapt (the --predictor's prior fitted on "
+                        "every object); the catcher learns from each throw that lands (default: off)")
+    p.add_argument("--object", default="", help="name of the object thrown, whose landed throws --adapt learns from")
+    p.add_argument("--adapt-window", type=int, default=0, metavar="N",
+                   help="landed throws --adapt remembers (default 0: all)")
+
+
 def add_transport_flags(p: argparse.ArgumentParser) -> None:
     from oipp_ctrl.runtime.transport import TransportConfig
 
@@ -111,7 +122,37 @@ def build_catcher(args):
     train = val = None
     if args.predictor == "svr":
         train, val = svr_training(args)
-    return Catcher.from_names(args.predictor, args.controller, catcher_protocol(args),
-                              plane_height=plane_height(args.format, args.plane_height),
-                              checkpoints=parse_checkpoints(args.checkpoint), ekf=ekf_config(args.format),
-                              train=train, val=val, seed=args.seed)
+    catcher = Catcher.from_names(args.predictor, args.controller, catcher_protocol(args),
+                                 plane_height=plane_height(args.format, args.plane_height),
+                                 checkpoints=parse_checkpoints(args.checkpoint), ekf=ekf_config(args.format),
+                                 train=train, val=val, seed=args.seed)
+    if getattr(args, "adapt", None):
+        from oipp_est.adaptation import ObjectMemory
+
+        catcher.memory = ObjectMemory(load_adaptation_prior(args.adapt, args.predictor), args.adapt_window)
+        catcher.object_name = args.object
+    return catcher
+
+
+def load_adaptation_prior(path: str, predictor: str):
+    """The :class:`~oipp_est.adaptation.AdaptationPrior` in ``path``: a prior's dict, or the JSON of
+    ``oipp cv --adapt`` (``predictors.<predictor>.adapted.prior``). SystemExit naming what is missing."""
+    import json
+    from pathlib import Path
+
+    from oipp_est.adaptation import AdaptationPrior
+
+    try:
+        d = json.loads(Path(path).read_text())
+    except (OSError, ValueError) as exc:
+        raise SystemExit(f"--adapt {path}: cannot read a JSON file ({exc})") from None
+    if isinstance(d, dict) and "predictors" in d:
+        entry = d["predictors"].get(predictor, {})
+        if "adapted" not in entry or "prior" not in entry["adapted"]:
+            raise SystemExit(f"--adapt {path}: no adapted prior of predictor {predictor!r} "
+                             f"(run oipp cv --adapt with it; the file has {sorted(d['predictors'])})")
+        d = entry["adapted"]["prior"]
+    try:
+        return AdaptationPrior.from_dict(d)
+    except ValueError as exc:
+        raise SystemExit(f"--adapt {path}: {exc}") from None

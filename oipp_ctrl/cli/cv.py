@@ -25,6 +25,11 @@ predictor the JSON has, per band of k, the coverage, the mean 1-sigma radius (``
 mean Gaussian negative log-likelihood of the true points (``nll``) and the coverage per object
 (``coverage_objects``), each also with ``_native`` for the predictor's own covariance.
 
+With ``--adapt`` every predictor is also scored with the few-shot object adaptation
+(:func:`oipp_learn.cv.cross_fit_adaptation`: each unseen object's throws in recording order,
+each corrected by the errors of the earlier ones; the JSON's ``adapted`` per predictor) and,
+with ``--catch``, caught as ``<name>+adapted``.
+
 Writes the JSON (run config under ``"config"`` and beside it as ``<json>.config.json``), the
 per-query arrays ``<json>.queries.npz`` (``fold, k, obj, label, truth, truth_tti, residual``,
 ``lead`` with the physics lead, and per predictor ``<name>__points, __tti, __err, __cov_cv,
@@ -95,6 +100,12 @@ def register(subparsers) -> None:
                    help="scale the cross-fitted covariances by each query's forecast residual "
                         "(oipp_est.forecast; default on; --no-forecast-scale: by lead time only)")
     add_lead_flag(p)
+    p.add_argument("--adapt", action="store_true",
+                   help="also score every predictor with the few-shot object adaptation (oipp_est.adaptation): each "
+                        "unseen object's throws in recording order, each corrected by the errors of the earlier ones "
+                        "once they landed; with --catch also caught as <name>+adapted")
+    p.add_argument("--adapt-window", type=int, default=0, metavar="N",
+                   help="landed throws the adaptation remembers per object (default 0: all)")
     add_kernels_flag(p)
     add_parallel_flags(p, "the fold trainings, predictions and catching", THROWS_PER_TASK)
     p.set_defaults(func=run)
@@ -161,6 +172,19 @@ def markdown(result: dict) -> str:
                      for b in tti_bands]
             lines.append(f"| {name} | " + " | ".join(cells) + " |")
         lines.append("")
+    adapted = {n: e["adapted"] for n, e in result["predictors"].items() if "adapted" in e}
+    if adapted:
+        after = max(ADAPT_AFTER)
+        lines += ["", "Few-shot adaptation (each unseen object's throws in recording order, corrected by the earlier "
+                  f"ones): mean IE (m) over all throws / over those after {after} landed ones; coverage of the "
+                  f"{100 * result['coverage_level']:g} % ellipse / interval", "",
+                  "| predictor | " + " | ".join([f"k={k}" for k in ks] + [f"cov k {b}" for b in bands]) + " |",
+                  "|" + " --- |" * (1 + len(ks) + len(bands))]
+        for name, a in adapted.items():
+            cells = [f"{_fmt_ci(a['ie'].get(str(k)))} / {_fmt_ci(a['ie_after'][str(after)].get(str(k)))}" for k in ks]
+            cells += [f"{fmt(a['coverage'].get(b))} / {fmt(a['tti_coverage'].get(b))}" for b in bands]
+            lines.append(f"| {name} | " + " | ".join(cells) + " |")
+        lines.append("")
     for k in ks:
         b = result["best"].get(str(k))
         if b:
@@ -179,6 +203,49 @@ def markdown(result: dict) -> str:
         text += "\n" + report.markdown_table({"radii": c["radii"], "results": c["results"], "bound": c["bound"]},
                                              title)
     return text
+
+
+ADAPT_AFTER = (1, 3, 10)
+"""Landed throws of the object before the scored ones in the adapted IE's ``ie_after`` (each a subset)."""
+
+
+def _adapted_entry(adapted: dict, truth, truth_tti, k, obj, eval_cfg, level: float, resamples: int, seed: int) -> dict:
+    """The ``adapted`` section of a predictor: IE over all throws and after n landed ones, coverage."""
+    from oipp_est.calibration import inside_ellipse, inside_interval
+    from oipp_est.evaluation import band_coverage, band_tti_coverage
+    from oipp_learn import cv
+
+    err = np.linalg.norm(adapted["points"][:, :2] - truth[:, :2], axis=1)
+    every = np.ones(k.shape, dtype=bool)
+    entry = {"ie": cv.ie_by_k(err, k, eval_cfg.ks, None, level, resamples, seed),
+             "ie_after": {str(n): cv.ie_by_k(err, k, eval_cfg.ks, adapted["n"] >= n, level, resamples, seed)
+                          for n in ADAPT_AFTER},
+             "tti_mae": {str(kk): _mean(np.abs(adapted["tti"] - truth_tti)[k == kk]) for kk in eval_cfg.ks}}
+    entry["coverage"], entry["sigma"] = band_coverage(adapted["points"], adapted["cov"], truth, k, every,
+                                                      eval_cfg.level)
+    entry["coverage_ci"] = cv.coverage_by_object_ci(inside_ellipse(adapted["points"], adapted["cov"], truth,
+                                                                   eval_cfg.level), k, obj, level=level,
+                                                    resamples=resamples, seed=seed)
+    entry["tti_coverage"], entry["tti_sigma"] = band_tti_coverage(adapted["tti"], adapted["tti_var"], truth_tti, k,
+                                                                  every, eval_cfg.level)
+    entry["tti_coverage_ci"] = cv.coverage_by_object_ci(inside_interval(adapted["tti"], adapted["tti_var"], truth_tti,
+                                                                        eval_cfg.level), k, obj, level=level,
+                                                        resamples=resamples, seed=seed)
+    return entry
+
+
+def _fold_posteriors(adaptations: dict, f: int, fold: np.ndarray, labels: np.ndarray) -> dict:
+    """``catch_benchmark``'s ``adaptations`` for fold ``f``: per predictor its prior and each throw's posterior."""
+    out = {}
+    mine = np.flatnonzero(fold == f)
+    for name, (priors, adapted) in adaptations.items():
+        if f not in priors:
+            continue
+        posteriors = {}
+        for i in mine:
+            posteriors.setdefault(str(labels[i]), (adapted["posterior_mean"][i], adapted["posterior_cov"][i]))
+        out[name] = (priors[f], posteriors)
+    return out
 
 
 def plot(result: dict, path: str | Path) -> None:
@@ -415,7 +482,8 @@ def _run(args: argparse.Namespace, executor) -> int:
                             task={"fold": f, "work": "prepare training data"}, then=prepared(f))
 
     # in fold and model order: the same arrays and JSON wherever the tasks ran
-    meta = {"fold": [], "k": [], "obj": [], "label": [], "truth": [], "truth_tti": [], "residual": [], "lead": []}
+    meta = {"fold": [], "k": [], "obj": [], "label": [], "truth": [], "truth_tti": [], "residual": [], "lead": [],
+            "velocity": []}
     physics_lead = args.calibration_lead == "physics"
     preds = {n: {"points": [], "tti": [], "cov": [], "err": []} for n in ie_names}
     fold_predictors: list[dict] = []
@@ -444,6 +512,7 @@ def _run(args: argparse.Namespace, executor) -> int:
         meta["label"].append(qs.throw)
         meta["truth"].append(qs.truth)
         meta["truth_tti"].append(qs.truth_tti)
+        meta["velocity"].append(np.array([o.states[e, 3:6] for o, e in qs.queries]).reshape(-1, 3))
         fold_lead, fold_residual = (physics_leads(qs.queries, h, ekf) if physics_lead
                                     else (np.full(len(qs.queries), np.nan), query_residuals(qs.queries, ekf)))
         meta["lead"].append(fold_lead)
@@ -460,6 +529,8 @@ def _run(args: argparse.Namespace, executor) -> int:
     residuals = np.concatenate(meta["residual"])
     residual = residuals if args.forecast_scale else None
     physics_tti = np.concatenate(meta["lead"])
+    velocity = np.concatenate(meta["velocity"])
+    labels = np.concatenate(meta["label"])
     if fold.size == 0:
         raise SystemExit("no query (no unseen throw crosses the plane with enough history)")
 
@@ -472,8 +543,11 @@ def _run(args: argparse.Namespace, executor) -> int:
                     "predictors": {}}
     error_models: dict[str, dict[int, object]] = {}
     everywhere = np.ones(fold.size, dtype=bool)
-    arrays = {"fold": fold, "k": k, "obj": obj, "label": np.concatenate(meta["label"]), "truth": truth,
-              "truth_tti": truth_tti, "residual": residuals, **({"lead": physics_tti} if physics_lead else {})}
+    arrays = {"fold": fold, "k": k, "obj": obj, "label": labels, "truth": truth, "truth_tti": truth_tti,
+              "residual": residuals, "velocity": velocity, **({"lead": physics_tti} if physics_lead else {})}
+    adaptations: dict[str, tuple] = {}
+    if args.adapt and args.adapt_window < 0:
+        raise SystemExit(f"--adapt-window must be >= 0, got {args.adapt_window}")
     for name in ie_names:
         pts = np.concatenate(preds[name]["points"])
         tti = np.concatenate(preds[name]["tti"])
@@ -518,6 +592,17 @@ def _run(args: argparse.Namespace, executor) -> int:
                        f"{name}__tti_var_cv": var_cf})
         if all(preds[name]["native"]):
             arrays[f"{name}__cov_native"] = cov_native
+        if args.adapt:
+            priors, adapted = cv.cross_fit_adaptation(pts, tti, truth, truth_tti, velocity, fold, obj,
+                                                      cv.throw_numbers(labels), args.adapt_window)
+            entry["adapted"] = _adapted_entry(adapted, truth, truth_tti, k, obj, eval_cfg, level, resamples, args.seed)
+            entry["adapted"]["priors"] = {str(f): p.as_dict() for f, p in priors.items()}
+            entry["adapted"]["prior"] = cv.adaptation_prior(pts, tti, truth, truth_tti, velocity, obj,
+                                                            cv.throw_numbers(labels), args.adapt_window).as_dict()
+            adaptations[name] = (priors, adapted)
+            arrays.update({f"{name}__adapted_points": adapted["points"], f"{name}__adapted_tti": adapted["tti"],
+                           f"{name}__adapted_cov": adapted["cov"], f"{name}__adapted_tti_var": adapted["tti_var"],
+                           f"{name}__adapted_n": adapted["n"]})
     result["best"] = cv.best_per_k({n: e["ie"] for n, e in result["predictors"].items()})
 
     # phase 3: closed-loop catching of each fold's unseen objects
@@ -539,7 +624,8 @@ def _run(args: argparse.Namespace, executor) -> int:
                 run_f = catch_benchmark(ds, split, {"unseen": unseen}, catch_names, controllers, protocol, robot,
                                         catch_cfg, ekf, seed=args.seed, predictors=ready, progress=False,
                                         executor=ex, throws_per_task=args.throws_per_task,
-                                        handovers=args.handover)
+                                        handovers=args.handover,
+                                        adaptations=_fold_posteriors(adaptations, f, fold, labels))
             except NoCatchCasesError:
                 print(f"fold {f}: no throw usable for catching")
                 continue
@@ -572,6 +658,7 @@ def _run(args: argparse.Namespace, executor) -> int:
         "calibrated": bool(args.calibrated), "forecast_scale": bool(args.forecast_scale),
         "calibration_lead": args.calibration_lead,
         "throws_per_task": args.throws_per_task, "handover": list(args.handover),
+        "adapt": bool(args.adapt), "adapt_window": args.adapt_window,
         "splits": [fi["split"] for fi in fold_info],
         "excluded": [list(e) for e in loaded.excluded], "seconds": round(time.perf_counter() - start, 1),
     }

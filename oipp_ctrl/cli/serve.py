@@ -3,13 +3,23 @@
 Example::
 
     oipp serve --transport ros2 --protocol quadruped --predictor oipp-nae --controller mpc
+
+With ``--adapt runs/cv/real.json --object frisbee`` the catcher corrects its estimates by what
+the frisbee's earlier throws taught it, learning from every throw that lands (few-shot
+adaptation, :mod:`oipp_est.adaptation`).
 """
 
 from __future__ import annotations
 
 import signal
 
-from oipp_ctrl.cli.catcher_args import add_catcher_flags, add_transport_flags, build_catcher, transport_config
+from oipp_ctrl.cli.catcher_args import (
+    add_adapt_flags,
+    add_catcher_flags,
+    add_transport_flags,
+    build_catcher,
+    transport_config,
+)
 from oipp_ctrl.cli.common import positive_float, rt_priority
 from oipp_est.outputs import write_json
 
@@ -19,6 +29,7 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("serve", help="run a catcher on a transport (ROS 2 or UDP)",
                               description="Run a catcher: object samples and base states in, commands out.")
     add_catcher_flags(p)
+    add_adapt_flags(p)
     add_transport_flags(p)
     p.add_argument("--sim-base", action="store_true", help="simulate the base instead of reading its state")
     p.add_argument("--frame-timeout", type=positive_float, default=None,

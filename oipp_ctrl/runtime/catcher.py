@@ -46,6 +46,14 @@ non-finite: the throw is dropped), ``predictor_fault`` / ``predictor_nan`` (the 
 target is kept), ``controller_fault`` (the controller raised or gave a non-finite command: a
 stop command, which the robot's acceleration limit turns into braking), ``no_base`` (no
 measured base state yet: stand), ``overrun`` (a tick longer than ``deadline``).
+
+Few-shot adaptation (:mod:`oipp_est.adaptation`): given an :class:`~oipp_est.adaptation.ObjectMemory`
+(``memory``) the catcher corrects every estimate of a throw of :attr:`Catcher.object_name` by
+that object's posterior before the throw (the point, the time to impact, and the covariance and
+time variance the controller reads), and once the throw lands (status ``done``) it records the
+raw estimates' errors against the impact it measured: the crossing of the plane interpolated
+between the last accepted sample above it and the first at or below it, as the offline
+protocol defines the impact of a recording. A dropped throw teaches nothing.
 """
 
 from __future__ import annotations
@@ -59,6 +67,7 @@ import numpy as np
 
 from oipp_ctrl.interface import ControlInput, Controller
 from oipp_ctrl.robot import Robot, RobotConfig, next_velocity, saturate_norm
+from oipp_est.adaptation import ObjectMemory, track_errors, track_frame
 from oipp_est.data.formats import PAPER_PLANE_HEIGHT
 from oipp_est.ekf import EKFConfig
 from oipp_est.ekf_online import OnlineEKF, Posterior
@@ -162,11 +171,17 @@ class Catcher:
     robot : RobotConfig
         The base's limits and actuation latency.
     config : CatcherConfig, optional
+    memory : ObjectMemory, optional
+        Few-shot adaptation to the thrown object (see the module docstring); None: off.
     """
 
     def __init__(self, predictor: Predictor | OnlinePredictor, controller: Controller, robot: RobotConfig,
-                 config: CatcherConfig | None = None) -> None:
+                 config: CatcherConfig | None = None, memory: ObjectMemory | None = None) -> None:
         self.config = config or CatcherConfig()
+        self.memory = memory
+        """The landed throws of each object (few-shot adaptation), or None."""
+        self.object_name = ""
+        """Object of the throws to come: its memory corrects their estimates and learns from them."""
         self.robot = robot
         self.controller = controller
         self.online = online_form(predictor)
@@ -212,8 +227,12 @@ class Catcher:
         t = np.arange(60) / 120.0
         p = np.column_stack([2.0 * t, 0.2 * t, self.config.plane_height + 1.0 + 3.0 * t - 4.905 * t**2])
         self.reset(base_position=p[-1, :2])
-        for tk, pk in zip(t, p, strict=True):
-            self.step(tk, pk)
+        memory, self.memory = self.memory, None  # the synthetic throw teaches the memory nothing
+        try:
+            for tk, pk in zip(t, p, strict=True):
+                self.step(tk, pk)
+        finally:
+            self.memory = memory
         self.events.clear()
         self.throws = self.ticks = 0
         self.reset()
@@ -249,12 +268,18 @@ class Catcher:
         self._cov: np.ndarray | None = None
         self._tti_var: float | None = None
         self._t_tick_prev = math.nan
+        self._log: list[tuple[float, np.ndarray, float, np.ndarray]] = []  # raw estimates, for the memory
+        self._posterior = None
+        self._post: Posterior | None = None
+        self._accepted: tuple[float, np.ndarray] | None = None
 
     def _start_throw(self, t: float) -> None:
         self._forget_target()
         self.ekf.reset()
         self.online.reset()
         self.controller.reset(1)
+        if self.memory is not None:
+            self._posterior = self.memory.posterior(self.object_name)[:2]
         self.throws += 1
         self.status = TRACKING
         self._n = 0
@@ -333,8 +358,9 @@ class Catcher:
         t2 = time.perf_counter_ns()
         if post is None:
             return self._finish(t, self._zero, events, t0, t2 - t1, 0, 0)
+        self._post = post
         self._n += 1
-        if self._crossed(post, z, valid, events):
+        if self._crossed(t, post, z, valid, events):
             return self._finish(t, self._zero, events, t0, t2 - t1, 0, 0)
         if self._n < self.config.history:
             return self._finish(t, self._zero, events, t0, t2 - t1, 0, 0)
@@ -358,16 +384,30 @@ class Catcher:
         """Whether a sample is a finite position (3,) within ``max_position`` of the origin."""
         return z.shape == (3,) and bool(np.isfinite(z).all()) and float(np.abs(z).max()) <= self.config.max_position
 
-    def _crossed(self, post: Posterior, z: np.ndarray, valid: bool, events: list[str]) -> bool:
+    def _crossed(self, t: float, post: Posterior, z: np.ndarray, valid: bool, events: list[str]) -> bool:
         """Whether an accepted sample ends the throw at the plane (then ended); counts a gated one."""
         if valid and not post.accepted:
             events.append("gated")
         if post.accepted and z[2] <= self.config.plane_height < self._z_last:
+            self._learn(t, z)
             self._end_throw(DONE)
             return True
         if post.accepted:
             self._z_last = float(z[2])
+            self._accepted = (t, z.copy())
         return False
+
+    def _learn(self, t: float, z: np.ndarray) -> None:
+        """Record the landed throw's raw estimates' errors in the memory (the impact measured at the plane)."""
+        if self.memory is None or not self._log or self._accepted is None:
+            return
+        t0, z0 = self._accepted
+        w = (z0[2] - self.config.plane_height) / (z0[2] - z[2])
+        point, instant = z0 + w * (z - z0), t0 + w * (t - t0)
+        ts, points, ttis, velocities = (np.array(c, dtype=float) for c in zip(*self._log, strict=True))
+        errors = track_errors(points, ttis, np.broadcast_to(point, points.shape), instant - ts,
+                              track_frame(velocities))
+        self.memory.record(self.object_name, errors, ttis)
 
     def _late_update(self, t: float, z: np.ndarray, events: list[str]) -> None:
         """The late sample of the frame last commanded as missed, as that frame's measurement,
@@ -381,7 +421,7 @@ class Catcher:
             return
         self._t = t
         events.append("late_update")
-        self._crossed(post, z, True, events)
+        self._crossed(t, post, z, True, events)
 
     def _filter(self, t: float, z: np.ndarray, events: list[str], revise: bool = False) -> Posterior | None:
         """Filter and predictor fed one sample (``revise``: in place of the last one)."""
@@ -411,6 +451,8 @@ class Catcher:
             if np.isfinite(point).all() and math.isfinite(tti):
                 self._raw = (point, tti, None if est.cov is None else np.asarray(est.cov, dtype=float),
                              getattr(est, "tti_var", None))
+                if self._posterior is not None and self._post is not None:
+                    self._raw = self._adapted(t, point, tti)
             else:
                 events.append("predictor_nan")
         except Exception:  # a user predictor's fault must not stop the catcher
@@ -426,6 +468,14 @@ class Catcher:
             point = self._target + a * (point - self._target)
             instant = self._instant + a * (instant - self._instant)
         self._target, self._instant = point, instant
+
+    def _adapted(self, t: float, point: np.ndarray, tti: float) -> tuple:
+        """The raw estimate logged for the memory, and corrected by the object's posterior."""
+        velocity = self._post.x[3:6].copy()
+        self._log.append((t, point.copy(), tti, velocity))
+        p, tt, cov, var = self.memory.prior.apply(point[None], np.array([tti]), track_frame(velocity[None]),
+                                                  *self._posterior)
+        return p[0], float(tt[0]), cov[0], float(var[0])
 
     def _control(self, t: float, events: list[str]) -> np.ndarray:
         base = self.base

@@ -187,3 +187,26 @@ def test_the_shipped_svr_fit_answers_as_a_fresh_fit(monkeypatch):
     assert ok.mean() > 0.9
     np.testing.assert_allclose(got.points[ok], want.points[ok], atol=2e-3, rtol=0)
     np.testing.assert_allclose(got.time_to_impact[ok], want.time_to_impact[ok], atol=5e-4, rtol=0)
+
+
+def test_an_adaptation_is_caught_as_a_predictor_of_its_own():
+    """With a nil posterior the adapted row catches as the predictor does, trial by trial; a shift
+    of every throw's answers changes its misses."""
+    from oipp_est.adaptation import AdaptationPrior
+
+    edges, eye = (0.0, float("inf")), np.broadcast_to(np.eye(3), (1, 3, 3))
+    prior = AdaptationPrior(edges, np.array([0.3]), np.ones(1, dtype=int), 0.04 * eye, 0.01 * eye, 0.02 * eye,
+                            np.ones(1), np.ones(1))
+    run = _benchmark(["oracle", "newton"], adaptations={"newton": (prior, {}), "oracle": (prior, {})})
+    assert [k for k in run.outputs if "+" in k] == ["newton+adapted/pid"]
+
+    def miss(r, key):
+        return np.concatenate(r.outputs[key]["miss"])
+
+    np.testing.assert_array_equal(miss(run, "newton+adapted/pid"), miss(run, "newton/pid"))
+    labels = [c.label for c in run.cases]
+    shifted = {label: (np.array([[0.3, 0.0, 0.0]]), 0.001 * eye) for label in labels}
+    moved = _benchmark(["newton"], adaptations={"newton": (prior, shifted)})
+    assert not np.array_equal(miss(moved, "newton+adapted/pid"), miss(moved, "newton/pid"))
+    errors = moved.result["prediction_errors"]
+    assert errors["newton+adapted"]["point"] > run.result["prediction_errors"]["newton"]["point"]

@@ -8,6 +8,7 @@ import pytest
 from oipp_ctrl.catching import (
     CatchConfig,
     ThrowPredictions,
+    adapted_predictions,
     bound_rates,
     handover_name,
     handover_predictions,
@@ -289,3 +290,35 @@ def test_tick_inputs_of_one_throw_are_its_predictions_for_every_trial():
         assert (targets[k:, r] == preds[j].points[-1]).all()  # past its end a throw repeats its last tick,
         assert not valid[k:, r].any()  # without target
     assert sizes[0] != sizes[1]
+
+
+def test_adapted_predictions_move_each_valid_tick_along_its_own_velocity():
+    from oipp_est.adaptation import AdaptationPrior
+    from oipp_est.types import Observation
+
+    _, cases = _cases(CatchConfig())
+    case = cases[0]
+    k = case.ticks.size
+    n_samples = int(case.ticks.max()) + 1
+    states = np.zeros((n_samples, 9))
+    states[:, 4] = 2.0  # flying along +y: its left is -x
+    obs = Observation(np.arange(n_samples) / 120.0, np.zeros((n_samples, 3)), states)
+    edges, eye = (0.0, 0.5, float("inf")), np.broadcast_to(np.eye(3), (2, 3, 3))
+    prior = AdaptationPrior(edges, np.array([0.25, 0.75]), np.ones(2, dtype=int), 0.04 * eye, 0.01 * eye,
+                            0.02 * eye, np.ones(2), np.ones(2))
+    mean = np.array([[0.1, 0.2, 0.03], [0.1, 0.2, 0.03]])  # the same beyond the first centre
+    cov = np.broadcast_to(0.001 * np.eye(3), (2, 3, 3))
+    valid = np.arange(k) >= 3
+    ttg = np.full(k, 0.6)
+    pred = ThrowPredictions(np.tile(case.impact, (k, 1)), ttg, valid)
+    out = adapted_predictions(case, pred, obs, prior, mean, cov)
+    np.testing.assert_allclose(out.points[valid], np.tile(case.impact + [-0.2, 0.1], (valid.sum(), 1)))
+    np.testing.assert_allclose(out.time_to_go[valid], 0.63)
+    np.testing.assert_allclose(out.cov[valid], np.tile(0.021 * np.eye(2), (valid.sum(), 1, 1)))
+    np.testing.assert_array_equal(out.points[~valid], pred.points[~valid])
+    np.testing.assert_array_equal(out.time_to_go[~valid], ttg[~valid])
+    np.testing.assert_array_equal(out.valid, valid)
+    # without a landed throw the posterior mean is zero: the answers stay, a covariance comes with them
+    none = adapted_predictions(case, pred, obs, prior, *prior.posterior([])[:2])
+    np.testing.assert_array_equal(none.points, pred.points)
+    assert np.isfinite(none.cov).all()

@@ -512,3 +512,105 @@ def test_serve_watchdog_commands_the_frames_that_did_not_come(sim_throws, watchd
     ref.reset(base_position=start)
     expected = [ref.step(stamps[k], None if k in drop else traj.p[k]).velocity for k in range(len(stamps))]
     np.testing.assert_array_equal(np.array([v for _, v in endpoint.commands]), np.array(expected))
+
+
+class Biased:
+    """Stand-in predictor: the measured impact of one throw, 0.3 m off in x, with the exact time to go."""
+
+    name = "biased"
+
+    def __init__(self, traj, offset: float) -> None:
+        from oipp_est.impact import trajectory_impact
+
+        imp = trajectory_impact(traj, PLANE, truth=False)
+        self.point, self.instant, self.t0, self.offset = imp.point, imp.time, traj.t[0], offset
+
+    def predict(self, obs, end, plane_height):
+        t = obs.t[end] - obs.t[0] + self.t0  # the stream's stamps may be shifted: time since the throw began
+        return ImpactEstimate(self.point + np.array([self.offset, 0.0, 0.0]), self.instant - t)
+
+    def predict_many(self, queries, plane_height):
+        return stack_estimates([self.predict(obs, end, plane_height) for obs, end in queries])
+
+
+def test_the_catcher_learns_an_objects_bias_from_its_landed_throws(sim_throws):
+    """The first throw of an object is answered as without adaptation; once it lands, the memory
+    holds its errors against the impact measured at the plane, and the next throw's targets lose
+    the bias, as the posterior's closed form says. Other objects, dropped throws and the warm-up
+    teach nothing."""
+    from oipp_est.adaptation import AdaptationPrior, ObjectMemory
+
+    traj = sim_throws[0]
+    eye = np.eye(3)[None]
+    prior = AdaptationPrior((0.0, math.inf), np.array([1e-6]), np.ones(1, dtype=int), 0.04 * eye, 1e-4 * eye,
+                            1e-4 * eye, np.ones(1), np.ones(1))
+    memory = ObjectMemory(prior)
+    robot = robot_config(load_protocol("quadruped"))
+    catcher = Catcher(Biased(traj, 0.3), make_controller("pid", robot, load_protocol("quadruped")), robot,
+                      CatcherConfig(plane_height=PLANE, ekf=EKFConfig.preset("sim")), memory=memory)
+    plain = Catcher(Biased(traj, 0.3), make_controller("pid", robot, load_protocol("quadruped")), robot,
+                    CatcherConfig(plane_height=PLANE, ekf=EKFConfig.preset("sim")))
+    catcher.warm_up()
+    assert memory.n_throws("") == 0
+    catcher.object_name = "disc"
+    truth = Biased(traj, 0.0).point[:2]
+    for c in (catcher, plain):
+        c.reset(base_position=truth + [0.4, -0.2])
+    first, alone = stream(catcher, traj), stream(plain, traj)
+    np.testing.assert_array_equal([c.velocity for c in first], [c.velocity for c in alone])
+    assert memory.n_throws("disc") == 1
+    (means,) = memory._throws["disc"]
+    # 0.3 m, in the throw's own frame; the catcher's crossing is between the samples its filter accepted
+    np.testing.assert_allclose(np.linalg.norm(means[0][:2]), 0.3, atol=1e-4)
+    np.testing.assert_allclose(means[0][2], 0.0, atol=1e-4)  # the time to go was exact
+    offset = traj.t[-1] + 1.0
+    second = stream(catcher, traj, offset=offset)
+    shrink = 0.04 / (0.04 + 1e-4)  # n T / (S + n T) with n = 1
+    for cmds, left in ((first, 0.3), (second, 0.3 * (1.0 - shrink))):
+        aimed = np.array([c.impact[:2] for c in cmds if c.status == CATCHING])
+        # x as the closed form says; y within the spread of the filter's heading over the throw (the
+        # bias is learned and applied in each tick's frame of the filtered velocity)
+        np.testing.assert_allclose(aimed[:, 0] - truth[0], left, atol=1e-3)
+        np.testing.assert_allclose(aimed[:, 1] - truth[1], 0.0, atol=0.01)
+    catching = [c for c in second if c.status == CATCHING]
+    assert all(c.cov is not None and np.isfinite(c.cov).all() and c.tti_var > 0 for c in catching)
+    assert memory.n_throws("disc") == 2
+    catcher.object_name = "ball"  # another object starts from the prior: no correction
+    third = stream(catcher, traj, offset=2 * offset)
+    aimed = np.array([c.impact[:2] for c in third if c.status == CATCHING])
+    np.testing.assert_allclose(aimed - truth, np.tile([0.3, 0.0], (len(aimed), 1)), atol=1e-9)
+    half = traj.n // 2  # a throw dropped on a gap: nothing learned
+    for k in range(half):
+        catcher.step(3 * offset + traj.t[k], traj.p[k])
+    catcher.step(3 * offset + traj.t[half] + 1.0, traj.p[half])
+    assert memory.n_throws("ball") == 1 and memory.n_throws("disc") == 2
+
+
+def test_serve_flags_give_the_catcher_a_memory_from_a_prior_file_or_a_cv_json(tmp_path):
+    import json
+
+    from oipp_ctrl.cli import build_parser
+    from oipp_ctrl.cli.catcher_args import build_catcher, load_adaptation_prior
+    from oipp_est.adaptation import AdaptationPrior
+
+    eye = np.eye(3)[None]
+    prior = AdaptationPrior((0.0, math.inf), np.array([0.3]), np.ones(1, dtype=int), 0.04 * eye, 0.01 * eye,
+                            0.02 * eye, np.ones(1), np.ones(1))
+    bare, cv_json = tmp_path / "prior.json", tmp_path / "cv.json"
+    bare.write_text(json.dumps(prior.as_dict()))
+    cv_json.write_text(json.dumps({"predictors": {"ekf-physics": {"adapted": {"prior": prior.as_dict()}},
+                                                  "svr": {"ie": {}}}}))
+    for path in (bare, cv_json):
+        args = build_parser().parse_args(["serve", "--predictor", "ekf-physics", "--controller", "pid",
+                                          "--adapt", str(path), "--object", "frisbee", "--adapt-window", "5"])
+        catcher = build_catcher(args)
+        assert catcher.object_name == "frisbee" and catcher.memory.window == 5
+        np.testing.assert_array_equal(catcher.memory.prior.between, prior.between)
+    assert build_catcher(build_parser().parse_args(["serve", "--controller", "pid"])).memory is None
+    with pytest.raises(SystemExit, match=r"no adapted prior of predictor 'svr'"):
+        load_adaptation_prior(str(cv_json), "svr")
+    (tmp_path / "bad.json").write_text(json.dumps({"edges": [0, "inf"]}))
+    with pytest.raises(SystemExit, match="missing field 'centres'"):
+        load_adaptation_prior(str(tmp_path / "bad.json"), "ekf-physics")
+    with pytest.raises(SystemExit, match="cannot read a JSON file"):
+        load_adaptation_prior(str(tmp_path / "none.json"), "ekf-physics")

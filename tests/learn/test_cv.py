@@ -12,6 +12,7 @@ from oipp_ctrl.cli import main
 from oipp_est.calibration import fit_error_model
 from oipp_est.data.store import save_dataset
 from oipp_est.ekf import EKFConfig
+from oipp_learn import cv
 from oipp_learn.checkpoint import read_checkpoint
 from oipp_learn.cv import (
     FoldMismatchError,
@@ -287,3 +288,65 @@ def test_cv_refuses_unknown_predictors(cv_run, capsys):
     _, run, _ = cv_run
     run("--predictors", "ekf-physics,gpt", name="bad.json", code=2)
     assert "unknown predictor(s) ['gpt']" in capsys.readouterr().err
+
+
+def test_throw_numbers_read_the_recording_order_and_name_a_bad_label():
+    np.testing.assert_array_equal(cv.throw_numbers(["ball#12.0", "a#b#3.0", "box#7.0"]), [12.0, 3.0, 7.0])
+    with pytest.raises(ValueError, match=r"throw label 1 \('ball'\)"):
+        cv.throw_numbers(["ball#1.0", "ball"])
+
+
+def test_cross_fitted_adaptation_scores_each_fold_with_a_prior_of_the_others():
+    """Fold 0's prior never reads fold 0's answers; each object's first throw keeps its answers,
+    later ones lose most of the object's bias."""
+    rng = np.random.default_rng(5)
+    rows = []
+    for o in range(8):
+        bias = rng.normal(0.0, 0.3, 2)
+        for j in range(8):
+            for lead in (0.35, 0.7):  # at the centres of their bins: the whole bias is read there
+                rows.append((o % 4, f"obj{o}", j, lead, bias + rng.normal(0.0, 0.03, 2)))
+    fold = np.array([r[0] for r in rows])
+    obj = np.array([r[1] for r in rows])
+    throw = np.array([r[2] for r in rows], dtype=float)
+    tti = np.array([r[3] for r in rows])
+    offset = np.array([r[4] for r in rows])
+    velocity = np.tile([0.0, 3.0, -1.0], (len(rows), 1))  # along +y, left -x
+    truth = np.zeros((len(rows), 3))
+    points = truth.copy()
+    points[:, 0] = offset[:, 1]  # so that truth - point is offset[:, 0] along +y and offset[:, 1] along -x
+    points[:, 1] = -offset[:, 0]
+    priors, out = cv.cross_fit_adaptation(points, tti, truth, tti, velocity, fold, obj, throw)
+    assert sorted(priors) == [0, 1, 2, 3]
+    moved = points.copy()
+    moved[fold == 0] += 5.0  # fold 0's answers far off: its own prior does not change
+    priors_moved, _ = cv.cross_fit_adaptation(moved, tti, truth, tti, velocity, fold, obj, throw)
+    np.testing.assert_array_equal(priors_moved[0].between, priors[0].between)
+    assert not np.array_equal(priors_moved[1].between, priors[1].between)
+    first, later = out["n"] == 0, out["n"] >= 3
+    np.testing.assert_array_equal(out["points"][first], points[first])
+    before = np.linalg.norm(points[:, :2] - truth[:, :2], axis=1)
+    after = np.linalg.norm(out["points"][:, :2] - truth[:, :2], axis=1)
+    assert after[later].mean() < 0.3 * before[later].mean()
+    assert np.isfinite(out["cov"]).all() and np.isfinite(out["tti_var"]).all()
+    assert out["posterior_mean"].shape == (len(rows), 7, 3)
+
+
+def test_cv_adapt_scores_and_catches_the_few_shot_correction(cv_run):
+    root, run, first = cv_run
+    res = run("--adapt", "--catch", "paper", "--controllers", "pid", "--trials", "2", name="adapt.json")
+    z = np.load(root / "adapt.queries.npz")
+    for name in ("ekf-physics", "dpe"):
+        a = res["predictors"][name]["adapted"]
+        assert set(a["ie"]) == {"60", "30", "10"} and set(a["ie_after"]) == {"1", "3", "10"}
+        assert set(a["priors"]) == {"0", "1", "2"} and set(a["coverage"]) == set(res["predictors"][name]["coverage"])
+        assert res["predictors"][name]["ie"] == first["predictors"][name]["ie"]  # the plain scores are untouched
+        priors, out = cv.cross_fit_adaptation(z[f"{name}__points"], z[f"{name}__tti"], z["truth"], z["truth_tti"],
+                                              z["velocity"], z["fold"], z["obj"], cv.throw_numbers(z["label"]))
+        np.testing.assert_array_equal(z[f"{name}__adapted_points"], out["points"])
+        np.testing.assert_array_equal(z[f"{name}__adapted_n"], out["n"])
+        assert {f: p.as_dict() for f, p in priors.items()} == {int(f): p for f, p in a["priors"].items()}
+        err = np.linalg.norm(out["points"][:, :2] - z["truth"][:, :2], axis=1)
+        assert a["ie"]["60"]["mean"] == pytest.approx(np.mean(err[z["k"] == 60]))
+    assert set(res["catch"]["results"]) == {"ekf-physics/pid", "dpe/pid", "ekf-physics+adapted/pid", "dpe+adapted/pid"}
+    assert res["config"]["adapt"] is True and "Few-shot adaptation" in (root / "adapt.md").read_text()
