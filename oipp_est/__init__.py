@@ -1,4 +1,4 @@
-"""Estimation: data, the world simulator, the EKF, the classical predictors, calibration, metrics.
+"""Estimation: data, the world simulator, the EKF, the classical predictors, calibration, adaptation, metrics.
 
 The public names below are imported on first use (``from oipp_est import load, observe_many``),
 so that importing the package stays cheap; docs/api.md shows them at work."""
@@ -23,6 +23,8 @@ _NAMES = {
     "PhysicsConfig": "baselines.physics", "PhysicsPredictor": "baselines.physics",
     "ErrorModel": "calibration", "fit_error_model": "calibration", "coverage": "calibration",
     "CalibratedPredictor": "calibration", "gaussian_nll": "calibration", "physics_leads": "calibration",
+    "AdaptationPrior": "adaptation", "ObjectMemory": "adaptation", "fit_adaptation_prior": "adaptation",
+    "track_frame": "adaptation", "track_errors": "adaptation",
     "query_residuals": "forecast", "ForecastResidualOnline": "forecast",
     "EvalConfig": "evaluation", "evaluate": "evaluation", "build_queries": "evaluation",
     "trajectory_impact": "impact",
