@@ -55,6 +55,9 @@ ERROR_DIM = 3
 MIN_OBJECTS = 2
 """Fewest objects with answers in a lead bin for it to get its own matrices (else the nearest bin's)."""
 
+MIN_QUERIES = 10
+"""Fewest fit queries in a lead bin for it to get its own matrices and scales (else the nearest bin's)."""
+
 _JITTER = 1e-10
 """Added to the diagonal of every fitted matrix, so that each is invertible."""
 
@@ -110,8 +113,9 @@ class AdaptationPrior:
     centres : (B,) float
         Mean lead of the fit queries per bin, s (where the posterior mean is anchored).
     counts : (B,) int
-        Fit queries per bin; a bin without any borrows the nearest bin's matrices and is left
-        out of the interpolation of the posterior mean.
+        Fit queries of each bin's own matrices; 0 for a bin with too few (``MIN_QUERIES``, or
+        answers of fewer than ``MIN_OBJECTS`` objects), which borrows the nearest bin's matrices
+        and scales and is left out of the interpolation of the posterior mean.
     between, within, query : (B, 3, 3) float
         ``T`` (object biases), ``S`` (throw means about their object's bias) and ``V`` (queries
         about their object's bias), in [m, m, s] units squared.
@@ -349,7 +353,10 @@ def replay(prior: AdaptationPrior, errors: np.ndarray, lead: np.ndarray, obj: Se
 
 
 def _moments(errors: np.ndarray, bins: np.ndarray, obj: np.ndarray, throw: np.ndarray, b: int):
-    """``(T, S, V, objects)`` of bin ``b`` by the method of moments, or None without ``MIN_OBJECTS`` objects."""
+    """``(T, S, V)`` of bin ``b`` by the method of moments, or None with fewer than ``MIN_QUERIES``
+    rows or ``MIN_OBJECTS`` objects."""
+    if np.sum(bins == b) < MIN_QUERIES:
+        return None
     biases, inv_n = [], []
     s_sum, s_dof, v_sum, v_dof = np.zeros((3, 3)), 0, np.zeros((3, 3)), 0
     for o in sorted(set(obj[bins == b].tolist())):
@@ -371,6 +378,11 @@ def _moments(errors: np.ndarray, bins: np.ndarray, obj: np.ndarray, throw: np.nd
     return _psd(between), _psd(within), _psd(v_sum / max(v_dof, 1))
 
 
+def _lender(own: Sequence[int], b: int) -> int:
+    """The bin among ``own`` nearest to ``b`` (the lower one on a tie)."""
+    return min(own, key=lambda h: (abs(h - b), h))
+
+
 def _fit_moments(errors, lead, obj, throw, edges) -> AdaptationPrior:
     """The prior's matrices and centres (scales 1)."""
     n = len(edges) - 1
@@ -378,9 +390,9 @@ def _fit_moments(errors, lead, obj, throw, edges) -> AdaptationPrior:
     fitted = [_moments(errors, bins, obj, throw, b) for b in range(n)]
     have = [b for b in range(n) if fitted[b] is not None]
     if not have:
-        raise ValueError(f"fit_adaptation_prior: no lead bin has answers from {MIN_OBJECTS} objects")
-    mats = [fitted[min(have, key=lambda h, b=b: (abs(h - b), h))] for b in range(n)]
-    counts = np.array([int(np.sum(bins == b)) for b in range(n)])
+        raise ValueError(f"fit_adaptation_prior: no lead bin has {MIN_QUERIES} answers from {MIN_OBJECTS} objects")
+    mats = [fitted[_lender(have, b)] for b in range(n)]
+    counts = np.array([int(np.sum(bins == b)) if fitted[b] is not None else 0 for b in range(n)])
     finite_edges = np.array([e if np.isfinite(e) else edges[-2] + 1.0 for e in edges])
     mids = 0.5 * (finite_edges[:-1] + finite_edges[1:])
     centres = np.array([float(np.mean(lead[bins == b])) if counts[b] else mids[b] for b in range(n)])
@@ -434,12 +446,15 @@ def fit_adaptation_prior(errors, lead, obj, throw, edges: Sequence[float] = TTI_
         total = others.query[b] + cov[rows, b]
         d2p[mine] = np.einsum("qi,qij,qj->q", res[:, :2], np.linalg.inv(total[:, :2, :2]), res[:, :2])
         d2t[mine] = res[:, 2] ** 2 / total[:, 2, 2]
-    bins = _bin_index(edges, lead)
+    own = [int(b) for b in np.flatnonzero(prior.counts > 0)]
+    lender = np.array([_lender(own, b) for b in range(prior.n_bins)])[_bin_index(edges, lead)]
     point_scale, time_scale = np.ones(prior.n_bins), np.ones(prior.n_bins)
-    for b in range(prior.n_bins):
-        p, t = d2p[(bins == b) & np.isfinite(d2p)], d2t[(bins == b) & np.isfinite(d2t)]
+    for b in own:  # a bin's scale from the rows its matrices describe (its own and its borrowers')
+        p, t = d2p[(lender == b) & np.isfinite(d2p)], d2t[(lender == b) & np.isfinite(d2t)]
         if len(p):
             point_scale[b] = max(float(np.quantile(p, level)) / chi2_quantile_2d(level), _JITTER)
             time_scale[b] = max(float(np.quantile(t, level)) / chi2_quantile_1d(level), _JITTER)
+    borrowed = [_lender(own, b) for b in range(prior.n_bins)]
+    point_scale, time_scale = point_scale[borrowed], time_scale[borrowed]
     return AdaptationPrior(prior.edges, prior.centres, prior.counts, prior.between, prior.within, prior.query,
                            point_scale, time_scale, float(level))

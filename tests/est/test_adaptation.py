@@ -170,7 +170,24 @@ def test_prior_round_trips_and_names_bad_fields():
     d = prior.as_dict() | {"between": [[0.0]]}
     with pytest.raises(ValueError, match=r"AdaptationPrior.between: expected finite values of shape \(3, 3, 3\)"):
         AdaptationPrior.from_dict(d)
-    with pytest.raises(ValueError, match="no lead bin has answers from 2 objects"):
-        fit_adaptation_prior(np.zeros((3, 3)), np.full(3, 0.3), np.array(["a"] * 3), np.arange(3), edges=EDGES)
+    with pytest.raises(ValueError, match="no lead bin has 10 answers from 2 objects"):
+        fit_adaptation_prior(np.zeros((30, 3)), np.full(30, 0.3), np.array(["a"] * 30), np.arange(30), edges=EDGES)
     with pytest.raises(ValueError, match="one row per query"):
         fit_adaptation_prior(np.zeros((3, 3)), np.full(2, 0.3), np.array(["a"] * 3), np.arange(3), edges=EDGES)
+
+
+def test_a_bin_with_too_few_answers_borrows_its_neighbours_matrices_and_scales():
+    errors, lead, obj, throw = _synthetic(np.random.default_rng(3), 10, 6)
+    few = np.arange(6)  # six answers at a lead of 0.7 s: too few for the last bin's own matrices
+    lead = lead.copy()
+    lead[few] = 0.7
+    prior = fit_adaptation_prior(errors, lead, obj, throw, edges=EDGES)
+    assert prior.counts[2] == 0 and prior.counts[1] == len(lead) - 6 and prior.counts[0] == 0
+    for key in ("between", "within", "query", "point_scale", "time_scale"):
+        np.testing.assert_array_equal(getattr(prior, key)[2], getattr(prior, key)[1])
+        np.testing.assert_array_equal(getattr(prior, key)[0], getattr(prior, key)[1])
+    mean = np.zeros((1, 3, 3))
+    mean[0, 1] = [0.2, 0.0, 0.0]
+    # only the own bin anchors the correction: 0 at a zero lead, the bin's value from its centre on
+    got = prior.shift(np.array([prior.centres[1], 0.7, 1.5]), np.repeat(mean, 3, axis=0))[:, 0]
+    np.testing.assert_allclose(got, 0.2)
