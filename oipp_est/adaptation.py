@@ -279,6 +279,11 @@ class ObjectMemory:
         """Landed throws of ``obj`` in memory."""
         return len(self._throws.get(obj, ()))
 
+    def throw_means(self, obj: str) -> list[dict[int, np.ndarray]]:
+        """``obj``'s landed throws in memory, oldest first: each its mean error ``(3,)`` per lead bin
+        it had queries in."""
+        return [dict(m) for m in self._throws.get(obj, ())]
+
     def record(self, obj: str, errors: np.ndarray, lead: np.ndarray) -> None:
         """Add one landed throw of ``obj``: its queries' :func:`track_errors` ``(Q, 3)`` and leads ``(Q,)`` s.
 

@@ -559,7 +559,7 @@ def test_the_catcher_learns_an_objects_bias_from_its_landed_throws(sim_throws):
     first, alone = stream(catcher, traj), stream(plain, traj)
     np.testing.assert_array_equal([c.velocity for c in first], [c.velocity for c in alone])
     assert memory.n_throws("disc") == 1
-    (means,) = memory._throws["disc"]
+    (means,) = memory.throw_means("disc")
     # 0.3 m, in the throw's own frame; the catcher's crossing is between the samples its filter accepted
     np.testing.assert_allclose(np.linalg.norm(means[0][:2]), 0.3, atol=1e-4)
     np.testing.assert_allclose(means[0][2], 0.0, atol=1e-4)  # the time to go was exact
