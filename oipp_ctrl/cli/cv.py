@@ -31,10 +31,12 @@ each corrected by the errors of the earlier ones; the JSON's ``adapted`` per pre
 with ``--catch``, caught as ``<name>+adapted``.
 
 Writes the JSON (run config under ``"config"`` and beside it as ``<json>.config.json``), the
-per-query arrays ``<json>.queries.npz`` (``fold, k, obj, label, truth, truth_tti, residual``,
-``lead`` with the physics lead, and per predictor ``<name>__points, __tti, __err, __cov_cv,
-__tti_var_cv`` and, where it has one, ``__cov_native``), the IE-vs-k plot ``<json>.png``, the
-coverage plot ``<json>.coverage.png`` and the Markdown table ``<json>.md`` (also printed).
+per-query arrays ``<json>.queries.npz`` (``fold, k, obj, label, truth, truth_tti, residual,
+velocity``, ``lead`` with the physics lead, and per predictor ``<name>__points, __tti, __err,
+__cov_cv, __tti_var_cv``, where it has one ``__cov_native``, and with ``--adapt``
+``__adapted_points, __adapted_tti, __adapted_cov, __adapted_tti_var, __adapted_n``), the
+IE-vs-k plot ``<json>.png``, the coverage plot ``<json>.coverage.png`` and the Markdown table
+``<json>.md`` (also printed).
 """
 
 from __future__ import annotations
@@ -392,6 +394,8 @@ def _run(args: argparse.Namespace, executor) -> int:
         raise SystemExit(f"unknown predictor(s) {unknown}; built without training data or fitted here "
                          f"{tuple(registry.PREDICTORS)}, learned {registry.LEARNED_PREDICTORS} (trained per fold), "
                          "'oracle' (catching only)")
+    if args.adapt_window < 0:
+        raise SystemExit(f"--adapt-window must be >= 0, got {args.adapt_window}")
     ie_names = [n for n in names if n != "oracle"]
     if not ie_names:
         raise SystemExit("'oracle' is a catching reference only; name at least one predictor")
@@ -546,8 +550,6 @@ def _run(args: argparse.Namespace, executor) -> int:
     arrays = {"fold": fold, "k": k, "obj": obj, "label": labels, "truth": truth, "truth_tti": truth_tti,
               "residual": residuals, "velocity": velocity, **({"lead": physics_tti} if physics_lead else {})}
     adaptations: dict[str, tuple] = {}
-    if args.adapt and args.adapt_window < 0:
-        raise SystemExit(f"--adapt-window must be >= 0, got {args.adapt_window}")
     for name in ie_names:
         pts = np.concatenate(preds[name]["points"])
         tti = np.concatenate(preds[name]["tti"])
