@@ -350,3 +350,9 @@ def test_cv_adapt_scores_and_catches_the_few_shot_correction(cv_run):
         assert a["ie"]["60"]["mean"] == pytest.approx(np.mean(err[z["k"] == 60]))
     assert set(res["catch"]["results"]) == {"ekf-physics/pid", "dpe/pid", "ekf-physics+adapted/pid", "dpe+adapted/pid"}
     assert res["config"]["adapt"] is True and "Few-shot adaptation" in (root / "adapt.md").read_text()
+
+
+def test_cv_refuses_a_negative_adapt_window(cv_run, capsys):
+    _, run, _ = cv_run
+    run("--adapt", "--adapt-window", "-1", name="neg.json", code=2)
+    assert "--adapt-window must be >= 0, got -1" in capsys.readouterr().err
