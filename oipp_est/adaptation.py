@@ -307,6 +307,42 @@ class ObjectMemory:
         """:meth:`AdaptationPrior.posterior` of ``obj``'s throws in memory (the prior for a new object)."""
         return self.prior.posterior(self._throws.get(obj, ()))
 
+    def as_dict(self) -> dict:
+        """The prior, the window and every object's throws as plain lists (strict JSON)."""
+        throws = {o: [{str(b): m.tolist() for b, m in t.items()} for t in ts] for o, ts in self._throws.items()}
+        return {"prior": self.prior.as_dict(), "window": self.window, "throws": throws}
+
+    @classmethod
+    def from_dict(cls, d: dict) -> ObjectMemory:
+        """Inverse of :meth:`as_dict`; ValueError naming the malformed field (object, throw, bin)."""
+        if not isinstance(d, dict) or not {"prior", "throws"} <= set(d):
+            raise ValueError("ObjectMemory.from_dict: expected a dict with 'prior' and 'throws'")
+        window = d.get("window", 0)
+        if not isinstance(window, int) or window < 0:
+            raise ValueError(f"ObjectMemory.window: expected an integer >= 0, got {window!r}")
+        memory = cls(AdaptationPrior.from_dict(d["prior"]), window)
+        if not isinstance(d["throws"], dict):
+            raise ValueError("ObjectMemory.throws: expected {object: [throw, ...]}")
+        for obj, throws in d["throws"].items():
+            kept = []
+            for i, t in enumerate(throws if isinstance(throws, list) else [None]):
+                where = f"ObjectMemory.throws[{obj!r}][{i}]"
+                if not isinstance(t, dict) or not t:
+                    raise ValueError(f"{where}: expected {{bin: [along, cross, time]}}")
+                means = {}
+                for b, m in t.items():
+                    try:
+                        b_i, m_a = int(b), np.asarray(m, dtype=float)
+                    except (TypeError, ValueError):
+                        raise ValueError(f"{where}[{b!r}]: not a bin index and three numbers") from None
+                    if not 0 <= b_i < memory.prior.n_bins or m_a.shape != (ERROR_DIM,) or not np.isfinite(m_a).all():
+                        raise ValueError(f"{where}[{b!r}]: expected a bin below {memory.prior.n_bins} and three "
+                                         f"finite numbers, got {m!r}")
+                    means[b_i] = m_a
+                kept.append(means)
+            memory._throws[str(obj)] = kept[-memory.window:] if memory.window else kept
+        return memory
+
 
 def _groups(obj: np.ndarray, throw: np.ndarray) -> list[tuple[str, list[np.ndarray]]]:
     """Per object (sorted), the row indices of each of its throws in throw order."""

@@ -41,6 +41,9 @@ def add_adapt_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--object", default="", help="name of the object thrown, whose landed throws --adapt learns from")
     p.add_argument("--adapt-window", type=int, default=0, metavar="N",
                    help="landed throws --adapt remembers (default 0: all)")
+    p.add_argument("--adapt-memory", default=None, metavar="JSON",
+                   help="the catcher's memory of landed throws: read from this file where it exists (its prior then "
+                        "stands in for --adapt), written back on exit (default: the memory lives with the process)")
 
 
 def add_transport_flags(p: argparse.ArgumentParser) -> None:
@@ -126,12 +129,35 @@ def build_catcher(args):
                                  plane_height=plane_height(args.format, args.plane_height),
                                  checkpoints=parse_checkpoints(args.checkpoint), ekf=ekf_config(args.format),
                                  train=train, val=val, seed=args.seed)
-    if getattr(args, "adapt", None):
-        from oipp_est.adaptation import ObjectMemory
-
-        catcher.memory = ObjectMemory(load_adaptation_prior(args.adapt, args.predictor), args.adapt_window)
-        catcher.object_name = args.object
+    catcher.memory = adaptation_memory(args)
+    catcher.object_name = getattr(args, "object", "")
     return catcher
+
+
+def adaptation_memory(args):
+    """The served catcher's :class:`~oipp_est.adaptation.ObjectMemory` (None without ``--adapt`` or an
+    existing ``--adapt-memory``). SystemExit naming the file where one cannot be read or disagrees."""
+    import json
+    from pathlib import Path
+
+    from oipp_est.adaptation import ObjectMemory
+
+    adapt, stored = getattr(args, "adapt", None), getattr(args, "adapt_memory", None)
+    if stored and Path(stored).exists():
+        try:
+            memory = ObjectMemory.from_dict(json.loads(Path(stored).read_text()))
+        except ValueError as exc:
+            raise SystemExit(f"--adapt-memory {stored}: {exc}") from None
+        if adapt and load_adaptation_prior(adapt, args.predictor).as_dict() != memory.prior.as_dict():
+            raise SystemExit(f"--adapt-memory {stored} was learned under another prior than --adapt {adapt}")
+        return memory
+    if stored and not adapt:
+        raise SystemExit(f"--adapt-memory {stored} does not exist yet: give --adapt the prior to start it with")
+    if not adapt:
+        return None
+    if args.adapt_window < 0:
+        raise SystemExit(f"--adapt-window must be >= 0, got {args.adapt_window}")
+    return ObjectMemory(load_adaptation_prior(adapt, args.predictor), args.adapt_window)
 
 
 def load_adaptation_prior(path: str, predictor: str):

@@ -65,4 +65,6 @@ def run_serve(args) -> int:
             stats = None
     if stats is not None and args.stats:
         write_json(args.stats, stats.to_dict(catcher))
+    if args.adapt_memory and catcher.memory is not None:
+        write_json(args.adapt_memory, catcher.memory.as_dict())
     return 0

@@ -614,3 +614,62 @@ def test_serve_flags_give_the_catcher_a_memory_from_a_prior_file_or_a_cv_json(tm
         load_adaptation_prior(str(tmp_path / "bad.json"), "ekf-physics")
     with pytest.raises(SystemExit, match="cannot read a JSON file"):
         load_adaptation_prior(str(tmp_path / "none.json"), "ekf-physics")
+
+
+def test_serve_keeps_the_memory_in_a_file_across_runs(tmp_path):
+    import json
+
+    from oipp_ctrl.cli import build_parser
+    from oipp_ctrl.cli.catcher_args import adaptation_memory
+    from oipp_est.adaptation import AdaptationPrior, ObjectMemory
+
+    eye = np.eye(3)[None]
+    prior = AdaptationPrior((0.0, math.inf), np.array([0.3]), np.ones(1, dtype=int), 0.04 * eye, 0.01 * eye,
+                            0.02 * eye, np.ones(1), np.ones(1))
+    other = AdaptationPrior(**{**prior.__dict__, "between": 0.09 * eye})
+    for name, p in (("prior.json", prior), ("other.json", other)):
+        (tmp_path / name).write_text(json.dumps(p.as_dict()))
+    store = tmp_path / "memory.json"
+
+    def parse(*flags):
+        return build_parser().parse_args(["serve", "--controller", "pid", "--object", "disc", *flags])
+
+    with pytest.raises(SystemExit, match="does not exist yet: give --adapt the prior"):
+        adaptation_memory(parse("--adapt-memory", str(store)))
+    fresh = adaptation_memory(parse("--adapt", str(tmp_path / "prior.json"), "--adapt-memory", str(store)))
+    assert fresh.n_throws("disc") == 0
+    fresh.record("disc", np.full((2, 3), 0.1), np.array([0.2, 0.4]))
+    store.write_text(json.dumps(fresh.as_dict()))  # what serve writes on exit
+    with_prior = ("--adapt", str(tmp_path / "prior.json"), "--adapt-memory", str(store))
+    for flags in (("--adapt-memory", str(store)), with_prior):
+        again = adaptation_memory(parse(*flags))
+        assert isinstance(again, ObjectMemory) and again.n_throws("disc") == 1
+    with pytest.raises(SystemExit, match="learned under another prior"):
+        adaptation_memory(parse("--adapt", str(tmp_path / "other.json"), "--adapt-memory", str(store)))
+    store.write_text(json.dumps({"prior": prior.as_dict(), "throws": {"disc": [{"9": [0, 0, 0]}]}}))
+    with pytest.raises(SystemExit, match=r"--adapt-memory .*memory.json: ObjectMemory.throws\['disc'\]\[0\]\['9'\]"):
+        adaptation_memory(parse("--adapt-memory", str(store)))
+
+
+def test_serve_writes_its_memory_on_exit(tmp_path):
+    import json
+    import socket
+
+    from oipp_ctrl.cli import main
+    from oipp_est.adaptation import AdaptationPrior
+
+    eye = np.eye(3)[None]
+    prior = AdaptationPrior((0.0, math.inf), np.array([0.3]), np.ones(1, dtype=int), 0.04 * eye, 0.01 * eye,
+                            0.02 * eye, np.ones(1), np.ones(1))
+    (tmp_path / "prior.json").write_text(json.dumps(prior.as_dict()))
+    ports = []
+    for _ in range(2):
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.bind(("127.0.0.1", 0))
+            ports.append(str(s.getsockname()[1]))
+    store = tmp_path / "memory.json"
+    assert main(["serve", "--controller", "pid", "--transport", "udp", "--catcher-port", ports[0], "--source-port",
+                 ports[1], "--sim-base", "--idle-exit", "0.2", "--adapt", str(tmp_path / "prior.json"),
+                 "--object", "disc", "--adapt-memory", str(store)]) == 0
+    saved = json.loads(store.read_text())
+    assert saved["throws"] == {} and saved["prior"] == json.loads(json.dumps(prior.as_dict()))

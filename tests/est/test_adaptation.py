@@ -191,3 +191,26 @@ def test_a_bin_with_too_few_answers_borrows_its_neighbours_matrices_and_scales()
     # only the own bin anchors the correction: 0 at a zero lead, the bin's value from its centre on
     got = prior.shift(np.array([prior.centres[1], 0.7, 1.5]), np.repeat(mean, 3, axis=0))[:, 0]
     np.testing.assert_allclose(got, 0.2)
+
+
+def test_a_memory_round_trips_and_names_its_bad_fields():
+    memory = ObjectMemory(_prior(), window=3)
+    for value in (1.0, 2.0):
+        memory.record("disc", np.full((2, 3), value), np.array([0.1, 0.3]))
+    memory.record("ball", np.full((1, 3), 0.5), np.array([0.7]))
+    back = ObjectMemory.from_dict(json.loads(json.dumps(memory.as_dict())))
+    assert back.window == 3 and back.n_throws("disc") == 2 and back.n_throws("ball") == 1
+    for obj in ("disc", "ball", "new"):
+        for a, b in zip(memory.posterior(obj), back.posterior(obj), strict=True):
+            np.testing.assert_array_equal(a, b)
+    d = memory.as_dict()
+    d["throws"]["disc"][1] = {"0": [1.0, 2.0]}
+    with pytest.raises(ValueError, match=r"ObjectMemory.throws\['disc'\]\[1\]\['0'\]: expected a bin below 3"):
+        ObjectMemory.from_dict(d)
+    d["throws"]["disc"][1] = {"7": [1.0, 2.0, 3.0]}
+    with pytest.raises(ValueError, match=r"\['disc'\]\[1\]\['7'\]"):
+        ObjectMemory.from_dict(d)
+    with pytest.raises(ValueError, match="ObjectMemory.window: expected an integer >= 0"):
+        ObjectMemory.from_dict(memory.as_dict() | {"window": -2})
+    with pytest.raises(ValueError, match="with 'prior' and 'throws'"):
+        ObjectMemory.from_dict({"throws": {}})
