@@ -348,12 +348,14 @@ def cross_fit_adaptation(points: np.ndarray, tti: np.ndarray, truth: np.ndarray,
     adapted : dict
         ``points (Q, 3)``, ``tti (Q,)``, ``cov (Q, 2, 2)``, ``tti_var (Q,)`` and ``n (Q,)``: the
         corrected answers, their covariance and time variance, and the landed throws of the
-        query's object before its throw; ``posterior_mean (Q, B, 3)`` and ``posterior_cov
-        (Q, B, 3, 3)``: the posterior of its throw (zero and NaN in a fold without a prior).
+        query's object before its throw; ``plain_points (Q, 3)``: the answers as given;
+        ``posterior_mean (Q, B, 3)`` and ``posterior_cov (Q, B, 3, 3)``: the posterior of its
+        throw (zero and NaN in a fold without a prior).
     """
     frame = track_frame(velocity)
     errors = track_errors(points, tti, truth, truth_tti, frame)
-    out = {"points": np.array(points, dtype=float), "tti": np.array(tti, dtype=float),
+    out = {"points": np.array(points, dtype=float), "plain_points": np.array(points, dtype=float),
+           "tti": np.array(tti, dtype=float),
            "cov": np.full((len(tti), 2, 2), np.nan), "tti_var": np.full(len(tti), np.nan),
            "n": np.zeros(len(tti), dtype=int)}
     n_bins = len(TTI_EDGES) - 1

@@ -35,8 +35,9 @@ per-query arrays ``<json>.queries.npz`` (``fold, k, obj, label, truth, truth_tti
 velocity``, ``lead`` with the physics lead, and per predictor ``<name>__points, __tti, __err,
 __cov_cv, __tti_var_cv``, where it has one ``__cov_native``, and with ``--adapt``
 ``__adapted_points, __adapted_tti, __adapted_cov, __adapted_tti_var, __adapted_n``), the
-IE-vs-k plot ``<json>.png``, the coverage plot ``<json>.coverage.png`` and the Markdown table
-``<json>.md`` (also printed).
+IE-vs-k plot ``<json>.png``, the coverage plot ``<json>.coverage.png``, with ``--adapt`` the
+plot of the adapted IE against the landed throws before ``<json>.adapt.png``, and the Markdown
+table ``<json>.md`` (also printed).
 """
 
 from __future__ import annotations
@@ -210,6 +211,12 @@ def markdown(result: dict) -> str:
 ADAPT_AFTER = (1, 3, 10)
 """Landed throws of the object before the scored ones in the adapted IE's ``ie_after`` (each a subset)."""
 
+LANDED_GROUPS = ((0, 0), (1, 1), (2, 2), (3, 4), (5, 9), (10, 19), (20, None))
+"""Groups of landed throws before a scored one (first, last; None: no last) in the adapted ``by_landed``."""
+
+LANDED_KS = (60, 30)
+"""Steps to impact of the adapted ``by_landed`` table and its plot."""
+
 
 def _adapted_entry(adapted: dict, truth, truth_tti, k, obj, eval_cfg, level: float, resamples: int, seed: int) -> dict:
     """The ``adapted`` section of a predictor: IE over all throws and after n landed ones, coverage."""
@@ -218,11 +225,22 @@ def _adapted_entry(adapted: dict, truth, truth_tti, k, obj, eval_cfg, level: flo
     from oipp_learn import cv
 
     err = np.linalg.norm(adapted["points"][:, :2] - truth[:, :2], axis=1)
+    plain = np.linalg.norm(adapted["plain_points"][:, :2] - truth[:, :2], axis=1)
     every = np.ones(k.shape, dtype=bool)
+    by_landed = {}
+    for kk in LANDED_KS:
+        rows = {}
+        for lo, hi in LANDED_GROUPS:
+            sel = (k == kk) & (adapted["n"] >= lo) & (adapted["n"] <= (np.inf if hi is None else hi))
+            if sel.any():
+                group = f"{lo}+" if hi is None else f"{lo}-{hi}"
+                rows[group] = {"plain": _mean(plain[sel]), "adapted": _mean(err[sel]), "queries": int(sel.sum())}
+        by_landed[str(kk)] = rows
     entry = {"ie": cv.ie_by_k(err, k, eval_cfg.ks, None, level, resamples, seed),
              "ie_after": {str(n): cv.ie_by_k(err, k, eval_cfg.ks, adapted["n"] >= n, level, resamples, seed)
                           for n in ADAPT_AFTER},
-             "tti_mae": {str(kk): _mean(np.abs(adapted["tti"] - truth_tti)[k == kk]) for kk in eval_cfg.ks}}
+             "tti_mae": {str(kk): _mean(np.abs(adapted["tti"] - truth_tti)[k == kk]) for kk in eval_cfg.ks},
+             "by_landed": by_landed}
     entry["coverage"], entry["sigma"] = band_coverage(adapted["points"], adapted["cov"], truth, k, every,
                                                       eval_cfg.level)
     entry["coverage_ci"] = cv.coverage_by_object_ci(inside_ellipse(adapted["points"], adapted["cov"], truth,
@@ -273,6 +291,35 @@ def plot(result: dict, path: str | Path) -> None:
                  f"({100 * result['ci']['level']:g} % bootstrap band)")
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_adaptation(result: dict, path: str | Path) -> None:
+    """Mean IE against the landed throws of the object before the scored one, plain (dashed) and
+    adapted (solid), one colour per predictor, one panel per k of :data:`LANDED_KS`."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    predictors = [(n, e["adapted"]["by_landed"]) for n, e in result["predictors"].items() if "adapted" in e]
+    fig, axes = plt.subplots(1, len(LANDED_KS), figsize=(5 * len(LANDED_KS), 4), squeeze=False)
+    for ax, kk in zip(axes[0], LANDED_KS, strict=True):
+        for i, (name, table) in enumerate(predictors):
+            groups = list(table.get(str(kk), {}))
+            x = np.arange(len(groups))
+            colour = f"C{i}"
+            ax.plot(x, [table[str(kk)][g]["plain"] for g in groups], "--", color=colour, alpha=0.6)
+            ax.plot(x, [table[str(kk)][g]["adapted"] for g in groups], "o-", color=colour, label=name)
+            ax.set_xticks(x, groups)
+        ax.set_xlabel("landed throws of the object before")
+        ax.set_ylabel(f"mean IE at k = {kk} (m)")
+        ax.set_title(f"k = {kk}: adapted (solid) and plain (dashed)")
+        ax.grid(True, alpha=0.3)
+    axes[0][0].legend(fontsize=8)
     fig.tight_layout()
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
@@ -673,6 +720,8 @@ def _run(args: argparse.Namespace, executor) -> int:
     np.savez_compressed(js.with_suffix(".queries.npz"), **arrays)
     plot(result, js.with_suffix(".png"))
     plot_coverage(result, js.with_suffix(".coverage.png"))
+    if args.adapt:
+        plot_adaptation(result, js.with_suffix(".adapt.png"))
     text = markdown(result)
     js.with_suffix(".md").write_text(text)
     print(text)

@@ -350,6 +350,12 @@ def test_cv_adapt_scores_and_catches_the_few_shot_correction(cv_run):
         assert a["ie"]["60"]["mean"] == pytest.approx(np.mean(err[z["k"] == 60]))
     assert set(res["catch"]["results"]) == {"ekf-physics/pid", "dpe/pid", "ekf-physics+adapted/pid", "dpe+adapted/pid"}
     assert res["config"]["adapt"] is True and "Few-shot adaptation" in (root / "adapt.md").read_text()
+    table = res["predictors"]["ekf-physics"]["adapted"]["by_landed"]
+    assert set(table) == {"60", "30"} and list(table["60"])[0] == "0-0"
+    first = table["60"]["0-0"]  # each object's first throw is answered as without adaptation
+    assert first["adapted"] == pytest.approx(first["plain"]) and first["queries"] == 3
+    assert sum(g["queries"] for g in table["60"].values()) == int((z["k"] == 60).sum())
+    assert (root / "adapt.adapt.png").stat().st_size > 0
 
 
 def test_cv_refuses_a_negative_adapt_window(cv_run, capsys):
