@@ -266,10 +266,7 @@ class ErrorModel:
         except (AttributeError, TypeError, ValueError) as exc:
             raise ValueError(f"ErrorModel.scale: expected {{exponent, tti_exponent, reference, lag, start}} "
                              f"numbers, got {scale!r}") from exc
-        lead = d.get("lead", "own")
-        if lead not in LEADS:
-            raise ValueError(f"ErrorModel.lead: expected one of {LEADS}, got {lead!r}")
-        return cls(edges, cov, tuple(counts), tti_var, gamma, ref, gamma_t, lag, start, lead)
+        return cls(edges, cov, tuple(counts), tti_var, gamma, ref, gamma_t, lag, start, d.get("lead", "own"))
 
 
 def _rows(name: str, values, q: int | None = None) -> np.ndarray:
