@@ -47,7 +47,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from oipp_est.calibration import MATCHED_LEVEL, TTI_EDGES, _bin_index, _check_edges, chi2_quantile_1d, chi2_quantile_2d
+from oipp_est.calibration import (
+    MATCHED_LEVEL,
+    TTI_EDGES,
+    _bin_index,
+    _check_edges,
+    chi2_quantile_1d,
+    chi2_quantile_2d,
+    mahalanobis2,
+)
 
 ERROR_DIM = 3
 """Components of an adaptation error: along-track (m), cross-track to the left (m), time to impact (s)."""
@@ -480,13 +488,11 @@ def fit_adaptation_prior(errors, lead, obj, throw, edges: Sequence[float] = TTI_
             continue
         others = _fit_moments(errors[~mine], lead[~mine], obj[~mine], throw[~mine], edges)
         mean, cov, _ = replay(others, errors[mine], lead[mine], obj[mine], throw[mine], window)
-        b = _bin_index(edges, lead[mine])
-        rows = np.arange(len(b))
-        shift = others.shift(lead[mine], mean)
-        res = errors[mine] - shift
-        total = others.query[b] + cov[rows, b]
-        d2p[mine] = np.einsum("qi,qij,qj->q", res[:, :2], np.linalg.inv(total[:, :2, :2]), res[:, :2])
-        d2t[mine] = res[:, 2] ** 2 / total[:, 2, 2]
+        # the replayed answers in the track frame itself (points at the origin, unit scales)
+        frame = np.broadcast_to(np.eye(2), (int(mine.sum()), 2, 2))
+        shift, tti, point_cov, tti_var = others.apply(np.zeros((int(mine.sum()), 2)), lead[mine], frame, mean, cov)
+        d2p[mine] = mahalanobis2(shift, point_cov, errors[mine, :2])
+        d2t[mine] = (lead[mine] + errors[mine, 2] - tti) ** 2 / tti_var
     own = [int(b) for b in np.flatnonzero(prior.counts > 0)]
     lender = np.array([_lender(own, b) for b in range(prior.n_bins)])[_bin_index(edges, lead)]
     point_scale, time_scale = np.ones(prior.n_bins), np.ones(prior.n_bins)

@@ -366,8 +366,7 @@ def cross_fit_adaptation(points: np.ndarray, tti: np.ndarray, truth: np.ndarray,
         fit, mine = fold != f, fold == f
         if len(set(obj[fit].tolist())) < 2:
             continue
-        prior = priors[int(f)] = adaptation_prior(points[fit], tti[fit], truth[fit], truth_tti[fit], velocity[fit],
-                                                  obj[fit], throw[fit], window)
+        prior = priors[int(f)] = fit_adaptation_prior(errors[fit], tti[fit], obj[fit], throw[fit], window=window)
         mean, cov, n = replay(prior, errors[mine], tti[mine], obj[mine], throw[mine], window)
         p, t, c, v = prior.apply(points[mine], tti[mine], frame[mine], mean, cov)
         out["points"][mine], out["tti"][mine], out["cov"][mine], out["tti_var"][mine], out["n"][mine] = p, t, c, v, n

@@ -597,6 +597,7 @@ def _run(args: argparse.Namespace, executor) -> int:
     arrays = {"fold": fold, "k": k, "obj": obj, "label": labels, "truth": truth, "truth_tti": truth_tti,
               "residual": residuals, "velocity": velocity, **({"lead": physics_tti} if physics_lead else {})}
     adaptations: dict[str, tuple] = {}
+    throws = cv.throw_numbers(labels) if args.adapt else None
     for name in ie_names:
         pts = np.concatenate(preds[name]["points"])
         tti = np.concatenate(preds[name]["tti"])
@@ -642,12 +643,12 @@ def _run(args: argparse.Namespace, executor) -> int:
         if all(preds[name]["native"]):
             arrays[f"{name}__cov_native"] = cov_native
         if args.adapt:
-            priors, adapted = cv.cross_fit_adaptation(pts, tti, truth, truth_tti, velocity, fold, obj,
-                                                      cv.throw_numbers(labels), args.adapt_window)
+            priors, adapted = cv.cross_fit_adaptation(pts, tti, truth, truth_tti, velocity, fold, obj, throws,
+                                                      args.adapt_window)
             entry["adapted"] = _adapted_entry(adapted, truth, truth_tti, k, obj, eval_cfg, level, resamples, args.seed)
             entry["adapted"]["priors"] = {str(f): p.as_dict() for f, p in priors.items()}
-            entry["adapted"]["prior"] = cv.adaptation_prior(pts, tti, truth, truth_tti, velocity, obj,
-                                                            cv.throw_numbers(labels), args.adapt_window).as_dict()
+            entry["adapted"]["prior"] = cv.adaptation_prior(pts, tti, truth, truth_tti, velocity, obj, throws,
+                                                            args.adapt_window).as_dict()
             adaptations[name] = (priors, adapted)
             arrays.update({f"{name}__adapted_points": adapted["points"], f"{name}__adapted_tti": adapted["tti"],
                            f"{name}__adapted_cov": adapted["cov"], f"{name}__adapted_tti_var": adapted["tti_var"],
