@@ -220,13 +220,10 @@ LANDED_KS = (60, 30)
 
 def _adapted_entry(adapted: dict, truth, truth_tti, k, obj, eval_cfg, level: float, resamples: int, seed: int) -> dict:
     """The ``adapted`` section of a predictor: IE over all throws and after n landed ones, coverage."""
-    from oipp_est.calibration import inside_ellipse, inside_interval
-    from oipp_est.evaluation import band_coverage, band_tti_coverage
     from oipp_learn import cv
 
     err = np.linalg.norm(adapted["points"][:, :2] - truth[:, :2], axis=1)
     plain = np.linalg.norm(adapted["plain_points"][:, :2] - truth[:, :2], axis=1)
-    every = np.ones(k.shape, dtype=bool)
     by_landed = {}
     for kk in LANDED_KS:
         rows = {}
@@ -241,17 +238,38 @@ def _adapted_entry(adapted: dict, truth, truth_tti, k, obj, eval_cfg, level: flo
                           for n in ADAPT_AFTER},
              "tti_mae": {str(kk): _mean(np.abs(adapted["tti"] - truth_tti)[k == kk]) for kk in eval_cfg.ks},
              "by_landed": by_landed}
-    entry["coverage"], entry["sigma"] = band_coverage(adapted["points"], adapted["cov"], truth, k, every,
-                                                      eval_cfg.level)
-    entry["coverage_ci"] = cv.coverage_by_object_ci(inside_ellipse(adapted["points"], adapted["cov"], truth,
-                                                                   eval_cfg.level), k, obj, level=level,
-                                                    resamples=resamples, seed=seed)
-    entry["tti_coverage"], entry["tti_sigma"] = band_tti_coverage(adapted["tti"], adapted["tti_var"], truth_tti, k,
-                                                                  every, eval_cfg.level)
-    entry["tti_coverage_ci"] = cv.coverage_by_object_ci(inside_interval(adapted["tti"], adapted["tti_var"], truth_tti,
-                                                                        eval_cfg.level), k, obj, level=level,
-                                                        resamples=resamples, seed=seed)
+    entry["coverage"], entry["sigma"], entry["coverage_ci"] = _ellipse_coverage(
+        adapted["points"], adapted["cov"], truth, k, obj, eval_cfg.level, level, resamples, seed)
+    entry["tti_coverage"], entry["tti_sigma"], entry["tti_coverage_ci"] = _interval_coverage(
+        adapted["tti"], adapted["tti_var"], truth_tti, k, obj, eval_cfg.level, level, resamples, seed)
     return entry
+
+
+def _ellipse_coverage(points, cov, truth, k, obj, coverage_level: float, level: float, resamples: int,
+                      seed: int) -> tuple[dict, dict, dict]:
+    """Per band of k: the share of true points in the ``coverage_level`` ellipses, the mean 1-sigma
+    radius, and the share with its ``level`` interval over objects."""
+    from oipp_est.calibration import inside_ellipse
+    from oipp_est.evaluation import band_coverage
+    from oipp_learn import cv
+
+    shares, sigma = band_coverage(points, cov, truth, k, np.ones(k.shape, dtype=bool), coverage_level)
+    ci = cv.coverage_by_object_ci(inside_ellipse(points, cov, truth, coverage_level), k, obj, level=level,
+                                  resamples=resamples, seed=seed)
+    return shares, sigma, ci
+
+
+def _interval_coverage(tti, var, truth_tti, k, obj, coverage_level: float, level: float, resamples: int,
+                       seed: int) -> tuple[dict, dict, dict]:
+    """:func:`_ellipse_coverage` of the time to impact's ``coverage_level`` intervals."""
+    from oipp_est.calibration import inside_interval
+    from oipp_est.evaluation import band_tti_coverage
+    from oipp_learn import cv
+
+    shares, sigma = band_tti_coverage(tti, var, truth_tti, k, np.ones(k.shape, dtype=bool), coverage_level)
+    ci = cv.coverage_by_object_ci(inside_interval(tti, var, truth_tti, coverage_level), k, obj, level=level,
+                                  resamples=resamples, seed=seed)
+    return shares, sigma, ci
 
 
 def _fold_posteriors(adaptations: dict, f: int, fold: np.ndarray, labels: np.ndarray) -> dict:
@@ -414,14 +432,13 @@ def run(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace, executor) -> int:
     from oipp_ctrl import registry
     from oipp_ctrl.parallel import Pipeline
-    from oipp_est.calibration import CalibratedPredictor, inside_ellipse, inside_interval, physics_leads
+    from oipp_est.calibration import CalibratedPredictor, physics_leads
     from oipp_est.data.split import subset
     from oipp_est.evaluation import (
         DEFAULT_KS,
         EvalConfig,
         band_coverage,
         band_nll,
-        band_tti_coverage,
         batch_errors,
         build_queries,
     )
@@ -619,21 +636,17 @@ def _run(args: argparse.Namespace, executor) -> int:
                  "failed": int(np.isnan(err).sum())}
         covs = {"": cov_cf, **({"_native": cov_native} if all(preds[name]["native"]) else {})}
         for suffix, cov in covs.items():
-            entry["coverage" + suffix], entry["sigma" + suffix] = band_coverage(pts, cov, truth, k, everywhere,
-                                                                                eval_cfg.level)
+            shares, sigma, ci = _ellipse_coverage(pts, cov, truth, k, obj, eval_cfg.level, level, resamples, args.seed)
+            entry["coverage" + suffix], entry["sigma" + suffix] = shares, sigma
             entry["nll" + suffix] = band_nll(pts, cov, truth, k, everywhere)
             entry["coverage_objects" + suffix] = {o: band_coverage(pts, cov, truth, k, obj == o, eval_cfg.level)[0]
                                                   for o in sorted(set(obj.tolist()))}
-            inside = inside_ellipse(pts, cov, truth, eval_cfg.level)
-            entry["coverage_ci" + suffix] = cv.coverage_by_object_ci(inside, k, obj, level=level,
-                                                                    resamples=resamples, seed=args.seed)
+            entry["coverage_ci" + suffix] = ci
         variances = {"": var_cf, **({"_native": var_native} if np.isfinite(var_native).any() else {})}
         for suffix, var in variances.items():
-            entry["tti_coverage" + suffix], entry["tti_sigma" + suffix] = band_tti_coverage(
-                tti, var, truth_tti, k, everywhere, eval_cfg.level)
-            inside = inside_interval(tti, var, truth_tti, eval_cfg.level)
-            entry["tti_coverage_ci" + suffix] = cv.coverage_by_object_ci(inside, k, obj, level=level,
-                                                                        resamples=resamples, seed=args.seed)
+            (entry["tti_coverage" + suffix], entry["tti_sigma" + suffix],
+             entry["tti_coverage_ci" + suffix]) = _interval_coverage(tti, var, truth_tti, k, obj, eval_cfg.level,
+                                                                     level, resamples, args.seed)
         entry["error_models"] = {str(f): m.as_dict() for f, m in models.items()}
         if name in training:
             entry["training"] = training[name]
