@@ -137,7 +137,6 @@ def build_catcher(args):
 def adaptation_memory(args):
     """The served catcher's :class:`~oipp_est.adaptation.ObjectMemory` (None without ``--adapt`` or an
     existing ``--adapt-memory``). SystemExit naming the file where one cannot be read or disagrees."""
-    import json
     from pathlib import Path
 
     from oipp_est.adaptation import ObjectMemory
@@ -145,7 +144,7 @@ def adaptation_memory(args):
     adapt, stored = getattr(args, "adapt", None), getattr(args, "adapt_memory", None)
     if stored and Path(stored).exists():
         try:
-            memory = ObjectMemory.from_dict(json.loads(Path(stored).read_text()))
+            memory = ObjectMemory.from_dict(_read_json("--adapt-memory", stored))
         except ValueError as exc:
             raise SystemExit(f"--adapt-memory {stored}: {exc}") from None
         if adapt and load_adaptation_prior(adapt, args.predictor).as_dict() != memory.prior.as_dict():
@@ -163,15 +162,9 @@ def adaptation_memory(args):
 def load_adaptation_prior(path: str, predictor: str):
     """The :class:`~oipp_est.adaptation.AdaptationPrior` in ``path``: a prior's dict, or the JSON of
     ``oipp cv --adapt`` (``predictors.<predictor>.adapted.prior``). SystemExit naming what is missing."""
-    import json
-    from pathlib import Path
-
     from oipp_est.adaptation import AdaptationPrior
 
-    try:
-        d = json.loads(Path(path).read_text())
-    except (OSError, ValueError) as exc:
-        raise SystemExit(f"--adapt {path}: cannot read a JSON file ({exc})") from None
+    d = _read_json("--adapt", path)
     if isinstance(d, dict) and "predictors" in d:
         entry = d["predictors"].get(predictor, {})
         if "adapted" not in entry or "prior" not in entry["adapted"]:
@@ -182,3 +175,14 @@ def load_adaptation_prior(path: str, predictor: str):
         return AdaptationPrior.from_dict(d)
     except ValueError as exc:
         raise SystemExit(f"--adapt {path}: {exc}") from None
+
+
+def _read_json(flag: str, path: str):
+    """The JSON in ``path``, given by ``flag``; SystemExit naming both where it cannot be read."""
+    import json
+    from pathlib import Path
+
+    try:
+        return json.loads(Path(path).read_text())
+    except (OSError, ValueError) as exc:
+        raise SystemExit(f"{flag} {path}: cannot read a JSON file ({exc})") from None
