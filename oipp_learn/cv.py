@@ -154,6 +154,12 @@ def train_fold_model(data_fn, split: Split, name: str, cfg, out: str | Path, see
     return {"path": str(out), "reused": False, "summary": summary}
 
 
+def _check_bootstrap(level: float, resamples: int) -> None:
+    """ValueError unless ``0 < level < 1`` and ``resamples >= 1``."""
+    if not 0.0 < level < 1.0 or resamples < 1:
+        raise ValueError(f"bootstrap needs 0 < level < 1 and resamples >= 1, got {level}, {resamples}")
+
+
 def bootstrap_ci(values, level: float = 0.95, resamples: int = DEFAULT_RESAMPLES,
                  seed: int | Sequence[int] = 0) -> dict:
     """Mean of the finite ``values`` with its percentile-bootstrap interval.
@@ -168,8 +174,7 @@ def bootstrap_ci(values, level: float = 0.95, resamples: int = DEFAULT_RESAMPLES
     mean = float(v.mean())
     if n < 2:
         return {"mean": mean, "lo": float("nan"), "hi": float("nan"), "n": n}
-    if not 0.0 < level < 1.0 or resamples < 1:
-        raise ValueError(f"bootstrap needs 0 < level < 1 and resamples >= 1, got {level}, {resamples}")
+    _check_bootstrap(level, resamples)
     rng = np.random.default_rng(seed)
     means = np.empty(resamples)
     step = max(1, 4_000_000 // n)  # bound the index array
@@ -195,8 +200,7 @@ def coverage_by_object_ci(inside: np.ndarray, k: np.ndarray, obj: np.ndarray,
     ``(seed, band index)``.
     """
     inside, k, obj = np.asarray(inside, dtype=float), np.asarray(k), np.asarray(obj)
-    if not 0.0 < level < 1.0 or resamples < 1:
-        raise ValueError(f"bootstrap needs 0 < level < 1 and resamples >= 1, got {level}, {resamples}")
+    _check_bootstrap(level, resamples)
     out = {}
     for b, (name, lo, hi) in enumerate(bands):
         sel = (k >= lo) & (k <= hi) & np.isfinite(inside)
