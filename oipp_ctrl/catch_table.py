@@ -324,7 +324,7 @@ def handover_names(names: Sequence[str], handovers: Sequence[float]) -> dict[str
 
 def training_throws(ds: Dataset, split: Split, seed: int) -> tuple[Dataset, Dataset]:
     """The training (augmented with ``seed``) and validation throws of the seen objects that the
-    predictors built here are fitted on (the SVR)."""
+    predictors built here are fitted on (the SVR, EKF-drift's side drift)."""
     from oipp_est.data.split import augment, subset
 
     return augment(subset(ds, split, "train", "seen"), rng=seed), subset(ds, split, "val", "seen")
@@ -458,7 +458,9 @@ def catch_benchmark(ds: Dataset, split: Split, groups: Mapping[str, Sequence[str
     checkpoints = dict(checkpoints or {})
     predictors = dict(predictors or {})
     kwargs = {"train": None, "val": None, "checkpoints": checkpoints, "seed": seed, "ekf": ekf}
-    if any((n == "svr" or n in checkpoints) and n not in predictors for n in names):
+    from oipp_ctrl.registry import needs_training
+
+    if any((needs_training(n) or n in checkpoints) and n not in predictors for n in names):
         # only in ``kwargs``: the schedule lets go of them once the builds that read them are done
         kwargs["train"], kwargs["val"] = training_throws(ds, split, seed)
     from oipp_ctrl.parallel import open_executor

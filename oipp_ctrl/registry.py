@@ -1,7 +1,7 @@
 """Predictors and controllers by name: one registry for both.
 
 A *predictor* is built by name with :func:`make_predictor`: the classical ones from a builder
-registered here (``newton``, ``svr``, ``ekf-physics``), the learned ones (every model of
+registered here (``newton``, ``svr``, ``ekf-physics``, ``ekf-drift``), the learned ones (every model of
 :mod:`oipp_learn.specs` and its aliases) from a checkpoint through
 :func:`oipp_learn.predictor.load_predictor` (imported lazily, so that the classical stack needs
 no torch). ``oracle`` is not a predictor: it is the catching code's truth.
@@ -102,7 +102,7 @@ def make_predictor(
         A registered name (``"newton"``, ``"svr"``, ``"ekf-physics"``, ...), a learned model's
         name or a checkpoint file. A checkpoint given for a learned model's name must hold that model.
     train : Dataset, optional
-        Training throws of the seen objects; required by ``"svr"``.
+        Training throws of the seen objects; required by ``"svr"`` and ``"ekf-drift"``.
     checkpoints : dict of str to str, optional
         Checkpoint path per learned predictor name (default: the shipped one).
     seed : int
@@ -156,6 +156,14 @@ def _physics(*, train, val, seed, ekf):
     return PhysicsPredictor(PhysicsConfig(ekf=ekf))
 
 
+def _drift(*, train, val, seed, ekf):
+    from oipp_est.baselines.physics import PhysicsConfig, PhysicsPredictor
+
+    if train is None or not len(train):
+        raise ValueError("predictor 'ekf-drift' needs training throws (train=...)")
+    return PhysicsPredictor.with_side_drift(train, PhysicsConfig(ekf=ekf))
+
+
 def _svr(*, train, val, seed, ekf):
     from oipp_est.baselines.svr import SVRConfig, SVRPredictor
 
@@ -177,7 +185,15 @@ def _protocol_controller(name: str) -> ControllerBuilder:
 register_predictor("newton", _newton)
 register_predictor("svr", _svr)
 register_predictor("ekf-physics", _physics)
+register_predictor("ekf-drift", _drift)
 for _name in PROTOCOL_CONTROLLERS:
     register_controller(_name, _protocol_controller(_name))
 CLASSICAL_PREDICTORS = tuple(PREDICTORS)
 """Names of the built-in predictors built without a checkpoint."""
+FITTED_PREDICTORS = ("svr", "ekf-drift")
+"""Built-in predictors fitted on the seen objects' training throws (``train=``) when built."""
+
+
+def needs_training(name: str) -> bool:
+    """Whether the predictor ``name`` is fitted on training throws when built."""
+    return name in FITTED_PREDICTORS

@@ -426,6 +426,7 @@ def run_sweep(sweep: Sweep, executor, progress: bool = True) -> dict:
     """
     from oipp_ctrl.parallel import Pipeline
     from oipp_ctrl.protocol import catch_config, robot_config
+    from oipp_ctrl.registry import needs_training
     from oipp_est.data.formats import plane_height
     from oipp_est.data.loaders import load
     from oipp_est.data.split import augment, subset
@@ -443,7 +444,7 @@ def run_sweep(sweep: Sweep, executor, progress: bool = True) -> dict:
     if not trajs:
         raise DataError(f"{sweep.file}: no throw of split {s.split!r} reaches the plane after {history} samples")
     train = val = None
-    if s.predictor == "svr":
+    if needs_training(s.predictor):
         train, val = augment(subset(ds, split, "train", "seen"), rng=s.seed), subset(ds, split, "val", "seen")
     ex = executor
     kwargs = ex.put({"train": train, "val": val, "checkpoints": dict(s.checkpoints), "seed": s.seed})

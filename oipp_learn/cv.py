@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import zlib
 from collections.abc import Mapping, Sequence
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -91,7 +90,7 @@ def check_checkpoint(path: str | Path, split: Split, cfg=None, seed: int | None 
     if not path.is_file():
         return False
     from oipp_learn.checkpoint import filter_config_of, load_checkpoint
-    from oipp_learn.train import split_to_dict
+    from oipp_learn.train import fields_read_by, split_to_dict, stored_config
 
     _, _, payload = load_checkpoint(path)
     hint = "delete it (or choose another --out-dir) to train this fold afresh"
@@ -101,11 +100,13 @@ def check_checkpoint(path: str | Path, split: Split, cfg=None, seed: int | None 
                                 f"this fold's unseen {list(split.unseen)}, or other throw ids); {hint}")
     if model is not None and payload.get("model") != model:
         raise FoldMismatchError(f"{path}: checkpoint holds model {payload.get('model')!r}, expected {model!r}; {hint}")
-    # a field the stored config lacks was added later: that run had its default
-    theirs = asdict(type(cfg)()) | (payload.get("train_config") or {}) if cfg is not None else {}
-    if cfg is not None and theirs != asdict(cfg):
-        diff = sorted(k for k in set(theirs) | set(asdict(cfg)) if theirs.get(k) != asdict(cfg).get(k))
-        raise FoldMismatchError(f"{path}: checkpoint trained with another config (differs in {diff}); {hint}")
+    if cfg is not None:
+        stored_model = payload.get("model", "")
+        theirs = fields_read_by(stored_config(payload.get("train_config")), stored_model)
+        ours = cfg.read_by(stored_model)
+        if theirs != ours:
+            diff = sorted(k for k in set(theirs) | set(ours) if theirs.get(k) != ours.get(k))
+            raise FoldMismatchError(f"{path}: checkpoint trained with another config (differs in {diff}); {hint}")
     if seed is not None and payload.get("seed") != seed:
         raise FoldMismatchError(f"{path}: checkpoint trained with seed {payload.get('seed')}, expected {seed}; {hint}")
     if filter_config is not None and (stored := filter_config_of(payload, path)) != filter_config:

@@ -43,7 +43,7 @@ from pathlib import Path
 import numpy as np
 from scipy.optimize import minimize_scalar
 
-from oipp_est.baselines.physics import PhysicsConfig, PhysicsPredictor
+from oipp_est.baselines.physics import DRIFT_NAME, PhysicsConfig, PhysicsPredictor
 from oipp_est.calibration import ErrorModel, fit_error_model
 from oipp_est.ekf import EKFConfig
 from oipp_est.forecast import ForecastResidualOnline, answers_with_residuals
@@ -241,8 +241,9 @@ class FusionPredictor:
     table : FusionTable
         Fitted blend weights and error covariance.
     physics : Predictor, optional
-        The late member (default: EKF-physics on ``filter_config``; the physics-residual
-        network where the fusion was trained with ``fusion_late = "residual"``).
+        The late member (default: EKF-physics on ``filter_config``; EKF-drift or the
+        physics-residual network where the fusion was trained with ``fusion_late = "ekf-drift"``
+        or ``"residual"``).
     filter_config : EKFConfig, optional
         The filter both members read (default: the network's ``filter_config``, else ``EKFConfig()``).
     """
@@ -358,9 +359,16 @@ def inner_split(split: Split, held_out: Sequence[str]) -> Split:
 
 def load_fusion(path: str | Path, payload: dict, net, late=None) -> FusionPredictor:
     """The :class:`FusionPredictor` of a checkpoint already read (``net`` its LearnedPredictor,
-    ``late`` the late member when it is a network, else EKF-physics on the network's filter)."""
+    ``late`` the late member when it is a network, else EKF-physics on the network's filter, with
+    the checkpoint's fitted side drift ``fusion_side_drift`` where it has one)."""
     try:
         table = FusionTable.from_dict(payload["fusion"])
     except (KeyError, ValueError) as exc:
         raise CheckpointError(f"{path}: malformed fusion table ({exc})") from exc
-    return FusionPredictor(net, table, late, getattr(net, "filter_config", None))
+    filter_config = getattr(net, "filter_config", None) or EKFConfig()
+    drift = payload.get("fusion_side_drift")
+    if late is None and drift is not None:
+        if isinstance(drift, bool) or not isinstance(drift, int | float) or not np.isfinite(drift):
+            raise CheckpointError(f"{path}: fusion_side_drift must be a finite number, got {drift!r}")
+        late = PhysicsPredictor(PhysicsConfig(ekf=filter_config, side_drift=float(drift)), name=DRIFT_NAME)
+    return FusionPredictor(net, table, late, filter_config)

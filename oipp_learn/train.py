@@ -32,7 +32,7 @@ import copy
 import hashlib
 import time
 import warnings
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -107,8 +107,10 @@ class TrainConfig:
     """Network of the ``oipp-fusion`` model (its early member)."""
     fusion_groups: int = 3
     """Groups of seen objects of the fusion's inner leave-objects-out fit."""
-    fusion_late: str = "ekf-physics"
-    """Late member of the fusion: ``"ekf-physics"`` or a model name (e.g. ``"residual"``), trained alongside."""
+    fusion_late: str = "ekf-drift"
+    """Late member of the fusion: ``"ekf-drift"`` (EKF-physics with the side drift of
+    :mod:`oipp_est.drift` fitted on the training throws), ``"ekf-physics"`` or a model name
+    (e.g. ``"residual"``), trained alongside."""
 
     def __post_init__(self) -> None:
         for name in ("batch_size", "max_epochs", "history", "max_future"):
@@ -131,6 +133,11 @@ class TrainConfig:
         if name_or_path in ("cpu", "paper"):
             return cls.from_toml(CONFIG_DIR / f"train_{name_or_path}.toml")
         return cls.from_toml(name_or_path)
+
+    def read_by(self, model: str) -> dict:
+        """The fields (as :func:`dataclasses.asdict`) that training ``model`` reads: every one
+        but the fusion's own (:data:`FUSION_FIELDS`), which only ``oipp-fusion`` reads."""
+        return fields_read_by(asdict(self), model)
 
     def window(self) -> WindowConfig:
         """The window geometry of this run."""
@@ -157,6 +164,27 @@ class PreparedData:
     cache_dir: Path | None = None
     filter_config: EKFConfig | None = None
     """The EKF config of ``observe`` (stored in the checkpoint); None: states from another source."""
+
+
+FUSION_FIELDS = ("fusion_net", "fusion_groups", "fusion_late")
+"""Fields of :class:`TrainConfig` that only the fusion model's training reads."""
+
+
+FORMER_DEFAULTS = {"fusion_late": "ekf-physics"}
+"""Fields whose default has changed, with the value of a run written before the field existed."""
+
+
+def stored_config(stored: Mapping | None) -> dict:
+    """A checkpoint's stored training config with every field: one it lacks was added later, and
+    the run had its default then (:data:`FORMER_DEFAULTS`) or, for the others, now."""
+    return asdict(TrainConfig()) | FORMER_DEFAULTS | dict(stored or {})
+
+
+def fields_read_by(config: Mapping, model: str) -> dict:
+    """The entries of a stored training config that training ``model`` reads (see
+    :meth:`TrainConfig.read_by`): a network is the same whatever fusion it might be part of."""
+    fusion = model in (FUSION_NAME, RECOMMENDED)
+    return {k: v for k, v in config.items() if fusion or k not in FUSION_FIELDS}
 
 
 def split_to_dict(split: Split) -> dict:
@@ -448,13 +476,15 @@ def _train_fusion(data: PreparedData, cfg: TrainConfig, out: str | Path, seed: i
     """Train ``oipp-fusion`` (:mod:`oipp_learn.fusion`): inner leave-objects-out members, the
     blend fitted on their out-of-object answers, then the members on every seen object.
 
-    The early member is the network ``cfg.fusion_net``; the late one EKF-physics or, with
-    ``cfg.fusion_late`` a model name, that network (trained the same way). Writes ``out`` (the
+    The early member is the network ``cfg.fusion_net``; the late one EKF-physics, EKF-drift (its
+    side drift fitted, like the networks, on the training throws of the objects each run sees:
+    the inner groups' fits never read the held-out group) or, with ``cfg.fusion_late`` a model
+    name, that network (trained the same way). Writes ``out`` (the
     fusion checkpoint), ``out.json`` and the members' own runs under ``<out stem>.members/``
     (``inner<g>.pt``, ``late_inner<g>.pt``, ``net.pt``, ``late.pt``, each resumable).
     ``kernels``: the :func:`~oipp_learn.kernels.kernel_report` of the run, for its summary.
     """
-    from oipp_est.baselines.physics import PhysicsConfig, PhysicsPredictor
+    from oipp_est.baselines.physics import DRIFT_NAME, PhysicsConfig, PhysicsPredictor
     from oipp_est.data.split import subset
 
     if data.dataset is None or data.observe is None:
@@ -465,7 +495,7 @@ def _train_fusion(data: PreparedData, cfg: TrainConfig, out: str | Path, seed: i
         raise FileExistsError(f"{out}: a training run exists here; pass --resume to continue it "
                               "or --overwrite to start again")
     t0 = time.monotonic()
-    learned_late = cfg.fusion_late != "ekf-physics"
+    learned_late = cfg.fusion_late not in ("ekf-physics", DRIFT_NAME)
 
     def member(part: PreparedData, name: str, file: str) -> tuple[LearnedPredictor, dict]:
         path = members / file
@@ -475,16 +505,23 @@ def _train_fusion(data: PreparedData, cfg: TrainConfig, out: str | Path, seed: i
         model, window, payload = load_checkpoint(path)
         return LearnedPredictor(model, window, filter_config=filter_config_of(payload, path)), payload | {"run": run}
 
-    physics = PhysicsPredictor(PhysicsConfig(ekf=data.filter_config or EKFConfig()))
+    physics_config = PhysicsConfig(ekf=data.filter_config or EKFConfig())
+
+    def physics(split: Split) -> PhysicsPredictor:
+        if cfg.fusion_late != DRIFT_NAME:
+            return PhysicsPredictor(physics_config)
+        return PhysicsPredictor.with_side_drift(subset(data.dataset, split, "train", "seen"), physics_config)
+
     groups = inner_groups(data.split.seen, cfg.fusion_groups, seed)
     nets, lates, truths, ttis, residuals, objects, inner = [], [], [], [], [], [], []
     for g, held in enumerate(groups):
         part = prepare_data(data.dataset, inner_split(data.split, held), cfg, seed, data.observe, data.observe_key,
                             data.cache_dir, data.filter_config)
         net, info = member(part, cfg.fusion_net, f"inner{g}.pt")
-        late = member(part, cfg.fusion_late, f"late_inner{g}.pt")[0] if learned_late else physics
+        late = member(part, cfg.fusion_late, f"late_inner{g}.pt")[0] if learned_late else physics(part.split)
         inner.append({"held_out": list(held), "epochs": info["run"]["epochs"],
-                      "best_val_ie": info["run"]["best_val_ie"]})
+                      "best_val_ie": info["run"]["best_val_ie"]}
+                     | ({"side_drift": late.config.side_drift} if cfg.fusion_late == DRIFT_NAME else {}))
         trajs = [tr for p in ("train", "val") for tr in subset(data.dataset, data.split, p, "seen")
                  if tr.object_name in held and tr.copy_id == 0]
         obs = cached_observe(trajs, data.observe, f"{data.dataset.name}|{data.observe_key}|", data.cache_dir)
@@ -501,7 +538,9 @@ def _train_fusion(data: PreparedData, cfg: TrainConfig, out: str | Path, seed: i
     table = fit_table(net_all, late_all, np.concatenate(truths), np.concatenate(ttis),
                       residual=np.concatenate(residuals), groups=np.array(objects))
     net, payload = member(data, cfg.fusion_net, "net.pt")
-    late_payload = None
+    late_payload, side_drift = None, None
+    if cfg.fusion_late == DRIFT_NAME:
+        side_drift = physics(data.split).config.side_drift
     if learned_late:
         late_payload = {k: v for k, v in member(data, cfg.fusion_late, "late.pt")[1].items()
                         if k in ("model", "spec", "state_dict", "normalizer", "window")}
@@ -509,12 +548,13 @@ def _train_fusion(data: PreparedData, cfg: TrainConfig, out: str | Path, seed: i
                                     "best_val_ie", "seed")}
     n_fit = int(sum(len(t) for t in ttis))
     save_checkpoint(out, net.model, net.window, name=FUSION_NAME, fusion=table.as_dict(), fusion_late=late_payload,
+                    fusion_side_drift=side_drift,
                     fusion_fit={"groups": inner, "queries": n_fit, "net": cfg.fusion_net, "late": cfg.fusion_late},
                     **meta)
     summary = {
         "model": FUSION_NAME, "net": cfg.fusion_net, "late": cfg.fusion_late, "seed": seed,
         "train_config": asdict(cfg), "filter_config": filter_config_dict(data.filter_config),
-        "source": data.source, "inner": inner, "fit_queries": n_fit,
+        "source": data.source, "inner": inner, "fit_queries": n_fit, "side_drift": side_drift,
         "table": table.as_dict(), "epochs": payload["run"]["epochs"], "stop_reason": payload["run"]["stop_reason"],
         "best_val_ie": payload["run"]["best_val_ie"], "minutes": (time.monotonic() - t0) / 60,
         "kernels": kernels,

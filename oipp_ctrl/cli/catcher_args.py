@@ -23,7 +23,8 @@ def add_catcher_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--format", default=DEFAULT_FORMAT, choices=FORMATS,
                    help="data format: sets the filter preset and the plane (default: %(default)s)")
     p.add_argument("--data", default=None,
-                   help="dataset folder: the throws replayed, the SVR's training throws (unused for --format sim)")
+                   help="dataset folder: the throws replayed, the training throws of SVR and EKF-drift "
+                   "(unused for --format sim)")
     p.add_argument("--plane-height", type=float, default=None, help="catching plane, m (default: per format)")
     p.add_argument("--seed", type=int, default=0, help="seed of the split and the predictors (default: 0)")
     p.add_argument("--solve-time-limit", type=float, default=None, metavar="S",
@@ -92,8 +93,9 @@ def load_data(args, plane: float):
     return load(args.data, args.format, plane_height=plane).dataset
 
 
-def svr_training(args):
-    """Training and validation throws of the seen objects (the SVR's), as ``oipp catch`` takes them."""
+def seen_training(args):
+    """Training and validation throws of the seen objects (what SVR and EKF-drift are fitted on), as
+    ``oipp catch`` takes them."""
     from oipp_est.data.split import augment, make_split, subset
 
     ds = load_data(args, plane_height(args.format, args.plane_height))
@@ -120,11 +122,12 @@ def catcher_protocol(args) -> dict:
 def build_catcher(args):
     """The catcher the flags describe."""
     from oipp_ctrl.cli.common import parse_checkpoints
+    from oipp_ctrl.registry import needs_training
     from oipp_ctrl.runtime.catcher import Catcher
 
     train = val = None
-    if args.predictor == "svr":
-        train, val = svr_training(args)
+    if needs_training(args.predictor):
+        train, val = seen_training(args)
     catcher = Catcher.from_names(args.predictor, args.controller, catcher_protocol(args),
                                  plane_height=plane_height(args.format, args.plane_height),
                                  checkpoints=parse_checkpoints(args.checkpoint), ekf=ekf_config(args.format),

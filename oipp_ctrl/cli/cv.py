@@ -395,8 +395,8 @@ def _fold_model(name: str, kind: str, fold: int, split, qs, plane: float, ds, cf
     """Task: one fold's predictor ``name`` and its answers to the fold's queries ``qs``.
 
     ``kind`` ``"learned"``: trained on ``data`` into ``path`` (a checkpoint found reusable by the
-    caller when ``data`` is None) and loaded; ``"svr"``: fitted on the fold's seen training
-    throws; else built by name. Returns ``(predictor, batch, training info or None, seconds)``.
+    caller when ``data`` is None) and loaded; ``"fitted"``: fitted on the fold's seen training
+    throws (SVR, EKF-drift); else built by name. Returns ``(predictor, batch, training info or None, seconds)``.
     """
     from oipp_ctrl import registry
     from oipp_est.data.split import augment, subset
@@ -412,8 +412,8 @@ def _fold_model(name: str, kind: str, fold: int, split, qs, plane: float, ds, cf
             info = cv.train_fold_model(lambda: data, split, name, cfg, path, seed=seed, progress=progress,
                                        expect_model=expect_model, filter_config=data.filter_config)
         predictor = registry.make_predictor(name, checkpoints={name: str(path)})
-    elif kind == "svr":
-        predictor = registry.make_predictor("svr", train=augment(subset(ds, split, "train", "seen"), rng=seed),
+    elif kind == "fitted":
+        predictor = registry.make_predictor(name, train=augment(subset(ds, split, "train", "seen"), rng=seed),
                                             val=subset(ds, split, "val", "seen"), seed=seed, ekf=ekf)
     else:
         predictor = registry.make_predictor(name, seed=seed, ekf=ekf)
@@ -526,7 +526,7 @@ def _run(args: argparse.Namespace, executor) -> int:
     with Pipeline(ex, desc="cv folds x models", unit="task", total=len(folds) * len(ie_names) + len(to_train)) as pipe:
         def submit(f: int, name: str, data) -> None:
             split, _, qs_ref = specs[f]
-            kind = "learned" if name in learned_names else name
+            kind = "learned" if name in learned_names else "fitted" if registry.needs_training(name) else name
             pipe.submit(_fold_model, name, kind, f, split, qs_ref, h, ds_ref, cfg, args.seed, ekf,
                         cv.fold_checkpoint(out_dir, f, name), aliases.get(name, name), data, train_progress,
                         task={"fold": f, "model": name, "work": "train" if f in to_train and name in to_train[f]

@@ -2,8 +2,8 @@
 
 Loads a dataset, splits it (seen objects: train/val/test by throw; unseen objects: every
 throw is a test throw), trains what needs training on the augmented training throws of the
-seen objects (SVR), evaluates every predictor on the test throws and prints a Markdown table
-of mean IE and one of the coverage of the 95 % uncertainty ellipse (an error model per
+seen objects (SVR, EKF-drift), evaluates every predictor on the test throws and prints a
+Markdown table of mean IE and one of the coverage of the 95 % uncertainty ellipse (an error model per
 predictor fitted on the seen objects' validation throws, and the predictor's own covariance
 where it has one); ``--json`` writes the result (with the run's configuration under
 ``"config"``), ``--plot`` a Fig.-4-like plot. Example::
@@ -68,6 +68,7 @@ def register(subparsers) -> None:
 def run(args: argparse.Namespace) -> int:
     """Execute ``oipp evaluate``."""
     from oipp_ctrl.catch_table import build_predictor
+    from oipp_ctrl.registry import needs_training
     from oipp_est.data.split import augment, describe_split, make_split, subset
     from oipp_est.evaluation import DEFAULT_KS, EvalConfig, coverage_table, evaluate, plot, table, validation_queries
 
@@ -81,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
     chosen = names(args.predictors) or ()
     checkpoints = parse_checkpoints(args.checkpoint)
     train = val = None
-    if "svr" in chosen:
+    if any(needs_training(n) for n in chosen):
         train = augment(subset(ds, split, "train", "seen"), rng=args.seed)
         val = subset(ds, split, "val", "seen")
     preset = args.ekf_preset or format_profile(args.format).ekf_preset

@@ -29,7 +29,7 @@ from oipp_ctrl.cli.catcher_args import (
     add_transport_flags,
     catcher_protocol,
     load_data,
-    svr_training,
+    seen_training,
     transport_config,
 )
 from oipp_ctrl.cli.common import positive_float, rt_priority
@@ -110,13 +110,13 @@ def _offline_misses(args, trajs, cases, starts, robot, protocol, config) -> np.n
     """The offline closed loop on the same trials (batched predictions, the same controller)."""
     from oipp_ctrl.catching import predict_cases, simulate_throw, smooth_predictions
     from oipp_ctrl.cli.common import parse_checkpoints
-    from oipp_ctrl.registry import make_controller, make_predictor
+    from oipp_ctrl.registry import make_controller, make_predictor, needs_training
     from oipp_est.ekf import observe_many
 
     ekf = ekf_config(args.format)
     train = val = None
-    if args.predictor == "svr":
-        train, val = svr_training(args)
+    if needs_training(args.predictor):
+        train, val = seen_training(args)
     pred = make_predictor(args.predictor, train=train, val=val, checkpoints=parse_checkpoints(args.checkpoint),
                           seed=args.seed, ekf=ekf)
     preds = predict_cases(pred, cases, observe_many(trajs, ekf), config.plane_height)

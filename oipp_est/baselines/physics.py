@@ -19,6 +19,10 @@ loop's covariance is bitwise the batch's.
 The filter's augmented states are needed (k_d and c are not in ``Observation.states``),
 which is why the predictor re-runs the filter instead of reading ``obs.states``.
 
+With ``PhysicsConfig.side_drift`` (EKF-drift, :meth:`PhysicsPredictor.with_side_drift`) the
+crossing is moved sideways by :func:`oipp_est.drift.side_drift_offset` of the clipped start
+state and the rolled-out time; the covariance is the filter's.
+
 :func:`rollout_single` (and :meth:`PhysicsPredictor.predict_state`) is the one-state fast path
 of the 120 Hz online loop: the same rollout on casadi SX functions, several RK4 steps per
 call (the same arithmetic as numpy's: the same states bit for bit), and the same covariance
@@ -30,13 +34,14 @@ from __future__ import annotations
 import math
 import threading
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import casadi as ca
 import numpy as np
 
 from oipp_est import dynamics as dyn
 from oipp_est.baselines.newton import parabola_impact
+from oipp_est.drift import side_drift_offset
 from oipp_est.ekf import EKFConfig, process_noise
 from oipp_est.ekf_batch import run_filter_batch
 from oipp_est.forecast import FORECAST_LAG, FORECAST_START, forecast_starts, residuals_from_states
@@ -61,6 +66,10 @@ class PhysicsConfig:
     filter estimate early in a throw would make the quadratic law explode)."""
     max_lift: float = 2.0
     """The rolled-out lift vector's norm is clipped to this, 1/m (same reason)."""
+    side_drift: float = 0.0
+    """Side drift coefficient ``beta`` of :mod:`oipp_est.drift` (dimensionless, > 0 drifts left;
+    fitted by :func:`oipp_est.drift.fit_side_drift`): the impact point is moved sideways by
+    ``beta ||c|| ||v||^2 tau^2``. 0: the filter's model alone."""
 
 
 def clip_parameters(x: np.ndarray, config: PhysicsConfig) -> np.ndarray:
@@ -130,6 +139,8 @@ def rollout_to_plane(
             steps.append((todo, cur))
     if todo.size:
         points[todo], tti[todo] = parabola_impact(x[todo, :3], x[todo, 3:6], plane_height)
+    if config.side_drift:
+        points[:, :2] += side_drift_offset(x, tti, config.side_drift)
     return ImpactBatch(points, tti, cov)
 
 
@@ -321,16 +332,25 @@ def rollout_single(
         done += STATE_CHUNK
     if cross < 0:
         points, tti = parabola_impact(x[None, :3], x[None, 3:6], h)
-        return points[0], float(tti[0]), nan_cov
+        return _drifted(points[0], x, float(tti[0]), config), float(tti[0]), nan_cov
     path = np.concatenate(chunks)
     cur, nxt = path[cross - 1], path[cross]
     w = (cur[2] - h) / (cur[2] - nxt[2])
     point = cur[:3] + w * (nxt[:3] - cur[:3])
     point[2] = h
     tti = float((cross - 1 + w) * config.step)
+    point = _drifted(point, x, tti, config)
     if P is None:
         return point, tti, None
     return point, tti, impact_covariance(roll, path[: cross + 1], P)
+
+
+def _drifted(point: np.ndarray, x: np.ndarray, tti: float, config: PhysicsConfig) -> np.ndarray:
+    """``point`` (3,) moved by the side drift of the clipped state ``x`` (10,) and time ``tti`` s
+    (the arithmetic of :func:`rollout_to_plane`'s)."""
+    if config.side_drift:
+        point[:2] += side_drift_offset(x[None], np.array([tti]), config.side_drift)[0]
+    return point
 
 
 def impact_covariance(roll: _SingleRollout, path: np.ndarray, P: np.ndarray) -> np.ndarray:
@@ -379,6 +399,10 @@ def _checked(queries: Sequence[Query]) -> list[Query]:
     return queries
 
 
+DRIFT_NAME = "ekf-drift"
+"""Registered name of EKF-physics with a fitted side drift (:meth:`PhysicsPredictor.with_side_drift`)."""
+
+
 class PhysicsPredictor:
     """EKF-physics predictor (see the module docstring).
 
@@ -386,12 +410,26 @@ class PhysicsPredictor:
     ----------
     config : PhysicsConfig, optional
         Filter and rollout settings.
+    name : str
+        Its name in tables (``"ekf-drift"`` with a side drift fitted on training throws).
     """
 
-    name = "ekf-physics"
-
-    def __init__(self, config: PhysicsConfig | None = None) -> None:
+    def __init__(self, config: PhysicsConfig | None = None, name: str = "ekf-physics") -> None:
         self.config = config or PhysicsConfig()
+        self.name = name
+
+    @classmethod
+    def with_side_drift(cls, train, config: PhysicsConfig | None = None) -> PhysicsPredictor:
+        """EKF-drift: this predictor with the side drift (:mod:`oipp_est.drift`) fitted on the
+        training throws ``train`` (a Dataset of the seen objects) under ``config``'s filter and
+        clipping; its fit is kept as ``drift_fit``."""
+        from oipp_est.drift import fit_side_drift
+
+        config = config or PhysicsConfig()
+        fit = fit_side_drift(train, config.ekf, clip=lambda x: clip_parameters(x, config))
+        predictor = cls(replace(config, side_drift=fit.beta), name=DRIFT_NAME)
+        predictor.drift_fit = fit
+        return predictor
 
     def filtered_states(self, queries: Sequence[Query]) -> tuple[np.ndarray, np.ndarray]:
         """Augmented posterior (B, 10) and covariance (B, 10, 10) at each query's last sample.

@@ -59,7 +59,7 @@ def test_evaluate_equal_predictors_marks_nothing(rng):
 
 
 def test_registry_names_and_errors():
-    assert set(CLASSICAL_PREDICTORS) == {"newton", "svr", "ekf-physics"}
+    assert set(CLASSICAL_PREDICTORS) == {"newton", "svr", "ekf-physics", "ekf-drift"}
     with pytest.raises(UnknownPredictorError, match="newton"):
         make_predictor("kalman-magic")
     with pytest.raises(ValueError, match="training throws"):

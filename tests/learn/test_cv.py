@@ -164,8 +164,17 @@ def test_fold_checkpoint_is_reused_and_another_split_refused(flights, tmp_path):
     del payload["train_config"]["fusion_late"]  # a checkpoint written before that field existed
     torch.save(payload, tmp_path / "older.pt")
     assert check_checkpoint(tmp_path / "older.pt", split, TINY, 0, model="dpe")
-    with pytest.raises(FoldMismatchError, match="fusion_late"):
-        check_checkpoint(tmp_path / "older.pt", split, TrainConfig(**{**TINY.__dict__, "fusion_late": "residual"}))
+    # a network does not read the fusion's fields; a fusion does
+    other_late = TrainConfig(**{**TINY.__dict__, "fusion_late": "residual", "fusion_groups": 2})
+    assert check_checkpoint(tmp_path / "older.pt", split, other_late, 0, model="dpe")
+    payload["model"] = "oipp-fusion"  # a fusion written before the late member was a field: EKF-physics
+    torch.save(payload, tmp_path / "fusion.pt")
+    physics_late = TrainConfig(**{**TINY.__dict__, "fusion_late": "ekf-physics"})
+    assert check_checkpoint(tmp_path / "fusion.pt", split, physics_late, 0, model="oipp-fusion")
+    with pytest.raises(FoldMismatchError, match=r"\['fusion_late'\]"):
+        check_checkpoint(tmp_path / "fusion.pt", split, TINY, 0, model="oipp-fusion")
+    with pytest.raises(FoldMismatchError, match=r"\['fusion_groups', 'fusion_late'\]"):
+        check_checkpoint(tmp_path / "fusion.pt", split, other_late, 0, model="oipp-fusion")
 
 
 def test_an_interrupted_fold_run_is_continued(flights, tmp_path):

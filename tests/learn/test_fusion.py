@@ -238,3 +238,39 @@ def test_a_learned_late_member_is_trained_and_stored(flights, tmp_path):
     for i in range(61):
         online.update(obs.t[i], obs.p[i], ekf.step(obs.t[i], obs.p[i]))
     np.testing.assert_allclose(online.predict(0.63).point, pred.predict_many(queries, 0.63).points[2], atol=1e-4)
+
+
+def test_a_drifting_late_member_is_fitted_without_each_held_out_group(flights, tmp_path, monkeypatch):
+    import torch
+
+    import oipp_est.drift as drift
+    from oipp_est.baselines.physics import PhysicsConfig, PhysicsPredictor
+
+    split = make_split(flights, ("ball", "box", "leaf"), (), seed=0)
+    cfg = replace(TINY, fusion_late="ekf-drift")
+    data = prepare_data(flights, split, cfg, seed=0, observe=lambda trs: observe_many(trs, EKFConfig()))
+    read, fit = [], drift.fit_side_drift  # the objects each side-drift fit read
+    monkeypatch.setattr(drift, "fit_side_drift", lambda trajs, *a, **kw: read.append(
+        {tr.object_name for tr in trajs}) or fit(trajs, *a, **kw))
+    summary = train_model(data, FUSION_NAME, cfg, tmp_path / "f.pt", seed=0, progress=False)
+    assert summary["late"] == "ekf-drift" and len(read) == len(summary["inner"]) + 1
+    for group, objects in zip(summary["inner"], read, strict=False):
+        assert set(group["held_out"]).isdisjoint(objects) and np.isfinite(group["side_drift"])
+    assert read[-1] == {"ball", "box", "leaf"} and summary["side_drift"] != 0.0
+    payload = read_checkpoint(tmp_path / "f.pt")
+    assert payload["fusion_side_drift"] == summary["side_drift"]
+    pred = load_predictor(str(tmp_path / "f.pt"))
+    assert pred.physics.name == "ekf-drift" and pred.physics.config.side_drift == summary["side_drift"]
+    obs = observe_many([flights[0]], EKFConfig())[0]
+    queries = [(obs, end) for end in (20, 40, 60)]
+    alone = PhysicsPredictor(PhysicsConfig(ekf=EKFConfig(), side_drift=summary["side_drift"]))
+    np.testing.assert_array_equal(pred.members(queries, 0.63)[1].points, alone.predict_many(queries, 0.63).points)
+    online, ekf = pred.online(), OnlineEKF(pred.filter_config)
+    for i in range(61):
+        online.update(obs.t[i], obs.p[i], ekf.step(obs.t[i], obs.p[i]))
+    np.testing.assert_allclose(online.predict(0.63).point, pred.predict_many(queries, 0.63).points[2], atol=1e-4)
+    raw = torch.load(tmp_path / "f.pt", weights_only=True)
+    raw["fusion_side_drift"] = "left"
+    torch.save(raw, tmp_path / "bad.pt")
+    with pytest.raises(CheckpointError, match="fusion_side_drift must be a finite number"):
+        load_predictor(str(tmp_path / "bad.pt"))

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from dataclasses import asdict
-
 import numpy as np
 import pytest
 
@@ -11,6 +9,7 @@ from oipp_est.impact import trajectory_impact
 from oipp_learn.checkpoint import read_checkpoint
 from oipp_learn.models import MODEL_SPECS
 from oipp_learn.predictor import load_predictor, shipped_checkpoint
+from oipp_learn.train import fields_read_by, stored_config
 from tests.synth import drag_flight, truth_observation
 
 MAX_BYTES = 2 * 1024 * 1024
@@ -41,8 +40,10 @@ def test_shipped_checkpoints_are_the_documented_training_runs(name, default_sim_
     split, cfg = default_sim_split
     payload = read_checkpoint(shipped_checkpoint(name))
     assert payload["split"] == split
-    # fields added to the config after a checkpoint was trained read as their defaults
-    assert asdict(type(cfg)()) | payload["train_config"] == asdict(cfg)
+    # fields added to the config after a checkpoint was trained read as their defaults then; a
+    # network does not read the fusion's own fields
+    stored = fields_read_by(stored_config(payload["train_config"]), payload["model"])
+    assert stored == cfg.read_by(payload["model"])
 
 
 @pytest.mark.parametrize("name", SHIPPED)
