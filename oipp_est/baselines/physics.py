@@ -41,7 +41,7 @@ import numpy as np
 
 from oipp_est import dynamics as dyn
 from oipp_est.baselines.newton import parabola_impact
-from oipp_est.drift import side_drift_offset
+from oipp_est.drift import fit_side_drift, side_drift_offset
 from oipp_est.ekf import EKFConfig, process_noise
 from oipp_est.ekf_batch import run_filter_batch
 from oipp_est.forecast import FORECAST_LAG, FORECAST_START, forecast_starts, residuals_from_states
@@ -423,8 +423,6 @@ class PhysicsPredictor:
         """EKF-drift: this predictor with the side drift (:mod:`oipp_est.drift`) fitted on the
         training throws ``train`` (a Dataset of the seen objects) under ``config``'s filter and
         clipping; its fit is kept as ``drift_fit``."""
-        from oipp_est.drift import fit_side_drift
-
         config = config or PhysicsConfig()
         fit = fit_side_drift(train, config.ekf, clip=lambda x: clip_parameters(x, config))
         predictor = cls(replace(config, side_drift=fit.beta), name=DRIFT_NAME)

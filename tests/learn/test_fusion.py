@@ -240,23 +240,23 @@ def test_a_learned_late_member_is_trained_and_stored(flights, tmp_path):
     np.testing.assert_allclose(online.predict(0.63).point, pred.predict_many(queries, 0.63).points[2], atol=1e-4)
 
 
-def test_a_drifting_late_member_is_fitted_without_each_held_out_group(flights, tmp_path, monkeypatch):
+def test_a_drifting_late_member_is_fitted_without_each_held_out_group(flights, tmp_path):
     import torch
 
-    import oipp_est.drift as drift
     from oipp_est.baselines.physics import PhysicsConfig, PhysicsPredictor
+    from oipp_est.data.split import subset
+
+    def drift_of(split_) -> float:  # the side drift fitted on a split's seen training throws
+        return PhysicsPredictor.with_side_drift(subset(flights, split_, "train", "seen"),
+                                                PhysicsConfig(ekf=EKFConfig())).config.side_drift
 
     split = make_split(flights, ("ball", "box", "leaf"), (), seed=0)
     cfg = replace(TINY, fusion_late="ekf-drift")
     data = prepare_data(flights, split, cfg, seed=0, observe=lambda trs: observe_many(trs, EKFConfig()))
-    read, fit = [], drift.fit_side_drift  # the objects each side-drift fit read
-    monkeypatch.setattr(drift, "fit_side_drift", lambda trajs, *a, **kw: read.append(
-        {tr.object_name for tr in trajs}) or fit(trajs, *a, **kw))
     summary = train_model(data, FUSION_NAME, cfg, tmp_path / "f.pt", seed=0, progress=False)
-    assert summary["late"] == "ekf-drift" and len(read) == len(summary["inner"]) + 1
-    for group, objects in zip(summary["inner"], read, strict=False):
-        assert set(group["held_out"]).isdisjoint(objects) and np.isfinite(group["side_drift"])
-    assert read[-1] == {"ball", "box", "leaf"} and summary["side_drift"] != 0.0
+    assert summary["late"] == "ekf-drift" and summary["side_drift"] == drift_of(split) != 0.0
+    for group in summary["inner"]:  # each inner answer's drift was fitted without its held-out objects
+        assert group["side_drift"] == drift_of(inner_split(split, group["held_out"])) != summary["side_drift"]
     payload = read_checkpoint(tmp_path / "f.pt")
     assert payload["fusion_side_drift"] == summary["side_drift"]
     pred = load_predictor(str(tmp_path / "f.pt"))
