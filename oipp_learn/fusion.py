@@ -1,4 +1,7 @@
-"""OIPP-fusion: a learned early predictor and the EKF-physics rollout, blended by time to impact.
+"""OIPP-fusion: a learned early predictor and the physics rollout, blended by time to impact.
+
+The late member is EKF-physics or EKF-drift (the rollout with a fitted side drift,
+:mod:`oipp_est.drift`; the training config's default) or a network (``fusion_late``).
 
 Neither kind of predictor is best at every horizon on objects it has not seen: a DPE-type
 network is the best early (it has learned how thrown objects of many kinds drift), the
