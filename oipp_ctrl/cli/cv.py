@@ -420,6 +420,16 @@ def _fold_model(name: str, kind: str, fold: int, split, qs, plane: float, ds, cf
     return predictor, predict_queries(predictor, qs, plane), info, time.perf_counter() - t0
 
 
+def _side_drift(predictor) -> float | None:
+    """The side drift (:mod:`oipp_est.drift`) a fold's predictor rolls out with: EKF-drift's own or
+    its late member's (the fusion); None where it has none."""
+    for part in (predictor, getattr(predictor, "physics", None)):
+        drift = getattr(getattr(part, "config", None), "side_drift", None)
+        if isinstance(drift, float) and drift:
+            return drift
+    return None
+
+
 def run(args: argparse.Namespace) -> int:
     """Execute ``oipp cv`` (its tasks on the executor of ``--jobs`` / ``--ray``)."""
     from oipp_learn.kernels import request_portable
@@ -565,6 +575,8 @@ def _run(args: argparse.Namespace, executor) -> int:
                     "checkpoint": info["path"], "reused": info["reused"],
                     **({k: info["summary"][k] for k in ("epochs", "stop_reason", "best_val_ie", "minutes", "kernels")
                         if k in info["summary"]} if info["summary"] else {})}
+            if (drift := _side_drift(built[name])) is not None:
+                training.setdefault(name, {}).setdefault(str(f), {})["side_drift"] = drift
             q = len(qs.queries)
             preds[name]["points"].append(np.asarray(batch.points, dtype=float).reshape(q, 3))
             preds[name]["tti"].append(np.asarray(batch.time_to_impact, dtype=float).reshape(q))

@@ -256,6 +256,28 @@ def test_cv_json_layout(cv_run):
     assert "| ekf-physics |" in (root / "cv.md").read_text() and "Time to impact" in (root / "cv.md").read_text()
 
 
+def test_cv_records_each_folds_fitted_side_drift(cv_run):
+    from oipp_ctrl import registry
+    from oipp_est.data.formats import ekf_config
+    from oipp_est.data.loaders import load
+    from oipp_est.data.split import augment, subset
+    from oipp_learn.cv import fold_split, make_folds
+
+    root, run, _ = cv_run
+    res = run("--predictors", "ekf-drift", name="drift.json")
+    ds = load(str(root / "data"), "oipp", plane_height=0.63).dataset
+    folds = make_folds(ds.objects, 3, 0)
+    drifts = res["predictors"]["ekf-drift"]["training"]
+    assert set(drifts) == {"0", "1", "2"}
+    for f, unseen in enumerate(folds):  # fitted on the fold's seen training throws only
+        split = fold_split(ds, unseen, 0)
+        train = augment(subset(ds, split, "train", "seen"), rng=0)
+        ekf = ekf_config("oipp", res["config"]["ekf_preset"])
+        expected = registry.make_predictor("ekf-drift", train=train, ekf=ekf).config.side_drift
+        assert drifts[str(f)]["side_drift"] == expected
+    assert len({d["side_drift"] for d in drifts.values()}) == 3
+
+
 def test_cv_coverage_is_cross_fitted(cv_run):
     root, _, res = cv_run
     z = np.load(root / "cv.queries.npz")
