@@ -25,7 +25,7 @@ the filter's rollout unchanged (:class:`oipp_est.baselines.physics.PhysicsConfig
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -93,8 +93,8 @@ class SideDriftFit:
 
 
 def forecast_deviations(trajectories: Iterable[Trajectory], ekf: EKFConfig | None = None,
-                        clip=None, horizons=DRIFT_HORIZONS, stride: int = DRIFT_STRIDE,
-                        start: int = DRIFT_START) -> tuple[np.ndarray, np.ndarray]:
+                        clip: Callable[[np.ndarray], np.ndarray] | None = None, horizons=DRIFT_HORIZONS,
+                        stride: int = DRIFT_STRIDE, start: int = DRIFT_START) -> tuple[np.ndarray, np.ndarray]:
     """The fit's data: ``(feature (F,) m, sideways deviation (F,) m)`` of every forecast.
 
     Every throw (rigid copies, ``copy_id > 0``, skipped: they add nothing sideways) is filtered
@@ -147,7 +147,8 @@ def forecast_deviations(trajectories: Iterable[Trajectory], ekf: EKFConfig | Non
     return np.concatenate(feats), np.concatenate(devs)
 
 
-def fit_side_drift(trajectories: Iterable[Trajectory], ekf: EKFConfig | None = None, clip=None,
+def fit_side_drift(trajectories: Iterable[Trajectory], ekf: EKFConfig | None = None,
+                   clip: Callable[[np.ndarray], np.ndarray] | None = None,
                    horizons=DRIFT_HORIZONS, stride: int = DRIFT_STRIDE, start: int = DRIFT_START) -> SideDriftFit:
     """The least-squares ``beta`` of the forecasts of :func:`forecast_deviations`
     (``beta = sum f d / sum f^2``); ValueError where no forecast has a non-zero feature."""
