@@ -6,7 +6,14 @@ import numpy as np
 import pytest
 
 from oipp_ctrl import registry
-from oipp_est.baselines.physics import DRIFT_NAME, PhysicsConfig, PhysicsPredictor, rollout_single, rollout_to_plane
+from oipp_est.baselines.physics import (
+    DRIFT_NAME,
+    PhysicsConfig,
+    PhysicsPredictor,
+    clip_parameters,
+    rollout_single,
+    rollout_to_plane,
+)
 from oipp_est.drift import drift_feature, fit_side_drift, forecast_deviations, side_drift_offset
 from oipp_est.ekf import EKFConfig, observe_many
 from oipp_est.impact import trajectory_impact
@@ -125,4 +132,5 @@ def test_ekf_drift_is_built_by_name_from_training_throws():
         registry.make_predictor("ekf-drift")
     pred = registry.make_predictor("ekf-drift", train=ds, ekf=EKFConfig())
     assert pred.name == "ekf-drift" and registry.needs_training("ekf-drift") and not registry.needs_training("newton")
-    assert pred.config.side_drift == fit_side_drift(ds, EKFConfig()).beta == pred.drift_fit.beta
+    clipped = fit_side_drift(ds, EKFConfig(), clip=lambda x: clip_parameters(x, PhysicsConfig(ekf=EKFConfig())))
+    assert pred.config.side_drift == clipped.beta == pred.drift_fit.beta
