@@ -33,6 +33,7 @@ import numpy as np
 from oipp_est import dynamics as dyn
 from oipp_est.ekf import EKFConfig
 from oipp_est.ekf_batch import run_filter_batch
+from oipp_est.forecast import forecast_positions
 from oipp_est.types import Trajectory
 
 DRIFT_HORIZONS = (12, 24, 36, 48, 60, 72)
@@ -132,18 +133,15 @@ def forecast_deviations(trajectories: Iterable[Trajectory], ekf: EKFConfig | Non
         x = clip(x)
     t, z = np.array(stamps), np.array(pos)
     normal = _left_normal(x[:, dyn.VEL])
+    forecast = forecast_positions(x, t)  # forecast[:, j - 1]: at sample start + j (NaN past the throw)
     feats, devs = [], []
-    cur = x.copy()
-    with np.errstate(invalid="ignore", over="ignore"):
-        for j in range(1, top + 1):
-            step = np.nan_to_num(t[:, j] - t[:, j - 1], nan=0.0)
-            cur = dyn.rk4_step(cur, step)
-            if j in horizons:
-                dev = np.sum((z[:, j, :2] - cur[:, :2]) * normal, axis=1)
-                f = drift_feature(x, t[:, j] - t[:, 0])
-                ok = np.isfinite(dev) & np.isfinite(f)
-                feats.append(f[ok])
-                devs.append(dev[ok])
+    with np.errstate(invalid="ignore"):
+        for h in sorted(set(horizons)):
+            dev = np.sum((z[:, h, :2] - forecast[:, h - 1, :2]) * normal, axis=1)
+            f = drift_feature(x, t[:, h] - t[:, 0])
+            ok = np.isfinite(dev) & np.isfinite(f)
+            feats.append(f[ok])
+            devs.append(dev[ok])
     return np.concatenate(feats), np.concatenate(devs)
 
 

@@ -44,6 +44,20 @@ FORECAST_START = 0
 a ball falls from 0.5 m at start 0 to 6 cm at start 3 and 2-3 cm from start 13-15 on)."""
 
 
+def forecast_positions(x0: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Positions (B, L, 3) m of augmented states ``x0`` (B, 10) rolled forward with the model and no
+    measurement over the stamps ``t`` (B, L + 1) s (one RK4 step per gap; a NaN stamp makes its row
+    NaN from there on)."""
+    x = np.asarray(x0, dtype=float).copy()
+    t = np.asarray(t, dtype=float)
+    out = np.full((x.shape[0], t.shape[1] - 1, 3), np.nan)
+    with np.errstate(invalid="ignore", over="ignore"):
+        for j in range(t.shape[1] - 1):
+            x = dyn.rk4_step(x, t[:, j + 1] - t[:, j])
+            out[:, j] = x[:, dyn.POS]
+    return out
+
+
 def forecast_residuals(x0: np.ndarray, t: np.ndarray, z: np.ndarray) -> np.ndarray:
     """Forecast residuals of a batch, m.
 
@@ -62,17 +76,14 @@ def forecast_residuals(x0: np.ndarray, t: np.ndarray, z: np.ndarray) -> np.ndarr
         RMS distance between the forecast and the measured positions; NaN where no
         measurement or the start state is non-finite.
     """
-    x = np.asarray(x0, dtype=float).copy()
+    x = np.asarray(x0, dtype=float)
     t = np.asarray(t, dtype=float)
     z = np.asarray(z, dtype=float)
     if x.ndim != 2 or x.shape[1] != dyn.AUG_DIM or t.shape != (x.shape[0], z.shape[1] + 1) or z.shape[2:] != (3,):
         raise ValueError(f"forecast_residuals: shapes x0 {x.shape}, t {t.shape}, z {z.shape} do not match "
                          "(B, 10), (B, L + 1), (B, L, 3)")
-    sq = np.full(z.shape[:2], np.nan)
     with np.errstate(invalid="ignore", over="ignore"):
-        for j in range(z.shape[1]):
-            x = dyn.rk4_step(x, t[:, j + 1] - t[:, j])
-            sq[:, j] = np.sum((x[:, dyn.POS] - z[:, j]) ** 2, axis=1)
+        sq = np.sum((forecast_positions(x, t) - z) ** 2, axis=2)
     seen = np.isfinite(sq)
     n = seen.sum(axis=1)
     total = np.where(seen, sq, 0.0).sum(axis=1)
