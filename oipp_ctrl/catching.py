@@ -37,8 +37,9 @@ import numpy as np
 
 from oipp_ctrl.interface import ControlInput, Controller
 from oipp_ctrl.robot import Robot, RobotConfig, reachable
-from oipp_est.adaptation import AdaptationPrior, track_frame
+from oipp_est.adaptation import AdaptationPrior
 from oipp_est.data.formats import PAPER_PLANE_HEIGHT
+from oipp_est.drift import track_frame
 from oipp_est.impact import trajectory_impact
 from oipp_est.types import DT, Observation, Predictor, Trajectory
 

@@ -24,7 +24,7 @@ _NAMES = {
     "ErrorModel": "calibration", "fit_error_model": "calibration", "coverage": "calibration",
     "CalibratedPredictor": "calibration", "gaussian_nll": "calibration", "physics_leads": "calibration",
     "AdaptationPrior": "adaptation", "ObjectMemory": "adaptation", "fit_adaptation_prior": "adaptation",
-    "track_frame": "adaptation", "track_errors": "adaptation",
+    "track_frame": "drift", "track_errors": "adaptation",
     "query_residuals": "forecast", "ForecastResidualOnline": "forecast",
     "EvalConfig": "evaluation", "evaluate": "evaluation", "build_queries": "evaluation",
     "trajectory_impact": "impact",

@@ -70,23 +70,6 @@ _JITTER = 1e-10
 """Added to the diagonal of every fitted matrix, so that each is invertible."""
 
 
-def track_frame(velocity: np.ndarray) -> np.ndarray:
-    """Unit along-track and left cross-track directions ``(Q, 2, 2)`` (columns) of horizontal velocities.
-
-    Parameters
-    ----------
-    velocity : (Q, 2) or (Q, 3) float
-        Velocities at the queries, m/s (only x, y are read). A zero or NaN horizontal velocity
-        gets the world x axis as its along-track direction.
-    """
-    v = np.asarray(velocity, dtype=float)[:, :2]
-    speed = np.linalg.norm(v, axis=1, keepdims=True)
-    ok = np.isfinite(speed) & (speed > 0)
-    u = np.where(ok, v / np.where(ok, speed, 1.0), np.array([1.0, 0.0]))
-    left = np.stack([-u[:, 1], u[:, 0]], axis=1)
-    return np.stack([u, left], axis=2)
-
-
 def track_errors(points, tti, truth, truth_tti, frame: np.ndarray) -> np.ndarray:
     """Errors ``(Q, 3)`` = [along, cross, time]: ``truth - point`` in each query's frame and ``truth_tti - tti``.
 
@@ -97,7 +80,7 @@ def track_errors(points, tti, truth, truth_tti, frame: np.ndarray) -> np.ndarray
     tti, truth_tti : (Q,) float
         Predicted and true times to impact, s.
     frame : (Q, 2, 2) float
-        :func:`track_frame` of the queries.
+        :func:`oipp_est.drift.track_frame` of the queries.
     """
     d = np.asarray(truth, dtype=float)[:, :2] - np.asarray(points, dtype=float)[:, :2]
     xy = np.einsum("qij,qi->qj", frame, d)
@@ -186,7 +169,7 @@ class AdaptationPrior:
         tti : (Q,) float
             Its times to impact, s: the lead of each query.
         frame : (Q, 2, 2) float
-            :func:`track_frame` of the queries.
+            :func:`oipp_est.drift.track_frame` of the queries.
         mean, cov : (B, 3) and (B, 3, 3), or (Q, B, 3) and (Q, B, 3, 3) float
             The posterior (:meth:`posterior`), one for all queries or one per query (:func:`replay`).
 

@@ -21,6 +21,9 @@ states along each throw, the filter's model is forecast over the next samples an
 measured positions' sideways deviation is regressed on the same feature, with the forecast's
 horizon as ``tau``. That fit reads no plane, so it serves any plane height. ``beta = 0`` is
 the filter's rollout unchanged (:class:`oipp_est.baselines.physics.PhysicsConfig`).
+
+:func:`track_frame` is the query's frame both the drift and the few-shot adaptation
+(:mod:`oipp_est.adaptation`) read errors in: along the horizontal velocity and to its left.
 """
 
 from __future__ import annotations
@@ -48,13 +51,27 @@ DRIFT_START = 20
 its prior's velocity spread)."""
 
 
+def track_frame(velocity: np.ndarray) -> np.ndarray:
+    """Unit along-track and left cross-track directions ``(Q, 2, 2)`` (columns) of horizontal velocities.
+
+    Parameters
+    ----------
+    velocity : (Q, 2) or (Q, 3) float
+        Velocities at the queries, m/s (only x, y are read). A zero or NaN horizontal velocity
+        gets the world x axis as its along-track direction.
+    """
+    v = np.asarray(velocity, dtype=float)[:, :2]
+    speed = np.linalg.norm(v, axis=1, keepdims=True)
+    ok = np.isfinite(speed) & (speed > 0)
+    u = np.where(ok, v / np.where(ok, speed, 1.0), np.array([1.0, 0.0]))
+    left = np.stack([-u[:, 1], u[:, 0]], axis=1)
+    return np.stack([u, left], axis=2)
+
+
 def _left_normal(v: np.ndarray) -> np.ndarray:
-    """Unit horizontal normal to the left of velocities ``v (B, 3)``, (B, 2); 0 where ``v_xy = 0``."""
-    vh = v[:, :2]
-    norm = np.linalg.norm(vh, axis=1, keepdims=True)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        u = np.where(norm > 0, vh / np.where(norm > 0, norm, 1.0), 0.0)
-    return np.stack([-u[:, 1], u[:, 0]], axis=1)
+    """The left axis (B, 2) of :func:`track_frame` of velocities ``v (B, 3)``; 0 where ``v_xy`` is
+    zero or not finite (no heading: no sideways offset)."""
+    return track_frame(v)[:, :, 1] * (np.linalg.norm(v[:, :2], axis=1) > 0)[:, None]
 
 
 def drift_feature(x: np.ndarray, tau: np.ndarray) -> np.ndarray:

@@ -31,8 +31,9 @@ from pathlib import Path
 
 import numpy as np
 
-from oipp_est.adaptation import AdaptationPrior, fit_adaptation_prior, replay, track_errors, track_frame
+from oipp_est.adaptation import AdaptationPrior, fit_adaptation_prior, replay, track_errors
 from oipp_est.calibration import TTI_EDGES, ErrorModel, fit_error_model
+from oipp_est.drift import track_frame
 from oipp_est.evaluation import K_BANDS
 from oipp_est.types import Dataset, Split
 

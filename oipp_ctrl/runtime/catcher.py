@@ -67,8 +67,9 @@ import numpy as np
 
 from oipp_ctrl.interface import ControlInput, Controller
 from oipp_ctrl.robot import Robot, RobotConfig, next_velocity, saturate_norm
-from oipp_est.adaptation import ObjectMemory, track_errors, track_frame
+from oipp_est.adaptation import ObjectMemory, track_errors
 from oipp_est.data.formats import PAPER_PLANE_HEIGHT
+from oipp_est.drift import track_frame
 from oipp_est.ekf import EKFConfig
 from oipp_est.ekf_online import OnlineEKF, Posterior
 from oipp_est.online import OnlinePredictor, online_form

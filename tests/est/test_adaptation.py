@@ -13,9 +13,9 @@ from oipp_est.adaptation import (
     fit_adaptation_prior,
     replay,
     track_errors,
-    track_frame,
 )
 from oipp_est.calibration import inside_ellipse, inside_interval
+from oipp_est.drift import track_frame
 
 EDGES = (0.0, 0.2, 0.5, float("inf"))
 
