@@ -324,7 +324,7 @@ def handover_names(names: Sequence[str], handovers: Sequence[float]) -> dict[str
 
 def training_throws(ds: Dataset, split: Split, seed: int) -> tuple[Dataset, Dataset]:
     """The training (augmented with ``seed``) and validation throws of the seen objects that the
-    predictors built here are fitted on (the SVR, EKF-drift's side drift)."""
+    fitted predictors (SVR, EKF-drift: ``registry.needs_training``) are fitted on, in every command."""
     from oipp_est.data.split import augment, subset
 
     return augment(subset(ds, split, "train", "seen"), rng=seed), subset(ds, split, "val", "seen")

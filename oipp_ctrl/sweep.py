@@ -424,12 +424,12 @@ def run_sweep(sweep: Sweep, executor, progress: bool = True) -> dict:
         radius or k, and counts), ``best`` (its index, params and score), ``throws``,
         ``objects``, ``timing``; the caller adds ``config``.
     """
+    from oipp_ctrl.catch_table import training_throws
     from oipp_ctrl.parallel import Pipeline
     from oipp_ctrl.protocol import catch_config, robot_config
     from oipp_ctrl.registry import needs_training
     from oipp_est.data.formats import plane_height
     from oipp_est.data.loaders import load
-    from oipp_est.data.split import augment, subset
     from oipp_est.evaluation import EvalConfig
 
     t0 = time.perf_counter()
@@ -445,7 +445,7 @@ def run_sweep(sweep: Sweep, executor, progress: bool = True) -> dict:
         raise DataError(f"{sweep.file}: no throw of split {s.split!r} reaches the plane after {history} samples")
     train = val = None
     if needs_training(s.predictor):
-        train, val = augment(subset(ds, split, "train", "seen"), rng=s.seed), subset(ds, split, "val", "seen")
+        train, val = training_throws(ds, split, s.seed)
     ex = executor
     kwargs = ex.put({"train": train, "val": val, "checkpoints": dict(s.checkpoints), "seed": s.seed})
     trajs_ref = ex.put(trajs)

@@ -96,11 +96,11 @@ def load_data(args, plane: float):
 def seen_training(args):
     """Training and validation throws of the seen objects (what SVR and EKF-drift are fitted on), as
     ``oipp catch`` takes them."""
-    from oipp_est.data.split import augment, make_split, subset
+    from oipp_ctrl.catch_table import training_throws
+    from oipp_est.data.split import make_split
 
     ds = load_data(args, plane_height(args.format, args.plane_height))
-    split = make_split(ds, None, None, seed=args.seed)
-    return augment(subset(ds, split, "train", "seen"), rng=args.seed), subset(ds, split, "val", "seen")
+    return training_throws(ds, make_split(ds, None, None, seed=args.seed), args.seed)
 
 
 def catcher_protocol(args) -> dict:

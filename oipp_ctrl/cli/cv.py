@@ -399,7 +399,7 @@ def _fold_model(name: str, kind: str, fold: int, split, qs, plane: float, ds, cf
     throws (SVR, EKF-drift); else built by name. Returns ``(predictor, batch, training info or None, seconds)``.
     """
     from oipp_ctrl import registry
-    from oipp_est.data.split import augment, subset
+    from oipp_ctrl.catch_table import training_throws
     from oipp_est.evaluation import predict_queries
     from oipp_learn import cv
 
@@ -413,8 +413,8 @@ def _fold_model(name: str, kind: str, fold: int, split, qs, plane: float, ds, cf
                                        expect_model=expect_model, filter_config=data.filter_config)
         predictor = registry.make_predictor(name, checkpoints={name: str(path)})
     elif kind == "fitted":
-        predictor = registry.make_predictor(name, train=augment(subset(ds, split, "train", "seen"), rng=seed),
-                                            val=subset(ds, split, "val", "seen"), seed=seed, ekf=ekf)
+        train, val = training_throws(ds, split, seed)
+        predictor = registry.make_predictor(name, train=train, val=val, seed=seed, ekf=ekf)
     else:
         predictor = registry.make_predictor(name, seed=seed, ekf=ekf)
     return predictor, predict_queries(predictor, qs, plane), info, time.perf_counter() - t0

@@ -67,9 +67,9 @@ def register(subparsers) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Execute ``oipp evaluate``."""
-    from oipp_ctrl.catch_table import build_predictor
+    from oipp_ctrl.catch_table import build_predictor, training_throws
     from oipp_ctrl.registry import needs_training
-    from oipp_est.data.split import augment, describe_split, make_split, subset
+    from oipp_est.data.split import describe_split, make_split, subset
     from oipp_est.evaluation import DEFAULT_KS, EvalConfig, coverage_table, evaluate, plot, table, validation_queries
 
     start = time.perf_counter()
@@ -83,8 +83,7 @@ def run(args: argparse.Namespace) -> int:
     checkpoints = parse_checkpoints(args.checkpoint)
     train = val = None
     if any(needs_training(n) for n in chosen):
-        train = augment(subset(ds, split, "train", "seen"), rng=args.seed)
-        val = subset(ds, split, "val", "seen")
+        train, val = training_throws(ds, split, args.seed)
     preset = args.ekf_preset or format_profile(args.format).ekf_preset
     ekf = ekf_config(args.format, preset)
     groups = {"seen": list(subset(ds, split, "test", "seen")), "unseen": list(subset(ds, split, "test", "unseen"))}
