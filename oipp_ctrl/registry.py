@@ -114,6 +114,8 @@ def make_predictor(
     """
     checkpoints = checkpoints or {}
     if name in PREDICTORS and name not in checkpoints:
+        if needs_training(name) and (train is None or not len(train)):
+            raise ValueError(f"predictor {name!r} needs training throws (train=...)")
         return PREDICTORS[name](train=train, val=val, seed=seed, ekf=ekf or EKFConfig())
     if name not in LEARNED_PREDICTORS and name not in checkpoints and not Path(name).is_file():
         known = ", ".join(predictor_names())
@@ -159,16 +161,12 @@ def _physics(*, train, val, seed, ekf):
 def _drift(*, train, val, seed, ekf):
     from oipp_est.baselines.physics import PhysicsConfig, PhysicsPredictor
 
-    if train is None or not len(train):
-        raise ValueError("predictor 'ekf-drift' needs training throws (train=...)")
     return PhysicsPredictor.with_side_drift(train, PhysicsConfig(ekf=ekf))
 
 
 def _svr(*, train, val, seed, ekf):
     from oipp_est.baselines.svr import SVRConfig, SVRPredictor
 
-    if train is None or not len(train):
-        raise ValueError("predictor 'svr' needs training throws (train=...)")
     return SVRPredictor.fit(train, val, SVRConfig(seed=seed), ekf)
 
 
