@@ -16,7 +16,16 @@ the state is known well). The fusion answers every query with both and blends th
 the weight that minimises the mean error of the blend over the fitting queries (the mean IE
 that the project scores; ``e`` the members' errors), fitted per
 bin of the physics rollout's predicted time to impact ``tau`` (:data:`FUSION_EDGES`) and
-interpolated linearly between bin centres; the time to impact is blended the same way with its own weights. The
+interpolated linearly between bin centres. The time to impact is blended the same way with its own
+weights, which minimise the mean *within-object* error instead where the fitting queries are
+labelled with their objects (:func:`within_group`): each object's mean time error of each member is
+taken out first. The members' time errors are mostly per-object biases (the rollout is late for
+every glider, the network early or late by object), and a weight fitted to them pooled learns to
+cancel the biases of the fitting objects, which a new object does not share: on the real
+recordings' leave-objects-out folds the pooled time weights made the blend's time worse than the
+rollout's alone at 10-45 steps to impact (25.0 against 19.9 ms at k = 30), the within-object ones
+21.6 ms, and still better at k = 60 (50.7 against 52.8 ms). For the points both objectives give
+the same error there (within 2 mm at every k), and the pooled one is kept. The
 covariance of the blended point and the variance of the blended time are the
 :class:`~oipp_est.calibration.ErrorModel` of the blended residuals, evaluated at ``tau``; both
 are scaled per query by fitted powers of its forecast residual (:mod:`oipp_est.forecast`: how
@@ -78,6 +87,19 @@ def _borrowed(bins: np.ndarray, n_bins: int, b: int, min_count: int) -> np.ndarr
         lo, hi = max(lo - 1, 0), min(hi + 1, n_bins - 1)
         sel = (bins >= lo) & (bins <= hi)
     return sel
+
+
+def within_group(errors: np.ndarray, groups: np.ndarray | None) -> np.ndarray:
+    """``errors (Q,) or (Q, d)`` less each group's mean error (its rows' mean; ``groups (Q,)``
+    labels the rows, e.g. by object); a copy of them unchanged without labels."""
+    out = np.array(errors, dtype=float, copy=True)
+    if groups is None:
+        return out
+    groups = np.asarray(groups)
+    for g in np.unique(groups):
+        rows = groups == g
+        out[rows] -= out[rows].mean(axis=0)
+    return out
 
 
 def blend_weight(e_net: np.ndarray, e_phys: np.ndarray) -> float:
@@ -185,7 +207,8 @@ def fit_table(net: ImpactBatch, phys: ImpactBatch, truth: np.ndarray, truth_tti:
         error model then scales its covariance and time variance by them (fitted exponents,
         possibly 0).
     groups : (Q,) str, optional
-        The queries' objects: the error model is then matched out of object
+        The queries' objects: the time weights then minimise the within-object error
+        (:func:`within_group`, module docstring), and the error model is matched out of object
         (:func:`oipp_est.calibration.fit_error_model`).
     """
     truth = np.asarray(truth, dtype=float)[:, :2]
@@ -196,13 +219,16 @@ def fit_table(net: ImpactBatch, phys: ImpactBatch, truth: np.ndarray, truth_tti:
     e_n, e_p = net.points[ok, :2] - truth[ok], phys.points[ok, :2] - truth[ok]
     t_n, t_p = net.time_to_impact[ok] - truth_tti[ok], phys.time_to_impact[ok] - truth_tti[ok]
     tau = phys.time_to_impact[ok]
+    labels = None if groups is None else np.asarray(groups)[ok]
     edges = tuple(float(e) for e in edges)
     n_bins = len(edges) - 1
     bins = np.clip(np.searchsorted(edges, tau, side="right") - 1, 0, n_bins - 1)
     pw, tw = np.empty(n_bins), np.empty(n_bins)
     for b in range(n_bins):
         sel = _borrowed(bins, n_bins, b, min_count)
-        pw[b], tw[b] = blend_weight(e_n[sel], e_p[sel]), blend_weight(t_n[sel], t_p[sel])
+        rows = None if labels is None else labels[sel]
+        pw[b] = blend_weight(e_n[sel], e_p[sel])
+        tw[b] = blend_weight(within_group(t_n[sel], rows), within_group(t_p[sel], rows))
     table = FusionTable(edges, pw, tw, ErrorModel(edges, np.zeros((n_bins, 2, 2)), (0,) * n_bins),
                         tuple(int((bins == b).sum()) for b in range(n_bins)))
     w_pt, w_t = table.weights(tau)
@@ -210,7 +236,7 @@ def fit_table(net: ImpactBatch, phys: ImpactBatch, truth: np.ndarray, truth_tti:
     fused_tti = w_t * net.time_to_impact[ok] + (1 - w_t) * phys.time_to_impact[ok]
     error = fit_error_model(fused, tau, truth[ok], edges=edges, truth_tti=truth_tti[ok], predicted_tti=fused_tti,
                             residual=None if residual is None else np.asarray(residual, dtype=float)[ok],
-                            groups=None if groups is None else np.asarray(groups)[ok])
+                            groups=labels)
     return replace(table, error=error)
 
 

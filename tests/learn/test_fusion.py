@@ -131,6 +131,37 @@ def test_the_blended_time_gets_a_variance_that_covers_its_level():
     assert fused[0].tti_var == fused.tti_var[0]
 
 
+def test_the_time_weights_ignore_biases_that_cancel_only_among_the_fitting_objects():
+    """Two objects on which the members' time biases are opposite (+-40 ms, the network's
+    mirrored): pooled, a weight near 1/2 cancels them; within each object the network is only
+    noisier (sd 40 against 10 ms), so the weight fitted with the objects' labels stays small,
+    and on a new object whose biases do not cancel it beats the pooled one."""
+    from oipp_learn.fusion import within_group
+
+    rng = np.random.default_rng(4)
+    q = 4000
+    tau = rng.uniform(0.0, 1.2, q)
+    objects = np.where(np.arange(q) % 2 == 0, "disc", "can")
+    bias = np.where(objects == "disc", 0.04, -0.04)
+    t_phys, t_net = tau + bias + rng.normal(0, 0.01, q), tau - bias + rng.normal(0, 0.04, q)
+    pts = np.zeros((q, 3))
+    net, phys = ImpactBatch(pts, t_net), ImpactBatch(pts, t_phys)
+    pooled = fit_table(net, phys, pts, tau)
+    within = fit_table(net, phys, pts, tau, groups=objects)
+    assert np.all(pooled.tti_weight > 0.35)
+    assert np.all(within.tti_weight < 0.15)
+    np.testing.assert_array_equal(within.point_weight, pooled.point_weight)  # the points' weights stay pooled
+    new_t = tau + 0.04  # a new object: the rollout late by 40 ms, the network by as much
+    new_net = ImpactBatch(pts, new_t + rng.normal(0, 0.04, q))
+    new_phys = ImpactBatch(pts, new_t + rng.normal(0, 0.01, q))
+    err = {name: np.mean(np.abs(combine(new_net, new_phys, table, 0.0).time_to_impact - tau))
+           for name, table in (("pooled", pooled), ("within", within))}
+    assert err["within"] < err["pooled"]
+    # within_group by hand
+    np.testing.assert_allclose(within_group(np.array([1.0, 3.0, 10.0]), np.array(["a", "a", "b"])), [-1.0, 1.0, 0.0])
+    np.testing.assert_allclose(within_group(np.array([1.0, 3.0]), None), [1.0, 3.0])
+
+
 def test_inner_groups_and_split_hold_objects_out():
     groups = inner_groups(("c", "a", "b", "d"), 2, seed=0)
     assert sorted(sum(groups, ())) == ["a", "b", "c", "d"] and all(len(g) == 2 for g in groups)
