@@ -19,8 +19,8 @@ bin of the physics rollout's predicted time to impact ``tau`` (:data:`FUSION_EDG
 interpolated linearly between bin centres. The time to impact is blended the same way with its own
 weights, which minimise the mean *within-object* error instead where the fitting queries are
 labelled with their objects (:func:`within_group`): each object's mean time error of each member is
-taken out first. The members' time errors are mostly per-object biases (the rollout is late for
-every glider, the network early or late by object), and a weight fitted to them pooled learns to
+taken out first. The members' time errors are mostly per-object biases (the rollout's time is too
+short for every glider, the network's too short or too long by object), and a weight fitted to them pooled learns to
 cancel the biases of the fitting objects, which a new object does not share: on the real
 recordings' leave-objects-out folds the pooled time weights made the blend's time worse than the
 rollout's alone at 10-45 steps to impact (25.0 against 19.9 ms at k = 30), the within-object ones
