@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from oipp_ctrl.cli.catcher_args import add_catcher_flags, catcher_protocol, load_data, seen_training
+from oipp_ctrl.cli.catcher_args import add_catcher_flags, catcher_protocol, load_data
 from oipp_ctrl.cli.common import positive_float, rt_priority
 from oipp_est.data.formats import ekf_config, plane_height
 from oipp_est.outputs import write_json
@@ -66,6 +66,7 @@ def run_bench_tick(args) -> int:
     """The ``bench tick`` command."""
     import torch
 
+    from oipp_ctrl.catch_table import training_throws
     from oipp_ctrl.cli.common import parse_checkpoints
     from oipp_ctrl.protocol import catch_config, robot_config
     from oipp_ctrl.registry import make_controller, make_predictor, needs_training
@@ -88,8 +89,7 @@ def run_bench_tick(args) -> int:
     for name in [s.strip() for s in args.predictors.split(",") if s.strip()]:
         train = val = None
         if needs_training(name):
-            args.predictor = name
-            train, val = seen_training(args)
+            train, val = training_throws(ds, split, args.seed)
         pred = make_predictor(name, train=train, val=val, checkpoints=parse_checkpoints(args.checkpoint),
                               seed=args.seed, ekf=ekf)
         stats = bench_predictor(name, pred, lambda: make_controller(args.controller, robot, protocol), robot, config,
