@@ -110,9 +110,11 @@ class ServeStats:
 
 def serve(catcher: Catcher, endpoint: CatcherEndpoint, *, measured_base: bool = True, base_wait: float = 0.002,
           frame_timeout: float | None = None, duration: float | None = None, idle_exit: float | None = None,
-          stop: Callable[[], bool] = lambda: False) -> ServeStats:
+          stop: Callable[[], bool] = lambda: False, clock: Callable[[], float] = time.perf_counter) -> ServeStats:
     """Run ``catcher`` on ``endpoint`` (see the module docstring; ``frame_timeout`` None: no watchdog,
-    e.g. :data:`FRAME_TIMEOUT`: the watchdog)."""
+    e.g. :data:`FRAME_TIMEOUT`: the watchdog). ``clock`` (s) times the watchdog, the waits and the
+    statistics; it must be the clock the endpoint stamps ``Sample.received`` with (every transport
+    here uses ``time.perf_counter``; a simulated clock makes a serving run independent of load)."""
     stats = ServeStats()
     gc_was_enabled = gc.isenabled()
     gc.disable()  # a collection can take tens of ms: collect only while idle (between throws)
@@ -120,7 +122,8 @@ def serve(catcher: Catcher, endpoint: CatcherEndpoint, *, measured_base: bool = 
     faults0 = resource.getrusage(resource.RUSAGE_SELF).ru_majflt
     counters0 = _controller_counters(catcher)
     try:
-        return _loop(catcher, endpoint, stats, measured_base, base_wait, frame_timeout, duration, idle_exit, stop)
+        return _loop(catcher, endpoint, stats, measured_base, base_wait, frame_timeout, duration, idle_exit, stop,
+                     clock)
     finally:
         stats.major_faults = resource.getrusage(resource.RUSAGE_SELF).ru_majflt - faults0
         stats.controller = {k: v - counters0[k] for k, v in _controller_counters(catcher).items()}
@@ -133,58 +136,59 @@ def _controller_counters(catcher: Catcher) -> dict[str, int]:
     return {k: int(getattr(catcher.controller, k)) for k in CONTROLLER_COUNTERS if hasattr(catcher.controller, k)}
 
 
-def _loop(catcher, endpoint, stats, measured_base, base_wait, frame_timeout, duration, idle_exit, stop) -> ServeStats:
+def _loop(catcher, endpoint, stats, measured_base, base_wait, frame_timeout, duration, idle_exit, stop,
+          clock) -> ServeStats:
     queue: deque[Sample] = deque()
     base: BaseState | None = None
-    t_start = t_last = time.perf_counter()
+    t_start = t_last = clock()
     collected = False
     deadline_ms = catcher.config.deadline * 1e3
     period = catcher.robot.dt
     # mid-throw: (last frame's stamp, when the next one is expected, last real stamp)
-    clock: tuple[float, float, float] | None = None
+    frame_clock: tuple[float, float, float] | None = None
 
     def handle(stamp: float, position, received: float, seq: int) -> None:
-        nonlocal clock
+        nonlocal frame_clock
         args = (base.position, base.velocity) if (measured_base and base is not None) else ()
-        t_step = time.perf_counter()
+        t_step = clock()
         cmd = catcher.step(stamp, position, *args)
-        t_publish = time.perf_counter()
+        t_publish = clock()
         endpoint.publish_command(stamp, cmd.velocity, seq)
         if cmd.impact is not None:
             endpoint.publish_impact(stamp, cmd.impact, cmd.time_to_impact)
         if position is None:
             stats.missed_frames += 1
         else:
-            t_done = time.perf_counter()
+            t_done = clock()
             stats.record(cmd, (t_done - received) * 1e3, (t_step - received) * 1e3, (t_done - t_publish) * 1e3,
                          deadline_ms)
         # the next frame is expected one period after this one arrived, and not before this
         # command went out (a slow tick must not make its successor look missing)
-        expected = max(received + period, time.perf_counter())
+        expected = max(received + period, clock())
         if frame_timeout is None or catcher.status not in (TRACKING, CATCHING):
-            clock = None
+            frame_clock = None
         elif "late_sample" in cmd.events:
-            pass  # its frame was handled as missed: the clock stands
+            pass  # its frame was handled as missed: the frame clock stands
         elif position is None:
-            clock = (stamp, expected, clock[2])
+            frame_clock = (stamp, expected, frame_clock[2])
         else:
-            clock = (stamp, expected, stamp)
+            frame_clock = (stamp, expected, stamp)
 
     while not stop():
-        now = time.perf_counter()
+        now = clock()
         if duration is not None and now - t_start > duration:
             break
         if idle_exit is not None and not queue and now - t_last > idle_exit:
             break
         wait = 0.0005 if queue else 0.05
-        if clock is not None and not queue:
-            wait = min(wait, max(clock[1] + frame_timeout - now, 0.0))
+        if frame_clock is not None and not queue:
+            wait = min(wait, max(frame_clock[1] + frame_timeout - now, 0.0))
         msgs = endpoint.poll(wait)
         if not msgs and not queue and now - t_last > IDLE_COLLECT and not collected:
             gc.collect()
             collected = True
         for msg in msgs:
-            t_last = time.perf_counter()
+            t_last = clock()
             collected = False
             if isinstance(msg, BaseState):
                 base = msg
@@ -193,14 +197,14 @@ def _loop(catcher, endpoint, stats, measured_base, base_wait, frame_timeout, dur
         while queue:
             sample = queue[0]
             if measured_base and (base is None or base.stamp < sample.stamp) \
-                    and time.perf_counter() - sample.received < base_wait:
+                    and clock() - sample.received < base_wait:
                 break  # its base state is probably still on the way
             queue.popleft()
             handle(sample.stamp, sample.position, sample.received, sample.seq)
-        if clock is not None and not queue and time.perf_counter() >= clock[1] + frame_timeout:
-            stamp = clock[0] + period  # the frame that did not come
-            if stamp - clock[2] > catcher.config.max_gap:
-                clock = None  # too long without a frame: the catcher drops the throw at the next one
+        if frame_clock is not None and not queue and clock() >= frame_clock[1] + frame_timeout:
+            stamp = frame_clock[0] + period  # the frame that did not come
+            if stamp - frame_clock[2] > catcher.config.max_gap:
+                frame_clock = None  # too long without a frame: the catcher drops the throw at the next one
             else:
-                handle(stamp, None, clock[1], -1)
+                handle(stamp, None, frame_clock[1], -1)
     return stats

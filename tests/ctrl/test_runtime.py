@@ -431,25 +431,24 @@ def test_a_late_sample_revises_every_online_form(sim_throws, name):
 
 
 class ScheduledEndpoint:
-    """A catcher endpoint in memory: samples arrive at their stamps (wall clock from the first poll)."""
+    """A catcher endpoint in memory on a simulated clock: sample k arrives at its stamp, a poll
+    that finds nothing due moves the clock to the next arrival or by its timeout, and stepping the
+    catcher takes no time, so what ``serve`` does depends on the stamps alone, not on the load."""
 
     def __init__(self, samples) -> None:
-        self.pending, self.commands, self.t0 = list(samples), [], None
+        self.pending, self.commands = list(samples), []
+        self.now = self.pending[0][0]
+
+    def clock(self) -> float:
+        return self.now
 
     def poll(self, timeout):
-        import time
-
         from oipp_ctrl.runtime.transport import Sample
-        now = time.perf_counter()
-        if self.t0 is None:
-            self.t0 = now - self.pending[0][0]
-        due = [s for s in self.pending if self.t0 + s[0] <= now]
-        if not due:
-            nxt = self.t0 + self.pending[0][0] if self.pending else math.inf
-            time.sleep(max(0.0, min(timeout, nxt - now)))
-            due = [s for s in self.pending if self.t0 + s[0] <= time.perf_counter()]
+        if not self.pending or self.pending[0][0] > self.now:
+            self.now = min(self.now + timeout, self.pending[0][0] if self.pending else math.inf)
+        due = [s for s in self.pending if s[0] <= self.now]
         self.pending = self.pending[len(due):]
-        return [Sample(t, p, k, time.perf_counter()) for k, (t, p) in enumerate(due)]
+        return [Sample(t, p, k, self.now) for k, (t, p) in enumerate(due)]
 
     def publish_command(self, stamp, velocity, seq):
         self.commands.append((stamp, velocity.copy()))
@@ -482,7 +481,7 @@ def test_serve_keeps_the_collector_off_the_objects_it_started_with(sim_throws):
     catcher.reset(base_position=traj.p[-1, :2])
     endpoint = CollectorWatch([(traj.t[k], traj.p[k]) for k in range(20)])
     before = gc.isenabled(), gc.get_freeze_count()
-    serve(catcher, endpoint, measured_base=False, idle_exit=0.2)
+    serve(catcher, endpoint, measured_base=False, idle_exit=0.2, clock=endpoint.clock)
     assert all(not enabled and frozen > 1000 for enabled, frozen in endpoint.seen)
     assert (gc.isenabled(), gc.get_freeze_count()) == before  # as it was, after
 
@@ -500,7 +499,8 @@ def test_serve_watchdog_commands_the_frames_that_did_not_come(sim_throws, watchd
     catcher = Catcher.from_names("ekf-physics", "pid", "quadruped", ekf=EKFConfig.preset("sim"))
     catcher.reset(base_position=start)
     endpoint = ScheduledEndpoint(samples)
-    stats = serve(catcher, endpoint, measured_base=False, frame_timeout=0.003 if watchdog else None, idle_exit=0.3)
+    stats = serve(catcher, endpoint, measured_base=False, frame_timeout=0.003 if watchdog else None, idle_exit=0.3,
+                  clock=endpoint.clock)
     stamps = [s for s, _ in endpoint.commands]
     assert stats.samples == len(samples)
     if not watchdog:
