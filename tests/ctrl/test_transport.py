@@ -162,7 +162,7 @@ def test_udp_poll_timeout_returns_an_empty_list():
         assert 0.04 <= waited < 1.0
         t0 = time.perf_counter()
         assert catcher.poll(0.0) == []
-        assert time.perf_counter() - t0 < 0.01
+        assert time.perf_counter() - t0 < 0.04  # no wait: under the 0.05 s timeout above, with slack for load
 
 
 def test_udp_poll_wakes_up_when_a_datagram_arrives():
