@@ -49,6 +49,7 @@ from oipp_ctrl.catching import (
     run_controller,
     smooth_predictions,
     success_rates,
+    tick_posteriors,
     trial_starts,
 )
 from oipp_ctrl.parallel import THROWS_PER_TASK
@@ -179,7 +180,7 @@ _NO_TRAINING_DATA = frozenset({"newton", "ekf-physics"})
 def _schedule(names, controllers, cases, observations, starts, config: CatchConfig, kwargs: dict,
               robot: RobotConfig, protocol: dict, executor: Executor, prebuilt: Mapping[str, Predictor],
               progress: bool = True, throws_per_task: int = THROWS_PER_TASK, handovers: Sequence[float] = (),
-              adaptations: Mapping[str, tuple] | None = None):
+              adaptations: Mapping[str, tuple] | None = None, adapt_window: int = 0):
     """Predictions of every predictor per chunk of throws, then each chunk's closed loops as
     soon as its predictions are ready.
 
@@ -192,7 +193,8 @@ def _schedule(names, controllers, cases, observations, starts, config: CatchConf
     one per time in ``handovers`` and side) are made from its chunk's predictions here and caught
     like a predictor of their own, and so is its few-shot correction (``<name>+adapted``,
     :func:`oipp_ctrl.catching.adapted_predictions`) where ``adaptations`` holds its prior and
-    posteriors. Returns ``(predictions, predict_seconds, outputs)``, reduced
+    posteriors (None: learned from its own answers once all are in, :func:`oipp_ctrl.catching.tick_posteriors`
+    with ``adapt_window``). Returns ``(predictions, predict_seconds, outputs)``, reduced
     over the chunks in order: the content does not depend on the executor.
     """
     from oipp_ctrl import report
@@ -253,14 +255,23 @@ def _schedule(names, controllers, cases, observations, starts, config: CatchConf
                     preds[variant][j] = [handover_predictions(case, p, at, truth_early)
                                          for case, p in zip(cases[parts[j]], preds[name][j], strict=True)]
                     catch(variant, j)
-                if name in adaptations:
-                    prior, posteriors = adaptations[name]
-                    none = prior.posterior([])[:2]
-                    preds[name + ADAPTED_SUFFIX][j] = [
-                        adapted_predictions(case, p, obs, prior, *posteriors.get(case.label, none))
-                        for case, p, obs in zip(cases[parts[j]], preds[name][j], observations[parts[j]], strict=True)]
-                    catch(name + ADAPTED_SUFFIX, j)
+                if name in adaptations and adaptations[name][1] is not None:
+                    adapt(name, [j])
+                elif name in adaptations and all(p is not None for p in preds[name]):
+                    adapt(name, range(len(parts)))  # the posteriors need every earlier throw's answers
             return then
+
+        def adapt(name: str, js) -> None:
+            prior, posteriors = adaptations[name]
+            if posteriors is None:
+                posteriors = tick_posteriors(prior, cases, [p for chunk in preds[name] for p in chunk],
+                                             observations, adapt_window)
+            none = prior.posterior([])[:2]
+            for j in js:
+                preds[name + ADAPTED_SUFFIX][j] = [
+                    adapted_predictions(case, p, obs, prior, *posteriors.get(case.label, none))
+                    for case, p, obs in zip(cases[parts[j]], preds[name][j], observations[parts[j]], strict=True)]
+                catch(name + ADAPTED_SUFFIX, j)
 
         def ready(name: str, predictor, ref) -> None:
             chunk_obs = obs_for(predictor)
@@ -392,7 +403,8 @@ def catch_benchmark(ds: Dataset, split: Split, groups: Mapping[str, Sequence[str
                     predictors: Mapping[str, Predictor] | None = None, progress: bool = True,
                     executor: Executor | None = None, throws_per_task: int = THROWS_PER_TASK,
                     handovers: Sequence[float] = (),
-                    adaptations: Mapping[str, tuple[AdaptationPrior, Mapping]] | None = None) -> CatchRun:
+                    adaptations: Mapping[str, tuple[AdaptationPrior, Mapping | None]] | None = None,
+                    adapt_window: int = 0) -> CatchRun:
     """Closed-loop catching of the test throws of ``groups`` (``{"seen"|"unseen": objects}``).
 
     Parameters
@@ -438,7 +450,11 @@ def catch_benchmark(ds: Dataset, split: Split, groups: Mapping[str, Sequence[str
         ``{name: (prior, {throw label: (mean (B, 3), cov (B, 3, 3))})}``: the predictor is also
         caught with every throw corrected by its object's few-shot posterior before that throw
         (``<name>+adapted``, :func:`oipp_ctrl.catching.adapted_predictions`; a label without a
-        posterior gets the prior's, no correction).
+        posterior gets the prior's, no correction). Posteriors None: every object's caught throws
+        in recording order, each corrected by what its earlier ones taught
+        (:func:`oipp_ctrl.catching.tick_posteriors`: the online catcher's way, from every tick's answer).
+    adapt_window : int
+        Landed throws remembered per object when the posteriors are learned here (0: all).
 
     Raises
     ------
@@ -469,7 +485,7 @@ def catch_benchmark(ds: Dataset, split: Split, groups: Mapping[str, Sequence[str
     with contextlib.nullcontext(executor) if executor is not None else open_executor(jobs) as ex:
         predictions, pred_seconds, outputs = _schedule(
             names, controllers, cases, observations, starts, config, kwargs, robot, protocol, ex, predictors,
-            progress, throws_per_task, handovers, adaptations)
+            progress, throws_per_task, handovers, adaptations, adapt_window)
     run_seconds = time.perf_counter() - t_run
     result = {
         "radii": list(config.radii),

@@ -37,7 +37,7 @@ import numpy as np
 
 from oipp_ctrl.interface import ControlInput, Controller
 from oipp_ctrl.robot import Robot, RobotConfig, reachable
-from oipp_est.adaptation import AdaptationPrior
+from oipp_est.adaptation import AdaptationPrior, ObjectMemory, throw_numbers, track_errors
 from oipp_est.data.formats import PAPER_PLANE_HEIGHT
 from oipp_est.drift import track_frame
 from oipp_est.impact import trajectory_impact
@@ -243,6 +243,43 @@ def adapted_predictions(case: ThrowCase, pred: ThrowPredictions, obs: Observatio
     else:
         pcov[keep] = 0.0
     return ThrowPredictions(points, ttg, pred.valid, pcov)
+
+
+def tick_posteriors(prior: AdaptationPrior, cases: Sequence[ThrowCase], preds: Sequence[ThrowPredictions],
+                    observations: Sequence[Observation], window: int = 0) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Each throw's few-shot posterior before it was thrown, learned as the online catcher learns.
+
+    Every object's throws are taken in recording order (:func:`oipp_est.adaptation.throw_numbers`
+    of the labels); each gets its object's posterior from the throws before it, and is then
+    recorded in an :class:`~oipp_est.adaptation.ObjectMemory`: the errors of its valid ticks'
+    answers against the true impact point and time, the answer's time to go as the lead.
+
+    Parameters
+    ----------
+    cases, preds, observations : sequences of equal length
+        The caught throws, the predictor's answers to them and their observations.
+    window : int
+        Landed throws the memory keeps per object (0: all).
+
+    Returns
+    -------
+    dict
+        ``{label: (mean (B, 3), cov (B, 3, 3))}``, as :func:`adapted_predictions` takes them.
+    """
+    if not len(cases) == len(preds) == len(observations):
+        raise ValueError(f"tick_posteriors: {len(cases)} cases, {len(preds)} predictions, "
+                         f"{len(observations)} observations")
+    order = throw_numbers([c.label for c in cases])
+    memory, out = ObjectMemory(prior, window), {}
+    for i in sorted(range(len(cases)), key=lambda i: (cases[i].object_name, order[i])):
+        case, pred = cases[i], preds[i]
+        out[case.label] = memory.posterior(case.object_name)[:2]
+        v = pred.valid
+        frame = track_frame(observations[i].states[case.ticks[v], 3:6])
+        truth = np.broadcast_to(case.impact, (int(v.sum()), 2))
+        errors = track_errors(pred.points[v], pred.time_to_go[v], truth, case.t_impact - case.t_ticks[v], frame)
+        memory.record(case.object_name, errors, pred.time_to_go[v])
+    return out
 
 
 def trial_starts(cases: Sequence[ThrowCase], config: CatchConfig) -> list[np.ndarray]:

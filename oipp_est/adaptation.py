@@ -87,6 +87,20 @@ def track_errors(points, tti, truth, truth_tti, frame: np.ndarray) -> np.ndarray
     return np.column_stack([xy, np.asarray(truth_tti, dtype=float) - np.asarray(tti, dtype=float)])
 
 
+def throw_numbers(labels: Sequence[str]) -> np.ndarray:
+    """Recording order ``(Q,)`` float of throw labels ``object#throw.copy`` (``12.0`` for ``ball#12.0``).
+
+    Raises ValueError naming the first label that is not of that form.
+    """
+    out = np.empty(len(labels))
+    for i, label in enumerate(labels):
+        try:
+            out[i] = float(str(label).rsplit("#", 1)[1])
+        except (IndexError, ValueError):
+            raise ValueError(f"throw label {i} ({label!r}) is not of the form object#throw.copy") from None
+    return out
+
+
 def _psd(m: np.ndarray) -> np.ndarray:
     """The nearest positive semi-definite matrix (eigenvalues clipped at zero) plus jitter."""
     w, q = np.linalg.eigh(0.5 * (m + m.T))

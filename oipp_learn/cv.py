@@ -303,20 +303,6 @@ def cross_fitted_time_variance(models: Mapping[int, ErrorModel], tti: np.ndarray
     return _from_own_fold(models, tti, fold, (), ErrorModel.time_variance, residual)
 
 
-def throw_numbers(labels: Sequence[str]) -> np.ndarray:
-    """Recording order ``(Q,)`` float of throw labels ``object#throw.copy`` (``12.0`` for ``ball#12.0``).
-
-    Raises ValueError naming the first label that is not of that form.
-    """
-    out = np.empty(len(labels))
-    for i, label in enumerate(labels):
-        try:
-            out[i] = float(str(label).rsplit("#", 1)[1])
-        except (IndexError, ValueError):
-            raise ValueError(f"throw label {i} ({label!r}) is not of the form object#throw.copy") from None
-    return out
-
-
 def adaptation_prior(points: np.ndarray, tti: np.ndarray, truth: np.ndarray, truth_tti: np.ndarray,
                      velocity: np.ndarray, obj: np.ndarray, throw: np.ndarray, window: int = 0) -> AdaptationPrior:
     """:func:`oipp_est.adaptation.fit_adaptation_prior` of one predictor's answers (arguments as
@@ -344,7 +330,7 @@ def cross_fit_adaptation(points: np.ndarray, tti: np.ndarray, truth: np.ndarray,
     velocity : (Q, >=2) float
         Velocity at each query, m/s (its horizontal direction sets the query's frame).
     fold, obj, throw : (Q,)
-        Fold, object and recording order (:func:`throw_numbers`) of each query.
+        Fold, object and recording order (:func:`oipp_est.adaptation.throw_numbers`) of each query.
     window : int
         Landed throws remembered per object (0: all).
 

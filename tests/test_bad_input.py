@@ -120,6 +120,40 @@ def case_unknown_predictor(tmp):
              "--unseen", "box"], USAGE, "unknown predictor 'gpt'")
 
 
+def _prior_file(path: Path, per_predictor: str | None = None) -> Path:
+    """A few-shot prior's dict in ``path``; under ``per_predictor``, in the layout of ``oipp cv --adapt``."""
+    import json
+
+    from oipp_est.adaptation import AdaptationPrior
+
+    eye = np.eye(3)[None]
+    d = AdaptationPrior((0.0, float("inf")), np.array([0.3]), np.ones(1, dtype=int), 0.04 * eye, 0.01 * eye,
+                        0.02 * eye, np.ones(1), np.ones(1)).as_dict()
+    if per_predictor is not None:
+        d = {"predictors": {per_predictor: {"adapted": {"prior": d}}}}
+    path.write_text(json.dumps(d))
+    return path
+
+
+def _catch_tiny(tmp, predictors: str, prior: Path) -> list[str]:
+    return ["catch", "--data", str(_project_data(tmp / "d")), "--format", "oipp", "--predictors", predictors,
+            "--controllers", "pid", "--seen", "ball", "--unseen", "box", "--adapt", str(prior)]
+
+
+def case_catch_adapt_nothing_but_the_oracle(tmp):
+    return _catch_tiny(tmp, "oracle", _prior_file(tmp / "p.json")), USAGE, "no predictor to adapt besides the oracle"
+
+
+def case_catch_adapt_one_prior_for_two_predictors(tmp):
+    return (_catch_tiny(tmp, "oracle,newton,ekf-physics", _prior_file(tmp / "p.json")), USAGE,
+            "holds one prior, for one predictor, but 2 are caught")
+
+
+def case_catch_adapt_a_predictor_without_a_prior(tmp):
+    path = _prior_file(tmp / "cv.json", per_predictor="newton")
+    return _catch_tiny(tmp, "ekf-physics", path), USAGE, "no adapted prior of predictor 'ekf-physics'"
+
+
 CASES = {name.removeprefix("case_"): fn for name, fn in globals().copy().items() if name.startswith("case_")}
 
 

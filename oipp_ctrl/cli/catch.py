@@ -10,6 +10,12 @@ them. The run's full configuration is written beside the JSON (``<json>.config.j
 under its ``"config"`` key. The work is :func:`oipp_ctrl.catch_table.catch_benchmark`; with
 ``--jobs N`` predictions and closed loops share one pool of N processes, with ``--ray [ADDRESS]``
 they run on Ray (:mod:`oipp_ctrl.parallel`); the results are the same.
+
+With ``--adapt JSON`` every predictor is also caught as ``<name>+adapted``: each object's caught
+throws in recording order, every one corrected by what the earlier ones taught, learned from
+their ticks' answers as the online catcher learns (:func:`oipp_ctrl.catching.tick_posteriors`),
+under the predictor's prior from the JSON of ``oipp cv --adapt`` (or a prior's own dict, with one
+predictor besides the oracle). The first throw of each object is caught without correction.
 """
 
 from __future__ import annotations
@@ -56,6 +62,11 @@ def register(subparsers) -> None:
     p.add_argument("--seen", default=None, help="seen objects A,B (default: the documented split)")
     p.add_argument("--unseen", default=None, help="unseen objects C,D or 'all'")
     add_handover_flag(p)
+    p.add_argument("--adapt", default=None, metavar="JSON",
+                   help="also catch every predictor as <name>+adapted, corrected throw by throw by its object's "
+                        "earlier throws (oipp_est.adaptation): the predictors' priors, the JSON of oipp cv --adapt")
+    p.add_argument("--adapt-window", type=count, default=0, metavar="N",
+                   help="landed throws --adapt remembers per object (default 0: all)")
     add_checkpoint_flag(p)
     p.add_argument("--seed", type=int, default=0, help="seed of split, predictors and start positions")
     add_parallel_flags(p, "the predictions and closed loops", THROWS_PER_TASK)
@@ -100,11 +111,13 @@ def run_catch(args) -> int:
     ekf = ekf_config(args.format)
     checkpoints = parse_checkpoints(args.checkpoint)
     chosen = names(args.predictors)
+    adaptations = _adaptations(args.adapt, chosen)
     try:
         with open_executor(args) as executor:
             run = catch_benchmark(ds, split, groups, chosen, controllers, protocol, robot, config, ekf,
                                   checkpoints=checkpoints, seed=args.seed, executor=executor,
-                                  throws_per_task=args.throws_per_task, handovers=args.handover)
+                                  throws_per_task=args.throws_per_task, handovers=args.handover,
+                                  adaptations=adaptations, adapt_window=args.adapt_window)
     except NoCatchCasesError as exc:
         raise SystemExit(str(exc)) from exc
     result, cases, starts, predictions, outputs = run.result, run.cases, run.starts, run.predictions, run.outputs
@@ -113,6 +126,7 @@ def run_catch(args) -> int:
         "predictors": list(chosen), "controllers": list(controllers), "checkpoints": checkpoints,
         "seen": list(groups["seen"]), "unseen": list(groups["unseen"]), "seed": args.seed,
         "throws_per_task": args.throws_per_task, "handover": list(args.handover),
+        "adapt": args.adapt, "adapt_window": args.adapt_window,
         "throws_with_trials": {g: sum(c.group == g for c in cases) for g in ("seen", "unseen")},
         "catch": dataclasses.asdict(config), "robot": dataclasses.asdict(robot), "controllers_config": protocol,
         "ekf": dataclasses.asdict(ekf),
@@ -131,6 +145,28 @@ def run_catch(args) -> int:
         _plot_catch(Path(args.plot_dir), result, cases, starts, predictions, outputs, chosen, robot, protocol)
     print(report.markdown_table(result, title))
     return 0
+
+
+def _adaptations(path: str | None, chosen) -> dict:
+    """``catch_benchmark``'s ``adaptations`` for ``--adapt``: each predictor but the oracle with
+    its prior, the posteriors learned from the run's own answers. SystemExit naming what is missing."""
+    import json
+
+    from oipp_ctrl.cli.catcher_args import load_adaptation_prior
+
+    if path is None:
+        return {}
+    adapted = [n for n in chosen if n != "oracle"]
+    if not adapted:
+        raise SystemExit("--adapt: no predictor to adapt besides the oracle")
+    try:
+        per_predictor = "predictors" in json.loads(Path(path).read_text())
+    except (OSError, ValueError, TypeError):
+        per_predictor = True  # load_adaptation_prior names the problem
+    if not per_predictor and len(adapted) > 1:
+        raise SystemExit(f"--adapt {path} holds one prior, for one predictor, but {len(adapted)} are caught "
+                         f"({', '.join(adapted)}): give the JSON of oipp cv --adapt, which has one per predictor")
+    return {n: (load_adaptation_prior(path, n), None) for n in adapted}
 
 
 def _plot_catch(plot_dir: Path, result, cases, starts, predictions, outputs, chosen, robot, protocol) -> None:

@@ -625,8 +625,10 @@ def _run(args: argparse.Namespace, executor) -> int:
     everywhere = np.ones(fold.size, dtype=bool)
     arrays = {"fold": fold, "k": k, "obj": obj, "label": labels, "truth": truth, "truth_tti": truth_tti,
               "residual": residuals, "velocity": velocity, **({"lead": physics_tti} if physics_lead else {})}
+    from oipp_est.adaptation import throw_numbers
+
     adaptations: dict[str, tuple] = {}
-    throws = cv.throw_numbers(labels) if args.adapt else None
+    throws = throw_numbers(labels) if args.adapt else None
     for name in ie_names:
         pts = np.concatenate(preds[name]["points"])
         tti = np.concatenate(preds[name]["tti"])

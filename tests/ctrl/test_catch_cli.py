@@ -154,6 +154,28 @@ def test_handover_rows_are_in_the_table_and_the_json(tiny_data, tmp_path, capsys
     assert result["config"]["handover"] == [0.25]
 
 
+def test_adapted_rows_learn_from_the_objects_earlier_throws(tiny_data, tmp_path, capsys):
+    """``--adapt`` with the JSON of ``oipp cv --adapt``: each predictor is caught again as
+    ``<name>+adapted``; its answers differ from the plain ones, the oracle gets no such row, and
+    the run's config records the prior's file and the memory's window."""
+    from oipp_est.adaptation import AdaptationPrior
+
+    eye = np.eye(3)[None]
+    prior = AdaptationPrior((0.0, float("inf")), np.array([0.3]), np.ones(1, dtype=int), 0.04 * eye, 0.01 * eye,
+                            0.02 * eye, np.ones(1), np.ones(1))
+    cv_json = tmp_path / "cv.json"
+    cv_json.write_text(json.dumps({"predictors": {"ekf-physics": {"adapted": {"prior": prior.as_dict()}}}}))
+    assert main(["catch", "--data", str(tiny_data), "--format", "oipp", "--predictors", "oracle,ekf-physics",
+                 "--controllers", "pid", "--trials", "4", "--seen", "ball", "--unseen", "box", "--adapt",
+                 str(cv_json), "--adapt-window", "3", "--json", str(tmp_path / "c.json")]) == 0
+    assert "| ekf-physics+adapted | pid |" in capsys.readouterr().out
+    result = json.loads((tmp_path / "c.json").read_text())
+    assert set(result["results"]) == {"oracle/pid", "ekf-physics/pid", "ekf-physics+adapted/pid"}
+    errors = result["prediction_errors"]
+    assert errors["ekf-physics+adapted"] != errors["ekf-physics"]
+    assert result["config"]["adapt"] == str(cv_json) and result["config"]["adapt_window"] == 3
+
+
 @pytest.mark.parametrize("bad", ["-0.1", "x", "inf", ""])
 def test_a_bad_handover_time_is_refused(tiny_data, tmp_path, capsys, bad):
     with pytest.raises(SystemExit) as exc:

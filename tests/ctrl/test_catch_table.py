@@ -210,3 +210,24 @@ def test_an_adaptation_is_caught_as_a_predictor_of_its_own():
     assert not np.array_equal(miss(moved, "newton+adapted/pid"), miss(moved, "newton/pid"))
     errors = moved.result["prediction_errors"]
     assert errors["newton+adapted"]["point"] > run.result["prediction_errors"]["newton"]["point"]
+
+
+def test_an_adaptation_without_posteriors_learns_them_from_the_runs_own_answers():
+    """Posteriors None: once every chunk's answers are in, each throw is corrected by what its
+    object's earlier throws taught (``tick_posteriors``), caught as if those posteriors were given."""
+    from oipp_ctrl.catching import tick_posteriors
+    from oipp_est.adaptation import AdaptationPrior
+
+    edges, eye = (0.0, float("inf")), np.broadcast_to(np.eye(3), (1, 3, 3))
+    prior = AdaptationPrior(edges, np.array([0.3]), np.ones(1, dtype=int), 0.04 * eye, 0.01 * eye, 0.02 * eye,
+                            np.ones(1), np.ones(1))
+    run = _benchmark(["newton"], adaptations={"newton": (prior, None)})
+    observations = observe_many(run.trajs, EKFConfig(pos_std=0.002), covariances=False)
+    learned = tick_posteriors(prior, run.cases, run.predictions["newton"], observations)
+    assert sum(np.abs(m).max() > 1e-4 for m, _ in learned.values()) >= len(run.cases) - 2  # all but the firsts
+    given = _benchmark(["newton"], adaptations={"newton": (prior, learned)})
+    for key in ("newton/pid", "newton+adapted/pid"):
+        np.testing.assert_array_equal(np.concatenate(run.outputs[key]["miss"]),
+                                      np.concatenate(given.outputs[key]["miss"]))
+    assert not np.array_equal(np.concatenate(run.outputs["newton+adapted/pid"]["miss"]),
+                              np.concatenate(run.outputs["newton/pid"]["miss"]))

@@ -19,6 +19,7 @@ from oipp_ctrl.catching import (
     run_controller,
     smooth_predictions,
     success_rates,
+    tick_posteriors,
     trial_starts,
 )
 from oipp_ctrl.mpc import MPCConfig, MPCController
@@ -322,3 +323,51 @@ def test_adapted_predictions_move_each_valid_tick_along_its_own_velocity():
     none = adapted_predictions(case, pred, obs, prior, *prior.posterior([])[:2])
     np.testing.assert_array_equal(none.points, pred.points)
     assert np.isfinite(none.cov).all()
+
+
+def test_tick_posteriors_learn_each_object_from_its_earlier_throws_in_recording_order():
+    """Throws handed over out of order are learned in recording order, per object: a throw's
+    posterior is the prior's before its object's first throw, then the closed form of the errors
+    of the earlier throws' valid ticks (points a constant 0.3 m right of the flight, times 20 ms
+    short); invalid ticks, whatever they hold, teach nothing."""
+    from oipp_est.adaptation import AdaptationPrior, ObjectMemory
+    from oipp_est.types import Observation
+
+    _, cases = _cases(CatchConfig(), n=5)  # ball #0, #2, #4 and box #1, #3
+    edges, eye = (0.0, 0.3, float("inf")), np.broadcast_to(np.eye(3), (2, 3, 3))
+    prior = AdaptationPrior(edges, np.array([0.15, 0.6]), np.ones(2, dtype=int), 0.04 * eye, 0.01 * eye,
+                            0.02 * eye, np.ones(2), np.ones(2))
+    preds, observations, hand = [], [], []
+    for case in cases:
+        k = case.ticks.size
+        states = np.zeros((int(case.ticks.max()) + 1, 9))
+        states[:, 4] = 2.0  # flying along +y: its left is -x
+        observations.append(Observation(np.arange(states.shape[0]) / 120.0, np.zeros((states.shape[0], 3)), states))
+        valid = np.arange(k) >= 4
+        ttg = case.t_impact - case.t_ticks - 0.02
+        points = np.tile(case.impact + [0.3, 0.0], (k, 1))
+        points[~valid], ttg[~valid] = 50.0, 9.0  # garbage where there is no answer
+        preds.append(ThrowPredictions(points, ttg, valid))
+        hand.append((np.tile([0.0, 0.3, 0.02], (int(valid.sum()), 1)), ttg[valid]))
+    order = [4, 1, 2, 0, 3]  # not the recording order
+    got = tick_posteriors(prior, [cases[i] for i in order], [preds[i] for i in order],
+                          [observations[i] for i in order])
+    assert set(got) == {c.label for c in cases}
+    for name, throws in (("ball", [0, 2, 4]), ("box", [1, 3])):
+        memory = ObjectMemory(prior)
+        for i in throws:
+            mean, cov = got[cases[i].label]
+            want_mean, want_cov, _ = memory.posterior(name)
+            np.testing.assert_allclose(mean, want_mean, atol=1e-12)
+            np.testing.assert_allclose(cov, want_cov, atol=1e-12)
+            memory.record(name, *hand[i])
+    assert not got[cases[0].label][0].any() and not got[cases[1].label][0].any()  # each object's first throw
+    later = got[cases[4].label][0]  # ball's third throw: two landed: to the left, later
+    assert (later[:, 1] > 0.1).all() and (later[:, 2] > 0.005).all()
+    fixed = adapted_predictions(cases[4], preds[4], observations[4], prior, *got[cases[4].label])
+    early = preds[4].valid & (preds[4].time_to_go >= 0.15)  # beyond the first bin's centre: the whole correction
+    assert early.sum() > 20 and (np.abs(fixed.points[early, 0] - cases[4].impact[0]) < 0.05).all()
+    limited = tick_posteriors(prior, cases, preds, observations, window=1)
+    np.testing.assert_allclose(limited[cases[4].label][0], got[cases[2].label][0], atol=1e-12)  # one throw kept
+    with pytest.raises(ValueError, match="2 cases, 1 predictions"):
+        tick_posteriors(prior, cases[:2], preds[:1], observations[:2])

@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from oipp_ctrl.cli import main
+from oipp_est.adaptation import throw_numbers
 from oipp_est.calibration import fit_error_model
 from oipp_est.data.store import save_dataset
 from oipp_est.ekf import EKFConfig
@@ -322,9 +323,9 @@ def test_cv_refuses_unknown_predictors(cv_run, capsys):
 
 
 def test_throw_numbers_read_the_recording_order_and_name_a_bad_label():
-    np.testing.assert_array_equal(cv.throw_numbers(["ball#12.0", "a#b#3.0", "box#7.0"]), [12.0, 3.0, 7.0])
+    np.testing.assert_array_equal(throw_numbers(["ball#12.0", "a#b#3.0", "box#7.0"]), [12.0, 3.0, 7.0])
     with pytest.raises(ValueError, match=r"throw label 1 \('ball'\)"):
-        cv.throw_numbers(["ball#1.0", "ball"])
+        throw_numbers(["ball#1.0", "ball"])
 
 
 def test_cross_fitted_adaptation_scores_each_fold_with_a_prior_of_the_others():
@@ -373,7 +374,7 @@ def test_cv_adapt_scores_and_catches_the_few_shot_correction(cv_run):
         assert set(a["priors"]) == {"0", "1", "2"} and set(a["coverage"]) == set(res["predictors"][name]["coverage"])
         assert res["predictors"][name]["ie"] == first["predictors"][name]["ie"]  # the plain scores are untouched
         priors, out = cv.cross_fit_adaptation(z[f"{name}__points"], z[f"{name}__tti"], z["truth"], z["truth_tti"],
-                                              z["velocity"], z["fold"], z["obj"], cv.throw_numbers(z["label"]))
+                                              z["velocity"], z["fold"], z["obj"], throw_numbers(z["label"]))
         np.testing.assert_array_equal(z[f"{name}__adapted_points"], out["points"])
         np.testing.assert_array_equal(z[f"{name}__adapted_n"], out["n"])
         assert {f: p.as_dict() for f, p in priors.items()} == {int(f): p for f, p in a["priors"].items()}
