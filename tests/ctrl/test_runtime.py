@@ -673,3 +673,36 @@ def test_serve_writes_its_memory_on_exit(tmp_path):
                  "--object", "disc", "--adapt-memory", str(store)]) == 0
     saved = json.loads(store.read_text())
     assert saved["throws"] == {} and saved["prior"] == json.loads(json.dumps(prior.as_dict()))
+
+
+def test_the_catchers_memory_is_what_the_offline_tick_posteriors_learn(sim_throws):
+    """Two throws of one object, measured only (no truth: both sides score against the measured
+    crossing): after the first lands, the online catcher's memory holds what
+    ``tick_posteriors`` learns offline from the same throw's ticks, and its posterior for the
+    second throw is the one the offline catch of ``--adapt`` applies."""
+    from oipp_ctrl.catching import tick_posteriors
+    from oipp_est.adaptation import AdaptationPrior, ObjectMemory
+    from oipp_est.types import Trajectory
+
+    eye = np.broadcast_to(np.eye(3), (3, 3, 3))
+    prior = AdaptationPrior((0.0, 0.2, 0.5, math.inf), np.array([0.1, 0.35, 0.7]), np.ones(3, dtype=int),
+                            0.04 * eye, 0.01 * eye, 0.02 * eye, np.ones(3), np.ones(3))
+    trajs = [Trajectory(tr.t, tr.p, "disc", i) for i, tr in enumerate(sim_throws[:2])]
+    ekf = EKFConfig.preset("sim")
+    config = CatchConfig(plane_height=PLANE)
+    cases = [prepare_case(tr, "unseen", config) for tr in trajs]
+    observations = observe_many(trajs, ekf)
+    preds = predict_cases(make_predictor("ekf-physics", ekf=ekf), cases, observations, PLANE)
+    offline = tick_posteriors(prior, cases, preds, observations)
+
+    memory = ObjectMemory(prior)
+    catcher = Catcher.from_names("ekf-physics", "pid", "quadruped", ekf=ekf)
+    catcher.memory, catcher.object_name = memory, "disc"
+    catcher.reset(base_position=cases[0].impact + 0.3)
+    assert DONE in [c.status for c in stream(catcher, trajs[0])]
+    assert memory.n_throws("disc") == 1
+    mean, cov, _ = memory.posterior("disc")
+    assert np.abs(mean).max() > 1e-3  # it learned something
+    np.testing.assert_allclose(mean, offline[cases[1].label][0], rtol=0, atol=1e-12)  # measured: 2e-17
+    np.testing.assert_allclose(cov, offline[cases[1].label][1], rtol=1e-9, atol=1e-12)
+    assert not offline[cases[0].label][0].any()
