@@ -86,6 +86,11 @@ class ThrowCase:
         Sample indices of the control ticks (the last observed sample of each prediction).
     t_ticks : (K,) float
         Their times after the first tick, s.
+    landed : (2,) float
+        Horizontal impact point measured at the plane (the samples' crossing: what a robot sees
+        land), m; ``impact`` where the data have no truth or the samples do not cross.
+    t_landed : float
+        Its time after the first tick, s.
     """
 
     label: str
@@ -95,6 +100,8 @@ class ThrowCase:
     t_impact: float
     ticks: np.ndarray
     t_ticks: np.ndarray
+    landed: np.ndarray
+    t_landed: float
 
 
 @dataclass(frozen=True)
@@ -128,8 +135,10 @@ def prepare_case(traj: Trajectory, group: str, config: CatchConfig) -> ThrowCase
         return None
     ticks = np.arange(config.history - 1, imp.index)
     t0 = traj.t[ticks[0]]
+    seen = trajectory_impact(traj, config.plane_height, truth=False) if traj.has_truth else None
+    landed = imp if seen is None else seen
     return ThrowCase(traj.label, traj.object_name, group, imp.point[:2].copy(), float(imp.time - t0),
-                     ticks, traj.t[ticks] - t0)
+                     ticks, traj.t[ticks] - t0, landed.point[:2].copy(), float(landed.time - t0))
 
 
 def _forward_fill(points: np.ndarray, tti: np.ndarray, cov: np.ndarray | None) -> ThrowPredictions:
@@ -252,7 +261,8 @@ def tick_posteriors(prior: AdaptationPrior, cases: Sequence[ThrowCase], preds: S
     Every object's throws are taken in recording order (:func:`oipp_est.adaptation.throw_numbers`
     of the labels); each gets its object's posterior from the throws before it, and is then
     recorded in an :class:`~oipp_est.adaptation.ObjectMemory`: the errors of its valid ticks'
-    answers against the true impact point and time, the answer's time to go as the lead.
+    answers against the impact measured at the plane (``ThrowCase.landed``, what the robot sees
+    land), the answer's time to go as the lead.
 
     Parameters
     ----------
@@ -276,8 +286,8 @@ def tick_posteriors(prior: AdaptationPrior, cases: Sequence[ThrowCase], preds: S
         out[case.label] = memory.posterior(case.object_name)[:2]
         v = pred.valid
         frame = track_frame(observations[i].states[case.ticks[v], 3:6])
-        truth = np.broadcast_to(case.impact, (int(v.sum()), 2))
-        errors = track_errors(pred.points[v], pred.time_to_go[v], truth, case.t_impact - case.t_ticks[v], frame)
+        landed = np.broadcast_to(case.landed, (int(v.sum()), 2))
+        errors = track_errors(pred.points[v], pred.time_to_go[v], landed, case.t_landed - case.t_ticks[v], frame)
         memory.record(case.object_name, errors, pred.time_to_go[v])
     return out
 

@@ -33,8 +33,9 @@ def add_catcher_flags(p: argparse.ArgumentParser) -> None:
                         "machine's speed (default: none, the offline loop's commands)")
 
 
-def add_adapt_flags(p: argparse.ArgumentParser) -> None:
-    """``--adapt JSON --object NAME [--adapt-window N]``: the served catcher learns the thrown object."""
+def add_adapt_flags(p: argparse.ArgumentParser, memory_file: bool = True) -> None:
+    """``--adapt JSON --object NAME [--adapt-window N]``: the served catcher learns the thrown object
+    (and, with ``memory_file``, ``--adapt-memory FILE``: its memory outlives the process)."""
     p.add_argument("--adapt", default=None, metavar="JSON",
                    help="few-shot adaptation to the thrown object (oipp_est.adaptation): its prior, a file of "
                         "AdaptationPrior.as_dict() or the JSON of oipp cv --adapt (the --predictor's prior fitted on "
@@ -42,6 +43,8 @@ def add_adapt_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--object", default="", help="name of the object thrown, whose landed throws --adapt learns from")
     p.add_argument("--adapt-window", type=int, default=0, metavar="N",
                    help="landed throws --adapt remembers (default 0: all)")
+    if not memory_file:
+        return
     p.add_argument("--adapt-memory", default=None, metavar="JSON",
                    help="the catcher's memory of landed throws: read from this file where it exists (its prior then "
                         "stands in for --adapt), written back on exit (default: the memory lives with the process)")

@@ -4,6 +4,10 @@ Example::
 
     oipp replay --data ../shared/data/oipp-real --format oipp-csv --throws 100 --transport udp \\
         --protocol quadruped --predictor ekf-physics --controller mpc --json out/replay.json
+
+With ``--adapt JSON --object NAME`` the catcher it starts learns the object from each throw that
+lands (``oipp serve --adapt``): the object's throws are replayed in recording order, and the
+offline reference is corrected the same way (:func:`oipp_ctrl.catching.tick_posteriors`).
 """
 
 from __future__ import annotations
@@ -25,6 +29,8 @@ import numpy as np
 from oipp_ctrl.cli.catcher_args import (
     CATCHER_FLAGS,
     TRANSPORT_FLAGS,
+    adaptation_memory,
+    add_adapt_flags,
     add_catcher_flags,
     add_transport_flags,
     catcher_protocol,
@@ -42,6 +48,7 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("replay", help="stream recorded throws into a catcher and score the catches",
                               description="Replay recorded throws at their timing into a catcher over a transport.")
     add_catcher_flags(p)
+    add_adapt_flags(p, memory_file=False)  # the offline reference starts from an empty memory too
     add_transport_flags(p)
     p.add_argument("--throws", type=int, default=20, help="throws replayed (one trial each) (default: %(default)s)")
     p.add_argument("--objects", default=None, help="objects A,B (default: all)")
@@ -84,20 +91,34 @@ def _serve_argv(args, stats: Path) -> list[str]:
         argv += ["--priority", str(args.serve_priority)]
     if args.frame_timeout is not None:
         argv += ["--frame-timeout", str(args.frame_timeout)]
+    if args.adapt is not None:
+        argv += ["--adapt", args.adapt, "--object", args.object, "--adapt-window", str(args.adapt_window)]
     return argv
 
 
 def _pick_throws(args, config):
-    """Throws to replay (copy 0, crossing after the history) of the chosen objects, in a seeded order."""
+    """Throws to replay (copy 0, crossing after the history) of the chosen objects, in a seeded order
+    (with ``--adapt``: of ``--object`` alone, in recording order)."""
     from oipp_ctrl.catching import prepare_case
+    from oipp_est.adaptation import throw_numbers
 
     ds = load_data(args, config.plane_height)
     names = [s.strip() for s in args.objects.split(",")] if args.objects else ds.objects
+    if args.adapt is not None:
+        if not args.object or args.object not in ds.objects:
+            raise SystemExit(f"replay --adapt: --object must name one object of the data ({', '.join(ds.objects)}), "
+                             f"got {args.object!r}")
+        if args.objects and names != [args.object]:
+            raise SystemExit(f"replay --adapt replays the throws of --object {args.object} alone, not --objects "
+                             f"{args.objects}")
+        names = [args.object]
     ds = ds.select(names)
+    order = (np.argsort(throw_numbers([tr.label for tr in ds]), kind="stable") if args.adapt is not None
+             else np.random.default_rng(args.seed).permutation(len(ds)))
     trajs = []
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # unusable throws are skipped here, counted by the caller
-        for i in np.random.default_rng(args.seed).permutation(len(ds)):
+        for i in order:
             tr = ds[int(i)]
             if tr.copy_id == 0 and prepare_case(tr, "replay", config) is not None:
                 trajs.append(tr)
@@ -106,9 +127,17 @@ def _pick_throws(args, config):
     return trajs
 
 
-def _offline_misses(args, trajs, cases, starts, robot, protocol, config) -> np.ndarray:
-    """The offline closed loop on the same trials (batched predictions, the same controller)."""
-    from oipp_ctrl.catching import predict_cases, simulate_throw, smooth_predictions
+def _offline_misses(args, trajs, cases, starts, robot, protocol, config, adapt: bool = True) -> np.ndarray:
+    """The offline closed loop on the same trials (batched predictions, the same controller;
+    corrected as the catcher's memory corrects them with ``--adapt``, unless ``adapt`` is False)."""
+    from oipp_ctrl.catching import (
+        adapted_predictions,
+        predict_cases,
+        simulate_throw,
+        smooth_predictions,
+        tick_posteriors,
+    )
+    from oipp_ctrl.cli.catcher_args import load_adaptation_prior
     from oipp_ctrl.cli.common import parse_checkpoints
     from oipp_ctrl.registry import make_controller, make_predictor, needs_training
     from oipp_est.ekf import observe_many
@@ -119,7 +148,13 @@ def _offline_misses(args, trajs, cases, starts, robot, protocol, config) -> np.n
         train, val = seen_training(args)
     pred = make_predictor(args.predictor, train=train, val=val, checkpoints=parse_checkpoints(args.checkpoint),
                           seed=args.seed, ekf=ekf)
-    preds = predict_cases(pred, cases, observe_many(trajs, ekf), config.plane_height)
+    observations = observe_many(trajs, ekf)
+    preds = predict_cases(pred, cases, observations, config.plane_height)
+    if adapt and args.adapt is not None:
+        prior = load_adaptation_prior(args.adapt, args.predictor)
+        posteriors = tick_posteriors(prior, cases, preds, observations, args.adapt_window)
+        preds = [adapted_predictions(c, p, o, prior, *posteriors[c.label])
+                 for c, p, o in zip(cases, preds, observations, strict=True)]
     misses = []
     for case, p, st in zip(cases, preds, starts, strict=True):
         p = smooth_predictions(case, p, config.target_smoothing)
@@ -171,6 +206,8 @@ def run_replay(args) -> int:
     except ValueError as exc:  # a malformed --faults value: a user error
         raise SystemExit(str(exc)) from exc
     catcher_protocol(args)  # a flag the catcher would refuse stops here, with its reason
+    if args.adapt is not None:
+        adaptation_memory(args)  # so does a prior it could not read, or a negative window
     protocol = load_protocol(args.protocol)  # the offline reference: never a solve time limit
     robot = robot_config(protocol)
     config, _ = catch_config(protocol, plane_height(args.format, args.plane_height), args.seed)
@@ -212,6 +249,7 @@ def run_replay(args) -> int:
         "throws": len(runs), "trials": len(runs),
         "success": {f"{r:.2f}": float(np.mean(misses <= r)) for r in config.radii},
         "offline_success": {f"{r:.2f}": float(np.mean(offline <= r)) for r in config.radii},
+        "miss_m": misses.tolist(), "offline_miss_m": offline.tolist(),
         "same_outcome_as_offline": float(np.mean([np.array_equal(misses <= r, offline <= r) for r in config.radii])),
         "max_miss_difference_m": float(np.max(np.abs(misses - offline))),
         "latency_ms": {"median": float(np.median(lat)), "p99": float(np.percentile(lat, 99)), "max": float(lat.max())}
@@ -230,8 +268,13 @@ def run_replay(args) -> int:
                    "predictor": args.predictor, "controller": args.controller, "checkpoints": args.checkpoint,
                    "solve_time_limit": args.solve_time_limit, "stall_probe": args.stall_probe,
                    "transport": dataclasses.asdict(transport_config(args)), "plane_height": config.plane_height,
-                   "robot": dataclasses.asdict(robot), "labels": [c.label for c in cases]},
+                   "robot": dataclasses.asdict(robot), "labels": [c.label for c in cases],
+                   "adapt": args.adapt, "object": args.object, "adapt_window": args.adapt_window},
     }
+    if args.adapt is not None:  # what the adaptation bought: the same trials offline without it
+        plain = _offline_misses(args, trajs, cases, starts, robot, protocol, config, adapt=False)
+        result["unadapted_offline_success"] = {f"{r:.2f}": float(np.mean(plain <= r)) for r in config.radii}
+        result["unadapted_offline_miss_m"] = plain.tolist()
     write_json(args.json, result)
     print(json.dumps({k: result[k] for k in ("throws", "success", "offline_success", "latency_ms",
                                              "deadline_misses", "dropped")}, indent=2))
