@@ -141,13 +141,17 @@ def prepare_case(traj: Trajectory, group: str, config: CatchConfig) -> ThrowCase
                      ticks, traj.t[ticks] - t0, landed.point[:2].copy(), float(landed.time - t0))
 
 
-def _forward_fill(points: np.ndarray, tti: np.ndarray, cov: np.ndarray | None) -> ThrowPredictions:
+def _forward_fill(points: np.ndarray, tti: np.ndarray, cov: np.ndarray | None, t_ticks: np.ndarray
+                  ) -> ThrowPredictions:
+    """A tick without an answer keeps the last answer's point and impact instant (its time to go
+    shortened by the time since), as the online catcher keeps its target."""
     ok = np.isfinite(points).all(axis=1) & np.isfinite(tti)
     idx = np.where(ok, np.arange(ok.size), -1)
     idx = np.maximum.accumulate(idx)
     valid = idx >= 0
     src = np.maximum(idx, 0)
-    return ThrowPredictions(points[src], tti[src], valid, None if cov is None else cov[src])
+    ttg = tti[src] - (t_ticks - t_ticks[src])
+    return ThrowPredictions(points[src], ttg, valid, None if cov is None else cov[src])
 
 
 def predict_cases(predictor: Predictor, cases: Sequence[ThrowCase], observations: Sequence[Observation],
@@ -162,7 +166,7 @@ def predict_cases(predictor: Predictor, cases: Sequence[ThrowCase], observations
         cov = None if batch.cov is None else np.asarray(batch.cov[sl], dtype=float)
         # a time to go is counted from the query's sample, which is the tick itself
         out.append(_forward_fill(np.asarray(batch.points[sl, :2], dtype=float),
-                                 np.asarray(batch.time_to_impact[sl], dtype=float), cov))
+                                 np.asarray(batch.time_to_impact[sl], dtype=float), cov, case.t_ticks))
     return out
 
 

@@ -371,3 +371,34 @@ def test_tick_posteriors_learn_each_object_from_its_earlier_throws_in_recording_
     np.testing.assert_allclose(limited[cases[4].label][0], got[cases[2].label][0], atol=1e-12)  # one throw kept
     with pytest.raises(ValueError, match="2 cases, 1 predictions"):
         tick_posteriors(prior, cases[:2], preds[:1], observations[:2])
+
+
+class Gappy:
+    """Stand-in predictor: the true impact point and time to go of a throw, no answer at some ticks."""
+
+    def __init__(self, case, missing) -> None:
+        self.case, self.missing = case, set(missing)
+
+    def predict_many(self, queries, plane_height):
+        points, tti = [], []
+        for i, _ in enumerate(queries):
+            gone = i in self.missing
+            points.append(np.full(3, np.nan) if gone else [*self.case.impact, plane_height])
+            tti.append(np.nan if gone else self.case.t_impact - self.case.t_ticks[i])
+        return ImpactBatch(np.array(points), np.array(tti))
+
+
+def test_a_tick_without_an_answer_keeps_the_last_point_and_impact_instant():
+    """As the online catcher keeps its target: the point of the last answer, and its impact
+    instant, so that the time to go shrinks with the ticks (not the last answer's time to go)."""
+    from oipp_est.types import Observation
+
+    _, cases = _cases(CatchConfig())
+    case = cases[0]
+    missing = [0, 1, 20, 21, 22]
+    obs = Observation(np.arange(case.ticks.max() + 1) / 120.0, np.zeros((case.ticks.max() + 1, 3)),
+                      np.zeros((case.ticks.max() + 1, 9)))
+    pred = predict_cases(Gappy(case, missing), [case], [obs], 0.63)[0]
+    np.testing.assert_array_equal(pred.valid, np.arange(case.ticks.size) >= 2)
+    np.testing.assert_allclose(pred.time_to_go[2:], case.t_impact - case.t_ticks[2:], rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(pred.points[2:], np.tile(case.impact, (case.ticks.size - 2, 1)))
