@@ -15,7 +15,8 @@ With ``--adapt JSON`` every predictor is also caught as ``<name>+adapted``: each
 throws in recording order, every one corrected by what the earlier ones taught, learned from
 their ticks' answers as the online catcher learns (:func:`oipp_ctrl.catching.tick_posteriors`),
 under the predictor's prior from the JSON of ``oipp cv --adapt`` (or a prior's own dict, with one
-predictor besides the oracle). The first throw of each object is caught without correction.
+predictor besides the oracle). The first throw of each object keeps its point (its covariance is
+the prior's).
 """
 
 from __future__ import annotations
