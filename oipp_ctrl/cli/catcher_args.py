@@ -40,7 +40,9 @@ def add_adapt_flags(p: argparse.ArgumentParser, memory_file: bool = True) -> Non
                    help="few-shot adaptation to the thrown object (oipp_est.adaptation): its prior, a file of "
                         "AdaptationPrior.as_dict() or the JSON of oipp cv --adapt (the --predictor's prior fitted on "
                         "every object); the catcher learns from each throw that lands (default: off)")
-    p.add_argument("--object", default="", help="name of the object thrown, whose landed throws --adapt learns from")
+    p.add_argument("--object", default="",
+                   help="name of the object thrown, whose landed throws --adapt learns from (an object-name message "
+                        "on the transport names another for the throws after it)")
     p.add_argument("--adapt-window", type=int, default=0, metavar="N",
                    help="landed throws --adapt remembers (default 0: all)")
     if not memory_file:
@@ -70,13 +72,15 @@ def add_transport_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--command-type", choices=("twist-stamped", "twist"), default=d.command_type,
                    help="TwistStamped or Twist")
     p.add_argument("--impact-topic", default=d.impact_topic, help="ROS 2 topic of the predicted impact point")
+    p.add_argument("--object-name-topic", default=d.object_name_topic,
+                   help="ROS 2 topic (std_msgs/String) naming the object the next throws are of")
     p.add_argument("--frame-id", default=d.frame_id, help="frame of the ROS 2 messages (z up)")
     p.add_argument("--network", action="store_true",
                    help="DDS on the machine's interfaces (default: loopback only, no multicast)")
 
 
 TRANSPORT_FLAGS = ("transport", "host", "catcher_port", "source_port", "domain_id", "object_topic", "object_type",
-                    "base_topic", "command_topic", "command_type", "impact_topic", "frame_id")
+                    "base_topic", "command_topic", "command_type", "impact_topic", "object_name_topic", "frame_id")
 CATCHER_FLAGS = ("protocol", "predictor", "controller", "format", "data", "plane_height", "seed", "solve_time_limit")
 
 

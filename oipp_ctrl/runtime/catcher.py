@@ -182,7 +182,8 @@ class Catcher:
         self.memory = memory
         """The landed throws of each object (few-shot adaptation), or None."""
         self.object_name = ""
-        """Object of the throws to come: its memory corrects their estimates and learns from them."""
+        """Object of the throws to come: its memory corrects their estimates and learns from them
+        (set during a throw, it applies from the next one)."""
         self.robot = robot
         self.controller = controller
         self.online = online_form(predictor)
@@ -271,6 +272,7 @@ class Catcher:
         self._t_tick_prev = math.nan
         self._log: list[tuple[float, np.ndarray, float, np.ndarray]] = []  # raw estimates, for the memory
         self._posterior = None
+        self._throw_object = self.object_name  # the object the throw in flight is of
         self._post: Posterior | None = None
         self._accepted: tuple[float, np.ndarray] | None = None
 
@@ -279,8 +281,9 @@ class Catcher:
         self.ekf.reset()
         self.online.reset()
         self.controller.reset(1)
+        self._throw_object = self.object_name  # a name given during the throw applies to the next one
         if self.memory is not None:
-            self._posterior = self.memory.posterior(self.object_name)[:2]
+            self._posterior = self.memory.posterior(self._throw_object)[:2]
         self.throws += 1
         self.status = TRACKING
         self._n = 0
@@ -408,7 +411,7 @@ class Catcher:
         ts, points, ttis, velocities = (np.array(c, dtype=float) for c in zip(*self._log, strict=True))
         errors = track_errors(points, ttis, np.broadcast_to(point, points.shape), instant - ts,
                               track_frame(velocities))
-        self.memory.record(self.object_name, errors, ttis)
+        self.memory.record(self._throw_object, errors, ttis)
 
     def _late_update(self, t: float, z: np.ndarray, events: list[str]) -> None:
         """The late sample of the frame last commanded as missed, as that frame's measurement,

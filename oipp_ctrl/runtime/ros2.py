@@ -18,7 +18,9 @@ Topics (names from :class:`~oipp_ctrl.runtime.transport.TransportConfig`):
   = the answered sample's) or ``geometry_msgs/msg/Twist`` (``"twist"``: no stamp on the wire,
   received stamp NaN); ``linear.x/y`` in m/s;
 * impact (catcher -> source): ``geometry_msgs/msg/PointStamped``, stamp = the sample the
-  prediction was made from; ``time_to_impact`` is not on the wire (received as NaN).
+  prediction was made from; ``time_to_impact`` is not on the wire (received as NaN);
+* object name (source -> catcher): ``std_msgs/msg/String``, the object the next throws are of;
+  a name too long or holding control characters is dropped and counted in ``malformed``.
 
 ``seq`` is not on the ROS wire: received commands have ``seq = -1`` and received samples a
 counter local to the receiving endpoint (0, 1, 2, ...). Stamps are float seconds on this side
@@ -56,10 +58,12 @@ from oipp_ctrl.runtime.transport import (
     CommandMsg,
     EndpointBase,
     ImpactMsg,
+    ObjectName,
     Sample,
     TransportConfig,
     TransportError,
     as_vector,
+    check_name,
     check_timeout,
     frozen_vector,
 )
@@ -90,6 +94,13 @@ class Time(IdlStruct, typename="builtin_interfaces::msg::dds_::Time_"):
     """Whole seconds, s."""
     nanosec: uint32 = 0
     """Nanoseconds past ``sec``, 0..999999999 ns."""
+
+
+@dataclass
+class String(IdlStruct, typename="std_msgs::msg::dds_::String_"):
+    """std_msgs/msg/String."""
+
+    data: str = ""
 
 
 @dataclass
@@ -300,6 +311,8 @@ class _Ros2Endpoint(EndpointBase):
         self._readers: list[tuple[DataReader, Callable]] = []
         self._writers: list[DataWriter] = []
         self._closed = False
+        self.malformed = 0
+        """Messages dropped because they could not be used (an object name :func:`check_name` refuses)."""
         _acquire_domain(config.domain_id, config.loopback_only)
         try:
             self._participant = DomainParticipant(config.domain_id)
@@ -346,8 +359,13 @@ class _Ros2Endpoint(EndpointBase):
                 received = time.perf_counter()
                 for msg in taken:
                     info = msg.sample_info
-                    if info.valid_data:
-                        batch.append((info.source_timestamp, convert(msg, received)))
+                    if not info.valid_data:
+                        continue
+                    converted = convert(msg, received)
+                    if converted is None:
+                        self.malformed += 1
+                    else:
+                        batch.append((info.source_timestamp, converted))
                 if len(taken) < TAKE_BATCH:
                     break
             if batch:
@@ -430,7 +448,7 @@ class _Ros2Endpoint(EndpointBase):
 
 
 class Ros2Catcher(_Ros2Endpoint):
-    """Catcher side: reads the object and base topics, writes the command and impact topics."""
+    """Catcher side: reads the object, base and object-name topics, writes the command and impact topics."""
 
     def __init__(self, config: TransportConfig) -> None:
         super().__init__(config)
@@ -438,6 +456,7 @@ class Ros2Catcher(_Ros2Endpoint):
         object_type = PointStamped if config.object_type == "point" else PoseStamped
         self._add_reader(config.object_topic, object_type, self._object_to_sample)
         self._add_reader(config.base_topic, Odometry, _odometry_to_base)
+        self._add_reader(config.object_name_topic, String, _string_to_name)
         self._command_stamped = config.command_type == "twist-stamped"
         self._command = self._add_writer(config.command_topic, TwistStamped if self._command_stamped else Twist)
         self._impact = self._add_writer(config.impact_topic, PointStamped)
@@ -469,6 +488,13 @@ def _odometry_to_base(msg: Odometry, received: float) -> BaseState:
                      velocity=frozen_vector((v.x, v.y)), received=received)
 
 
+def _string_to_name(msg: String, received: float) -> ObjectName | None:
+    try:
+        return ObjectName(check_name(msg.data), received)
+    except ValueError:
+        return None
+
+
 def _command_to_msg(msg: TwistStamped | Twist, received: float) -> CommandMsg:
     if isinstance(msg, TwistStamped):
         stamp, lin = from_time(msg.header.stamp), msg.twist.linear
@@ -491,6 +517,7 @@ class Ros2Source(_Ros2Endpoint):
         self._object_point = config.object_type == "point"
         self._object = self._add_writer(config.object_topic, PointStamped if self._object_point else PoseStamped)
         self._base = self._add_writer(config.base_topic, Odometry)
+        self._name = self._add_writer(config.object_name_topic, String)
         command_type = TwistStamped if config.command_type == "twist-stamped" else Twist
         self._add_reader(config.command_topic, command_type, _command_to_msg)
         self._add_reader(config.impact_topic, PointStamped, _impact_to_msg)
@@ -516,3 +543,8 @@ class Ros2Source(_Ros2Endpoint):
             pose=PoseWithCovariance(pose=Pose(position=Point(px, py, 0.0))),
             twist=TwistWithCovariance(twist=Twist(linear=Vector3(vx, vy, 0.0))),
         ))
+
+    def publish_object_name(self, name: str) -> None:
+        """Write the name of the object the next throws are of (:func:`check_name`)."""
+        self._check_open()
+        self._name.write(String(data=check_name(name)))

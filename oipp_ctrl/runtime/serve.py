@@ -4,7 +4,9 @@
 object sample to :meth:`Catcher.step` in arrival order and publishes the command (and the
 impact estimate, when there is one) at once. With a measured base, a sample whose base
 state has not arrived yet (the two come on separate topics) waits for it at most
-``base_wait`` s, then goes on with the last one.
+``base_wait`` s, then goes on with the last one. An object name
+(:class:`~oipp_ctrl.runtime.transport.ObjectName`) becomes the catcher's ``object_name``: the
+throws that start after it are corrected by, and teach, that object's memory.
 
 A watchdog keeps the frame clock during a throw: when the next frame has not arrived
 ``frame_timeout`` s after it was due (one period after the last frame's arrival), the catcher
@@ -46,7 +48,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from oipp_ctrl.runtime.catcher import CATCHING, TRACKING, Catcher, Command
-from oipp_ctrl.runtime.transport import BaseState, CatcherEndpoint, Sample
+from oipp_ctrl.runtime.transport import BaseState, CatcherEndpoint, ObjectName, Sample
 
 IDLE_COLLECT = 0.05
 """Seconds without a message after which the garbage collector runs (once per idle spell)."""
@@ -71,6 +73,8 @@ class ServeStats:
     """Per sample: reception to command published, ms."""
     missed_frames: int = 0
     """Frames that did not come in time, commanded by the watchdog."""
+    object_names: list[str] = field(default_factory=list)
+    """The object names received, in order."""
     major_faults: int = 0
     """Page faults of this process while serving that had to read from disk (a page of code or
     data the kernel had evicted): each one stalls a tick by the read."""
@@ -100,6 +104,7 @@ class ServeStats:
         """JSON-ready summary with the catcher's event counters."""
         ms = np.asarray(self.handling_ms) if self.handling_ms else np.zeros(1)
         return {"samples": self.samples, "overruns": self.overruns, "missed_frames": self.missed_frames,
+                "object_names": list(self.object_names),
                 "major_faults": self.major_faults, "throws": catcher.throws,
                 "events": dict(sorted(catcher.events.items())),
                 "handling_ms": {"median": float(np.median(ms)), "p99": float(np.percentile(ms, 99)),
@@ -138,7 +143,7 @@ def _controller_counters(catcher: Catcher) -> dict[str, int]:
 
 def _loop(catcher, endpoint, stats, measured_base, base_wait, frame_timeout, duration, idle_exit, stop,
           clock) -> ServeStats:
-    queue: deque[Sample] = deque()
+    queue: deque[Sample | ObjectName] = deque()
     base: BaseState | None = None
     t_start = t_last = clock()
     collected = False
@@ -193,9 +198,14 @@ def _loop(catcher, endpoint, stats, measured_base, base_wait, frame_timeout, dur
             if isinstance(msg, BaseState):
                 base = msg
             else:
-                queue.append(msg)
+                queue.append(msg)  # samples and object names, applied in their order
         while queue:
             sample = queue[0]
+            if isinstance(sample, ObjectName):
+                queue.popleft()
+                catcher.object_name = sample.name
+                stats.object_names.append(sample.name)
+                continue
             if measured_base and (base is None or base.stamp < sample.stamp) \
                     and clock() - sample.received < base_wait:
                 break  # its base state is probably still on the way

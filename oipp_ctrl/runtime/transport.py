@@ -1,15 +1,17 @@
 """Transport between the online catcher and its data source (motion capture + robot base).
 
 The catcher side (:class:`CatcherEndpoint`, used by ``oipp serve``) receives object position
-samples (:class:`Sample`, 120 Hz) and measured base states (:class:`BaseState`), and
-publishes one base velocity command (:class:`CommandMsg`) per sample plus the predicted
-impact point (:class:`ImpactMsg`). The source side (:class:`SourceEndpoint`, used by
-``oipp replay`` or a lab bridge) does the opposite. Two implementations share this API:
+samples (:class:`Sample`, 120 Hz), measured base states (:class:`BaseState`) and, between
+throws, the name of the object about to be thrown (:class:`ObjectName`: whose landed throws
+the few-shot adaptation learns from), and publishes one base velocity command
+(:class:`CommandMsg`) per sample plus the predicted impact point (:class:`ImpactMsg`). The
+source side (:class:`SourceEndpoint`, used by ``oipp replay`` or a lab bridge) does the
+opposite. Two implementations share this API:
 
 * ``kind="udp"`` (:mod:`oipp_ctrl.runtime.udp`): a small little-endian datagram protocol
   for labs whose motion-capture streamer is not ROS;
 * ``kind="ros2"`` (:mod:`oipp_ctrl.runtime.ros2`): ROS 2 topics (``geometry_msgs`` /
-  ``nav_msgs``) through the ``cyclonedds`` Python package, without a ROS install (optional
+  ``nav_msgs`` / ``std_msgs``) through the ``cyclonedds`` Python package, without a ROS install (optional
   extra ``pip install 'oipp[ros2]'``).
 
 World frame z-up, SI units. ``received`` on every message is ``time.perf_counter()`` when it
@@ -74,6 +76,37 @@ class BaseState:
 
 
 @dataclass(frozen=True)
+class ObjectName:
+    """The object the next throws are of (an operator's or a classifier's word; empty: none named)."""
+
+    name: str
+    """Its name, at most :data:`MAX_NAME_BYTES` bytes of UTF-8."""
+    received: float
+    """``time.perf_counter()`` when it was read off the transport, s (0.0 on the sending side)."""
+
+
+MAX_NAME_BYTES = 255
+"""Longest object name on the wire, bytes of UTF-8."""
+
+
+def check_name(name: object) -> str:
+    """``name`` if it is a str of at most :data:`MAX_NAME_BYTES` bytes of UTF-8 without control characters.
+
+    Raises
+    ------
+    ValueError
+        Naming what is wrong with it.
+    """
+    if not isinstance(name, str):
+        raise ValueError(f"an object name must be a str, got {type(name).__name__}")
+    if len(name.encode("utf-8")) > MAX_NAME_BYTES:
+        raise ValueError(f"an object name must be at most {MAX_NAME_BYTES} bytes of UTF-8, got {name[:20]!r}...")
+    if any(not c.isprintable() for c in name):
+        raise ValueError(f"an object name must not hold control characters, got {name!r}")
+    return name
+
+
+@dataclass(frozen=True)
 class CommandMsg:
     """One base velocity command, the catcher's answer to one :class:`Sample`."""
 
@@ -127,6 +160,8 @@ class TransportConfig:
     """``"twist-stamped"`` (TwistStamped) or ``"twist"`` (plain Twist: no stamp on the wire)."""
     impact_topic: str = "/oipp/impact"
     """ROS 2 topic of the predicted impact point: geometry_msgs/msg/PointStamped."""
+    object_name_topic: str = "/oipp/object_name"
+    """ROS 2 topic of the name of the object about to be thrown: std_msgs/msg/String."""
     frame_id: str = "world"
     """ROS 2 ``header.frame_id`` written on every stamped message."""
     loopback_only: bool = True
@@ -160,7 +195,7 @@ class TransportConfig:
             raise TransportError(f"TransportConfig.history_depth must be an int >= 1, got {self.history_depth!r}")
         if not self.host:
             raise TransportError("TransportConfig.host must not be empty")
-        for name in ("object_topic", "base_topic", "command_topic", "impact_topic"):
+        for name in ("object_topic", "base_topic", "command_topic", "impact_topic", "object_name_topic"):
             topic = getattr(self, name)
             if not topic or topic.strip("/") == "" or any(c.isspace() for c in topic) or "//" in topic:
                 raise TransportError(f"TransportConfig.{name} must be a ROS 2 topic name like '/oipp/x', got {topic!r}")
@@ -169,7 +204,7 @@ class TransportConfig:
 class CatcherEndpoint(Protocol):
     """The catcher's side of the link: samples and base states in, commands and impacts out."""
 
-    def poll(self, timeout: float) -> list[Sample | BaseState]:
+    def poll(self, timeout: float) -> list[Sample | BaseState | ObjectName]:
         """Everything received so far, in arrival order.
 
         Parameters
@@ -179,7 +214,7 @@ class CatcherEndpoint(Protocol):
 
         Returns
         -------
-        list of Sample or BaseState
+        list of Sample, BaseState or ObjectName
             Possibly empty (nothing arrived within ``timeout``).
         """
         ...
@@ -210,6 +245,10 @@ class SourceEndpoint(Protocol):
 
     def publish_base(self, stamp: float, position: np.ndarray, velocity: np.ndarray) -> None:
         """Send the base position (2,) m and velocity (2,) m/s measured at ``stamp`` s."""
+        ...
+
+    def publish_object_name(self, name: str) -> None:
+        """Send the name of the object the next throws are of (:func:`check_name`)."""
         ...
 
     def poll(self, timeout: float) -> list[CommandMsg | ImpactMsg]:

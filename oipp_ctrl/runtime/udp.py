@@ -14,10 +14,10 @@ offset size type   field
 ====== ==== ====== ==============================================================
 0      4    bytes  magic ``b"OIPP"``
 4      1    u8     version = 1
-5      1    u8     type: 1 sample, 2 base state, 3 command, 4 impact
+5      1    u8     type: 1 sample, 2 base state, 3 command, 4 impact, 5 object name
 6      2    u16    reserved (senders write 0, receivers ignore it)
 8      4    i32    seq: sample = sender's seq; command = seq of the answered sample;
-                   base = sender's running count; impact = -1
+                   base = sender's running count; impact, object name = -1
 12     8    f64    stamp, s
 20     8 n  f64    payload, n values (below)
 ====== ==== ====== ==============================================================
@@ -29,9 +29,11 @@ type   message      payload (f64 each)                          total bytes
 2      base state   px py (m), vx vy (m/s)                      52
 3      command      vx vy (m/s)                                 36
 4      impact       x y z (m), time_to_impact (s)               52
+5      object name  the name's UTF-8 bytes (0-255), not f64     20-275
 ====== ============ =========================================== ===========
 
-NaN and inf travel unchanged (IEEE 754 binary64).
+NaN and inf travel unchanged (IEEE 754 binary64). An object name's stamp is written 0 and not
+read; a name that is not valid UTF-8 or holds control characters is malformed.
 """
 
 from __future__ import annotations
@@ -45,14 +47,17 @@ import time
 import numpy as np
 
 from oipp_ctrl.runtime.transport import (
+    MAX_NAME_BYTES,
     BaseState,
     CommandMsg,
     EndpointBase,
     ImpactMsg,
+    ObjectName,
     Sample,
     TransportConfig,
     TransportError,
     as_vector,
+    check_name,
     check_timeout,
     frozen_vector,
 )
@@ -61,7 +66,7 @@ MAGIC = b"OIPP"
 """First four bytes of every datagram."""
 VERSION = 1
 """Protocol version byte."""
-TYPE_SAMPLE, TYPE_BASE, TYPE_COMMAND, TYPE_IMPACT = 1, 2, 3, 4
+TYPE_SAMPLE, TYPE_BASE, TYPE_COMMAND, TYPE_IMPACT, TYPE_NAME = 1, 2, 3, 4, 5
 """Message type bytes."""
 
 HEADER = struct.Struct("<4sBBHi")
@@ -74,6 +79,8 @@ COMMAND = struct.Struct("<4sBBHid2d")
 """Header + stamp + vx vy (36 bytes)."""
 IMPACT = struct.Struct("<4sBBHid4d")
 """Header + stamp + x y z time_to_impact (52 bytes)."""
+NAME = struct.Struct("<4sBBHid")
+"""Header + stamp (20 bytes), then the object name's UTF-8 bytes."""
 
 LAYOUTS = {TYPE_SAMPLE: SAMPLE, TYPE_BASE: BASE, TYPE_COMMAND: COMMAND, TYPE_IMPACT: IMPACT}
 """Struct of each message type."""
@@ -97,11 +104,27 @@ def encode(kind: int, seq: int, stamp: float, values: np.ndarray) -> bytes:
     return LAYOUTS[kind].pack(MAGIC, VERSION, kind, 0, _seq(seq), float(stamp), *values.tolist())
 
 
-def decode(data: bytes, received: float) -> Sample | BaseState | CommandMsg | ImpactMsg | None:
+def encode_name(name: str) -> bytes:
+    """The object-name datagram of ``name`` (:func:`~oipp_ctrl.runtime.transport.check_name`)."""
+    return NAME.pack(MAGIC, VERSION, TYPE_NAME, 0, -1, 0.0) + check_name(name).encode("utf-8")
+
+
+def _decode_name(data: bytes, received: float) -> ObjectName | None:
+    if not NAME.size <= len(data) <= NAME.size + MAX_NAME_BYTES:
+        return None
+    try:
+        return ObjectName(check_name(data[NAME.size:].decode("utf-8")), received)
+    except (UnicodeDecodeError, ValueError):
+        return None
+
+
+def decode(data: bytes, received: float) -> Sample | BaseState | CommandMsg | ImpactMsg | ObjectName | None:
     """The message in ``data``, or None when it is malformed."""
     if len(data) < HEADER.size:
         return None
     magic, version, kind, _reserved, seq = HEADER.unpack_from(data)
+    if magic == MAGIC and version == VERSION and kind == TYPE_NAME:
+        return _decode_name(data, received)
     layout = LAYOUTS.get(kind)
     if magic != MAGIC or version != VERSION or layout is None or len(data) != layout.size:
         return None
@@ -227,9 +250,10 @@ class _UdpEndpoint(EndpointBase):
 
 
 class UdpCatcher(_UdpEndpoint):
-    """Catcher side: binds ``catcher_port``, receives samples and base states, sends commands/impacts."""
+    """Catcher side: binds ``catcher_port``, receives samples, base states and object names, sends
+    commands/impacts."""
 
-    _accepts = (Sample, BaseState)
+    _accepts = (Sample, BaseState, ObjectName)
 
     def __init__(self, config: TransportConfig) -> None:
         super().__init__(config, config.catcher_port, "catcher_port", config.source_port)
@@ -262,3 +286,7 @@ class UdpSource(_UdpEndpoint):
         values = np.concatenate([as_vector(position, 2, "position"), as_vector(velocity, 2, "velocity")])
         self._send(encode(TYPE_BASE, self._base_count & 0x7FFFFFFF, stamp, values))
         self._base_count += 1
+
+    def publish_object_name(self, name: str) -> None:
+        """Send the name of the object the next throws are of."""
+        self._send(encode_name(name))

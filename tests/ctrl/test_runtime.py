@@ -431,7 +431,8 @@ def test_a_late_sample_revises_every_online_form(sim_throws, name):
 
 
 class ScheduledEndpoint:
-    """A catcher endpoint in memory on a simulated clock: sample k arrives at its stamp, a poll
+    """A catcher endpoint in memory on a simulated clock: item k (a sample's stamp and position, or
+    a time and an object name) arrives at its stamp, a poll
     that finds nothing due moves the clock to the next arrival or by its timeout, and stepping the
     catcher takes no time, so what ``serve`` does depends on the stamps alone, not on the load."""
 
@@ -448,7 +449,9 @@ class ScheduledEndpoint:
             self.now = min(self.now + timeout, self.pending[0][0] if self.pending else math.inf)
         due = [s for s in self.pending if s[0] <= self.now]
         self.pending = self.pending[len(due):]
-        return [Sample(t, p, k, self.now) for k, (t, p) in enumerate(due)]
+        from oipp_ctrl.runtime.transport import ObjectName  # an item (t, "name") is an object name
+        return [ObjectName(p, self.now) if isinstance(p, str) else Sample(t, p, k, self.now)
+                for k, (t, p) in enumerate(due)]
 
     def publish_command(self, stamp, velocity, seq):
         self.commands.append((stamp, velocity.copy()))
@@ -706,3 +709,36 @@ def test_the_catchers_memory_is_what_the_offline_tick_posteriors_learn(sim_throw
     np.testing.assert_allclose(mean, offline[cases[1].label][0], rtol=0, atol=1e-12)  # measured: 2e-17
     np.testing.assert_allclose(cov, offline[cases[1].label][1], rtol=1e-9, atol=1e-12)
     assert not offline[cases[0].label][0].any()
+
+
+def test_serve_applies_an_object_name_from_the_next_throw_on():
+    """Names arrive on the transport between (and once during) throws: each throw learns under
+    the name it started with, a name given mid-throw applies to the throw after it."""
+    from oipp_ctrl.runtime.serve import serve
+    from oipp_est.adaptation import AdaptationPrior, ObjectMemory
+
+    ds = generate(3, seed=3)
+    throws = list(ds.select([ds.objects[0]]))[:3]
+    eye = np.eye(3)[None]
+    prior = AdaptationPrior((0.0, math.inf), np.array([0.3]), np.ones(1, dtype=int), 0.04 * eye, 0.01 * eye,
+                            0.02 * eye, np.ones(1), np.ones(1))
+    items, offset = [], 0.0
+    for i, tr in enumerate(throws):
+        if i != 1:
+            items.append((offset + tr.t[0] - 0.5, "a" if i == 0 else "b"))
+        samples = [(offset + t, p) for t, p in zip(tr.t, tr.p, strict=True)]
+        if i == 1:  # a name during the second throw: for the third
+            samples.insert(len(samples) // 2, (samples[len(samples) // 2][0], "c"))
+        items += samples
+        offset += tr.t[-1] - tr.t[0] + 2.0
+    # "b" comes before the third throw, after "c": the third throw is b's
+    endpoint = ScheduledEndpoint(items)
+    catcher = Catcher.from_names("ekf-physics", "pid", "quadruped", ekf=EKFConfig.preset("sim"))
+    catcher.memory = ObjectMemory(prior)
+    catcher.reset(base_position=throws[0].p[-1, :2])
+    stats = serve(catcher, endpoint, measured_base=False, idle_exit=3.0, clock=endpoint.clock)
+    assert stats.object_names == ["a", "c", "b"] and catcher.throws == 3
+    memory = catcher.memory
+    assert (memory.n_throws("a"), memory.n_throws("b"), memory.n_throws("c")) == (2, 1, 0)
+    assert catcher.object_name == "b"
+

@@ -21,9 +21,11 @@ from oipp_ctrl.runtime.transport import (
     BaseState,
     CommandMsg,
     ImpactMsg,
+    ObjectName,
     Sample,
     TransportConfig,
     TransportError,
+    check_name,
     open_catcher,
     open_source,
 )
@@ -128,6 +130,50 @@ def test_udp_passes_nan_and_inf_positions_through():
         source.publish_sample(1.0, np.array([np.nan, np.inf, -np.inf]), 0)
         (sample,) = _collect(catcher, 1)
         assert np.isnan(sample.position[0]) and sample.position[1] == np.inf and sample.position[2] == -np.inf
+
+
+def test_an_object_name_must_be_short_printable_text():
+    assert check_name("") == "" and check_name("soft frisbee") == "soft frisbee"
+    assert check_name("é" * 127) == "é" * 127  # 254 bytes
+    with pytest.raises(ValueError, match="at most 255 bytes"):
+        check_name("é" * 128)
+    with pytest.raises(ValueError, match="control characters"):
+        check_name("disc\n")
+    with pytest.raises(ValueError, match="must be a str"):
+        check_name(b"disc")
+
+
+def test_udp_object_names_arrive_in_order_between_the_samples():
+    cfg = _udp_config()
+    with open_catcher(cfg) as catcher, open_source(cfg) as source:
+        source.publish_object_name("boomerang")
+        source.publish_sample(1.0, np.zeros(3), 0)
+        source.publish_object_name("")
+        source.publish_object_name("sand can ü")
+        got = _collect(catcher, 4)
+        assert [type(m) for m in got] == [ObjectName, Sample, ObjectName, ObjectName]
+        assert [m.name for m in got if isinstance(m, ObjectName)] == ["boomerang", "", "sand can ü"]
+        assert catcher.malformed == 0
+        with pytest.raises(ValueError, match="control characters"):
+            source.publish_object_name("a\tb")
+
+
+def test_udp_drops_malformed_object_names():
+    cfg = _udp_config()
+    head = udp.NAME.pack(b"OIPP", 1, udp.TYPE_NAME, 0, -1, 0.0)
+    bad = [head + b"\xff\xfe", head + b"x" * 256, head + b"a\x00b", head[:-1]]
+    with open_catcher(cfg) as catcher, socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
+        for data in bad:
+            raw.sendto(data, ("127.0.0.1", cfg.catcher_port))
+        raw.sendto(head + b"kite", ("127.0.0.1", cfg.catcher_port))
+        got = _collect(catcher, 1)
+        time.sleep(0.02)
+        got += catcher.poll(0.0)
+        assert [m.name for m in got] == ["kite"] and catcher.malformed == len(bad)
+    with open_source(cfg) as source, socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
+        raw.sendto(head + b"kite", ("127.0.0.1", cfg.source_port))  # names go to the catcher only
+        time.sleep(0.02)
+        assert source.poll(0.0) == [] and source.malformed == 1
 
 
 def test_udp_drops_and_counts_malformed_datagrams():
@@ -235,6 +281,33 @@ def test_ros2_round_trip_of_each_message_type(ros2_config):
         assert command.stamp == 12.5 and command.seq == -1 and command.velocity.tolist() == [2.5, -0.5]
         assert impact.stamp == 12.5 and impact.point.tolist() == [0.3, 0.7, 0.45]
         assert math.isnan(impact.time_to_impact)  # PointStamped cannot carry it
+
+
+def test_ros2_object_names_on_a_string_topic(ros2_config):
+    from cyclonedds.pub import DataWriter
+    from cyclonedds.topic import Topic
+
+    from oipp_ctrl.runtime.ros2 import String
+
+    with open_catcher(ros2_config) as catcher, open_source(ros2_config) as source:
+        _connected(catcher, source)
+        source.publish_object_name("boomerang")
+        (got,) = _collect(catcher, 1)
+        assert isinstance(got, ObjectName) and got.name == "boomerang" and got.received > 0
+        # a foreign writer's name with a control character is dropped and counted
+        topic = Topic(source._participant, "rt" + ros2_config.object_name_topic, String, qos=source.qos)
+        writer = DataWriter(source._participant, topic, qos=source.qos)
+        deadline = time.perf_counter() + 3.0
+        while not writer.get_matched_subscriptions() and time.perf_counter() < deadline:
+            time.sleep(0.005)
+        writer.write(String(data="bad\nname"))
+        source.publish_object_name("kite")
+        got = _collect(catcher, 1)
+        while catcher.malformed == 0 and time.perf_counter() < deadline:  # the two writers' order may differ
+            got += catcher.poll(0.05)
+        assert [m.name for m in got] == ["kite"] and catcher.malformed == 1
+        for entity in (writer, topic):
+            entity.__del__()
 
 
 def test_ros2_echoed_stamp_pairs_with_wire_stamp(ros2_config):
