@@ -33,16 +33,18 @@ def add_catcher_flags(p: argparse.ArgumentParser) -> None:
                         "machine's speed (default: none, the offline loop's commands)")
 
 
-def add_adapt_flags(p: argparse.ArgumentParser, memory_file: bool = True) -> None:
-    """``--adapt JSON --object NAME [--adapt-window N]``: the served catcher learns the thrown object
-    (and, with ``memory_file``, ``--adapt-memory FILE``: its memory outlives the process)."""
+def add_adapt_flags(p: argparse.ArgumentParser, object_flag: bool = True, memory_file: bool = True) -> None:
+    """``--adapt JSON [--object NAME] [--adapt-window N]``: the served catcher learns the thrown object
+    (``--object`` with ``object_flag``; and, with ``memory_file``, ``--adapt-memory FILE``: its memory
+    outlives the process)."""
     p.add_argument("--adapt", default=None, metavar="JSON",
                    help="few-shot adaptation to the thrown object (oipp_est.adaptation): its prior, a file of "
                         "AdaptationPrior.as_dict() or the JSON of oipp cv --adapt (the --predictor's prior fitted on "
                         "every object); the catcher learns from each throw that lands (default: off)")
-    p.add_argument("--object", default="",
-                   help="name of the object thrown, whose landed throws --adapt learns from (an object-name message "
-                        "on the transport names another for the throws after it)")
+    if object_flag:
+        p.add_argument("--object", default="",
+                       help="name of the object thrown, whose landed throws --adapt learns from (an object-name "
+                            "message on the transport names another for the throws after it)")
     p.add_argument("--adapt-window", type=int, default=0, metavar="N",
                    help="landed throws --adapt remembers (default 0: all)")
     if not memory_file:

@@ -5,15 +5,17 @@ Example::
     oipp replay --data ../shared/data/oipp-real --format oipp-csv --throws 100 --transport udp \\
         --protocol quadruped --predictor ekf-physics --controller mpc --json out/replay.json
 
-With ``--adapt JSON --object NAME`` the catcher it starts learns the object from each throw that
-lands (``oipp serve --adapt``): the object's throws are replayed in recording order, and the
-offline reference is corrected the same way (:func:`oipp_ctrl.catching.tick_posteriors`).
+With ``--adapt JSON`` the catcher it starts learns each object from its throws that land
+(``oipp serve --adapt``): the objects take turns, each one's throws in recording order, every
+throw named on the transport before it is streamed (``publish_object_name``), and the offline
+reference is corrected the same way (:func:`oipp_ctrl.catching.tick_posteriors`).
 """
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
+import itertools
 import json
 import resource
 import signal
@@ -48,7 +50,7 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("replay", help="stream recorded throws into a catcher and score the catches",
                               description="Replay recorded throws at their timing into a catcher over a transport.")
     add_catcher_flags(p)
-    add_adapt_flags(p, memory_file=False)  # the offline reference starts from an empty memory too
+    add_adapt_flags(p, object_flag=False, memory_file=False)  # names go on the transport; memories start empty
     add_transport_flags(p)
     p.add_argument("--throws", type=int, default=20, help="throws replayed (one trial each) (default: %(default)s)")
     p.add_argument("--objects", default=None, help="objects A,B (default: all)")
@@ -91,40 +93,36 @@ def _serve_argv(args, stats: Path) -> list[str]:
         argv += ["--priority", str(args.serve_priority)]
     if args.frame_timeout is not None:
         argv += ["--frame-timeout", str(args.frame_timeout)]
-    if args.adapt is not None:
-        argv += ["--adapt", args.adapt, "--object", args.object, "--adapt-window", str(args.adapt_window)]
+    if args.adapt is not None:  # the objects are named on the transport, throw by throw
+        argv += ["--adapt", args.adapt, "--adapt-window", str(args.adapt_window)]
     return argv
 
 
 def _pick_throws(args, config):
     """Throws to replay (copy 0, crossing after the history) of the chosen objects, in a seeded order
-    (with ``--adapt``: of ``--object`` alone, in recording order)."""
+    (with ``--adapt``: the objects in turn, each one's throws in recording order)."""
     from oipp_ctrl.catching import prepare_case
     from oipp_est.adaptation import throw_numbers
 
     ds = load_data(args, config.plane_height)
     names = [s.strip() for s in args.objects.split(",")] if args.objects else ds.objects
-    if args.adapt is not None:
-        if not args.object or args.object not in ds.objects:
-            raise SystemExit(f"replay --adapt: --object must name one object of the data ({', '.join(ds.objects)}), "
-                             f"got {args.object!r}")
-        if args.objects and names != [args.object]:
-            raise SystemExit(f"replay --adapt replays the throws of --object {args.object} alone, not --objects "
-                             f"{args.objects}")
-        names = [args.object]
     ds = ds.select(names)
-    order = (np.argsort(throw_numbers([tr.label for tr in ds]), kind="stable") if args.adapt is not None
-             else np.random.default_rng(args.seed).permutation(len(ds)))
-    trajs = []
+
+    def usable(tr) -> bool:
+        return tr.copy_id == 0 and prepare_case(tr, "replay", config) is not None
+
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # unusable throws are skipped here, counted by the caller
-        for i in order:
-            tr = ds[int(i)]
-            if tr.copy_id == 0 and prepare_case(tr, "replay", config) is not None:
-                trajs.append(tr)
-            if len(trajs) == args.throws:
-                break
-    return trajs
+        if args.adapt is None:
+            order = np.random.default_rng(args.seed).permutation(len(ds))
+            return list(itertools.islice((tr for tr in (ds[int(i)] for i in order) if usable(tr)), args.throws))
+        queues = []
+        for name in names:
+            own = [tr for tr in ds if tr.object_name == name]
+            queues.append([own[int(i)] for i in np.argsort(throw_numbers([tr.label for tr in own]), kind="stable")
+                           if usable(own[int(i)])])
+    rounds = itertools.zip_longest(*queues)  # the first throw of every object, then the second, ...
+    return [tr for tr in itertools.chain.from_iterable(rounds) if tr is not None][:args.throws]
 
 
 def _offline_misses(args, trajs, cases, starts, robot, protocol, config, adapt: bool = True) -> np.ndarray:
@@ -233,7 +231,9 @@ def run_replay(args) -> int:
     try:
         with probes as stalls, realtime_scheduling(args.priority), open_source(transport_config(args)) as endpoint:
             t0, faults0 = time.perf_counter(), resource.getrusage(resource.RUSAGE_SELF).ru_majflt
-            runs = replay(endpoint, trajs, cases, starts, robot, rate=args.rate, faults=faults, seed=args.seed)
+            names = [tr.object_name for tr in trajs] if args.adapt is not None else None
+            runs = replay(endpoint, trajs, cases, starts, robot, rate=args.rate, faults=faults, seed=args.seed,
+                          names=names)
             wall, major_faults = time.perf_counter() - t0, resource.getrusage(resource.RUSAGE_SELF).ru_majflt - faults0
     finally:
         serve_stats = None
@@ -269,7 +269,7 @@ def run_replay(args) -> int:
                    "solve_time_limit": args.solve_time_limit, "stall_probe": args.stall_probe,
                    "transport": dataclasses.asdict(transport_config(args)), "plane_height": config.plane_height,
                    "robot": dataclasses.asdict(robot), "labels": [c.label for c in cases],
-                   "adapt": args.adapt, "object": args.object, "adapt_window": args.adapt_window},
+                   "adapt": args.adapt, "adapt_window": args.adapt_window},
     }
     if args.adapt is not None:  # what the adaptation bought: the same trials offline without it
         plain = _offline_misses(args, trajs, cases, starts, robot, protocol, config, adapt=False)

@@ -26,7 +26,7 @@ import dataclasses
 import gc
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -250,14 +250,20 @@ def back_to_back(trajs: list[Trajectory], pause: float = 0.5,
 
 def replay(endpoint: SourceEndpoint, trajs: list[Trajectory], cases: list[ThrowCase], starts: list[np.ndarray],
            robot: RobotConfig, *, rate: float = 1.0, faults: Faults | None = None, seed: int = 0,
-           pause: float = 0.5) -> list[ThrowReplay]:
-    """Replay every throw in turn (their stamps as given, e.g. by :func:`back_to_back`)."""
+           pause: float = 0.5, names: Sequence[str] | None = None) -> list[ThrowReplay]:
+    """Replay every throw in turn (their stamps as given, e.g. by :func:`back_to_back`), each one
+    after its object's name where ``names`` gives them (``publish_object_name``)."""
     faults = faults or Faults()
     rng = np.random.default_rng(seed)
     out, seq = [], 0
     gc_was_enabled = gc.isenabled()
     try:
-        for traj, case, start in progress(list(zip(trajs, cases, starts, strict=True)), desc="replay", unit="throw"):
+        if names is not None and len(names) != len(trajs):
+            raise ValueError(f"replay: {len(names)} names for {len(trajs)} throws")
+        for i, (traj, case, start) in enumerate(progress(list(zip(trajs, cases, starts, strict=True)), desc="replay",
+                                                         unit="throw")):
+            if names is not None:
+                endpoint.publish_object_name(names[i])
             gc.disable()  # no collection pauses inside a throw: the replay's clock is the robot's
             steal0 = host_steal_seconds()
             run = replay_throw(endpoint, traj, case, start, robot, rate=rate, seq0=seq, faults=faults, rng=rng)

@@ -159,32 +159,44 @@ def test_a_replay_with_a_flag_the_catcher_refuses_stops_before_it_starts(sim_fol
     assert not out.exists()
 
 
-def test_replay_with_adapt_learns_the_object_as_the_offline_reference(tmp_path):
-    """``--adapt --object``: one object's throws in recording order into a catcher that learns from
-    each landed throw; its misses equal the offline reference's, corrected the same way. The first
-    throw is missed as without adaptation, the later ones otherwise."""
+@pytest.mark.parametrize("transport", ["udp", "ros2"])
+def test_replay_with_adapt_learns_each_named_object_as_the_offline_reference(tmp_path, transport):
+    """``--adapt``: two objects take turns, each one's throws in recording order and named on the
+    transport before each throw, into a catcher that learns from every landed throw; its misses
+    equal the offline reference's, corrected the same way. Each object's first throw is missed as
+    without adaptation, its later ones otherwise."""
     from oipp_est.adaptation import AdaptationPrior
 
-    ds = generate(4, seed=5)
-    name = ds.objects[3]
-    folder = tmp_path / "one"
-    save_dataset(Dataset(tuple(ds.select([name])), "one"), folder)
+    ds = generate(3, seed=5)
+    names = list(ds.objects[2:4])
+    folder = tmp_path / "two"
+    save_dataset(Dataset(tuple(ds.select(names)), "two"), folder)
     eye = np.broadcast_to(np.eye(3), (2, 3, 3))
     prior = AdaptationPrior((0.0, 0.3, float("inf")), np.array([0.15, 0.6]), np.ones(2, dtype=int), 0.04 * eye,
                             0.001 * eye, 0.01 * eye, np.ones(2), np.ones(2))
     path = tmp_path / "prior.json"
     path.write_text(json.dumps(prior.as_dict()))
-    res = run_replay(folder, tmp_path, *udp_ports(), "--adapt", str(path), "--object", name)
-    assert res["config"]["labels"] == sorted(res["config"]["labels"], key=lambda s: float(s.split("#")[1]))
-    assert res["config"]["object"] == name and res["catcher"]["throws"] == 4
+    if transport == "ros2":
+        pytest.importorskip("cyclonedds", reason="the ROS 2 transport needs the optional 'ros2' extra")
+        link = ["--transport", "ros2", "--domain-id", str(100 + (os.getpid() + 7) % 100)]
+    else:
+        link = udp_ports()
+    res = run_replay(folder, tmp_path, *link, "--adapt", str(path), "--throws", "6")
+    labels = res["config"]["labels"]
+    assert [lab.split("#")[0] for lab in labels] == [names[0], names[1]] * 3
+    for name in names:
+        own = [float(lab.split("#")[1]) for lab in labels if lab.startswith(name + "#")]
+        assert own == sorted(own)
+    assert res["catcher"]["object_names"] == [lab.split("#")[0] for lab in labels]
+    assert res["catcher"]["throws"] == 6
     assert res["miss_m"] == pytest.approx(res["offline_miss_m"], abs=1e-9)
     plain = res["unadapted_offline_miss_m"]
-    assert res["miss_m"][0] == pytest.approx(plain[0], abs=1e-12)  # nothing learned before the first landed
-    assert all(abs(m - p) > 1e-4 for m, p in zip(res["miss_m"][1:], plain[1:], strict=True))
+    assert res["miss_m"][:2] == pytest.approx(plain[:2], abs=1e-12)  # nothing learned before each first
+    assert all(abs(m - p) > 1e-4 for m, p in zip(res["miss_m"][2:], plain[2:], strict=True))
     assert set(res["unadapted_offline_success"]) == set(RADII)
 
 
-def test_replay_with_adapt_needs_an_object_of_the_data(sim_folder, tmp_path, capsys):
+def test_replay_with_adapt_refuses_a_bad_window_before_it_starts(sim_folder, tmp_path, capsys):
     from oipp_est.adaptation import AdaptationPrior
 
     eye = np.eye(3)[None]
@@ -192,9 +204,9 @@ def test_replay_with_adapt_needs_an_object_of_the_data(sim_folder, tmp_path, cap
     path.write_text(json.dumps(AdaptationPrior((0.0, float("inf")), np.array([0.3]), np.ones(1, dtype=int),
                                                0.04 * eye, 0.01 * eye, 0.02 * eye, np.ones(1), np.ones(1)).as_dict()))
     args = ["replay", "--data", str(sim_folder), "--format", "oipp", "--throws", "1", "--rate", "0",
-            "--adapt", str(path), "--json", str(tmp_path / "r.json"), *udp_ports()]
-    assert main([*args, "--object", "kite"]) == 2
-    assert "--object must name one object of the data" in capsys.readouterr().err
-    assert main([*args, "--adapt-window", "-1"]) == 2
+            "--json", str(tmp_path / "r.json"), *udp_ports()]
+    assert main([*args, "--adapt", str(path), "--adapt-window", "-1"]) == 2
     assert "--adapt-window must be >= 0" in capsys.readouterr().err
+    assert main([*args, "--adapt", str(tmp_path / "nope.json")]) == 2
+    assert "cannot read a JSON file" in capsys.readouterr().err
     assert not (tmp_path / "r.json").exists()
