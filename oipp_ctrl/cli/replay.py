@@ -125,9 +125,10 @@ def _pick_throws(args, config):
     return [tr for tr in itertools.chain.from_iterable(rounds) if tr is not None][:args.throws]
 
 
-def _offline_misses(args, trajs, cases, starts, robot, protocol, config, adapt: bool = True) -> np.ndarray:
-    """The offline closed loop on the same trials (batched predictions, the same controller;
-    corrected as the catcher's memory corrects them with ``--adapt``, unless ``adapt`` is False)."""
+def _offline_misses(args, trajs, cases, starts, robot, protocol, config) -> tuple[np.ndarray, np.ndarray | None]:
+    """The offline closed loop on the same trials (batched predictions, the same controller),
+    corrected as the catcher's memory corrects them with ``--adapt``; and with ``--adapt`` the
+    same loop without the correction (else None)."""
     from oipp_ctrl.catching import (
         adapted_predictions,
         predict_cases,
@@ -147,18 +148,23 @@ def _offline_misses(args, trajs, cases, starts, robot, protocol, config, adapt: 
     pred = make_predictor(args.predictor, train=train, val=val, checkpoints=parse_checkpoints(args.checkpoint),
                           seed=args.seed, ekf=ekf)
     observations = observe_many(trajs, ekf)
-    preds = predict_cases(pred, cases, observations, config.plane_height)
-    if adapt and args.adapt is not None:
-        prior = load_adaptation_prior(args.adapt, args.predictor)
-        posteriors = tick_posteriors(prior, cases, preds, observations, args.adapt_window)
-        preds = [adapted_predictions(c, p, o, prior, *posteriors[c.label])
-                 for c, p, o in zip(cases, preds, observations, strict=True)]
-    misses = []
-    for case, p, st in zip(cases, preds, starts, strict=True):
-        p = smooth_predictions(case, p, config.target_smoothing)
-        ctrl = make_controller(args.controller, robot, protocol)
-        misses.append(simulate_throw(case, p, ctrl, robot, st[None]).miss[0])
-    return np.array(misses)
+    plain = predict_cases(pred, cases, observations, config.plane_height)
+
+    def misses(preds) -> np.ndarray:
+        out = []
+        for case, p, st in zip(cases, preds, starts, strict=True):
+            p = smooth_predictions(case, p, config.target_smoothing)
+            ctrl = make_controller(args.controller, robot, protocol)
+            out.append(simulate_throw(case, p, ctrl, robot, st[None]).miss[0])
+        return np.array(out)
+
+    if args.adapt is None:
+        return misses(plain), None
+    prior = load_adaptation_prior(args.adapt, args.predictor)
+    posteriors = tick_posteriors(prior, cases, plain, observations, args.adapt_window)
+    adapted = [adapted_predictions(c, p, o, prior, *posteriors[c.label])
+               for c, p, o in zip(cases, plain, observations, strict=True)]
+    return misses(adapted), misses(plain)
 
 
 def _deadline_misses(run, deadline_ms: float) -> int:
@@ -242,7 +248,7 @@ def run_replay(args) -> int:
             server.wait(timeout=30)
             serve_stats = json.loads(stats_path.read_text()) if stats_path.is_file() else None
     misses = np.array([r.miss for r in runs])
-    offline = _offline_misses(args, trajs, cases, starts, robot, protocol, config)
+    offline, unadapted = _offline_misses(args, trajs, cases, starts, robot, protocol, config)
     lat = np.concatenate([r.latency_ms for r in runs]) if runs else np.zeros(0)
     deadline_ms = robot.dt * 1e3
     result = {
@@ -271,10 +277,9 @@ def run_replay(args) -> int:
                    "robot": dataclasses.asdict(robot), "labels": [c.label for c in cases],
                    "adapt": args.adapt, "adapt_window": args.adapt_window},
     }
-    if args.adapt is not None:  # what the adaptation bought: the same trials offline without it
-        plain = _offline_misses(args, trajs, cases, starts, robot, protocol, config, adapt=False)
-        result["unadapted_offline_success"] = {f"{r:.2f}": float(np.mean(plain <= r)) for r in config.radii}
-        result["unadapted_offline_miss_m"] = plain.tolist()
+    if unadapted is not None:  # what the adaptation bought: the same trials offline without it
+        result["unadapted_offline_success"] = {f"{r:.2f}": float(np.mean(unadapted <= r)) for r in config.radii}
+        result["unadapted_offline_miss_m"] = unadapted.tolist()
     write_json(args.json, result)
     print(json.dumps({k: result[k] for k in ("throws", "success", "offline_success", "latency_ms",
                                              "deadline_misses", "dropped")}, indent=2))
