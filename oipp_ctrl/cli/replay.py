@@ -44,6 +44,9 @@ from oipp_ctrl.cli.common import positive_float, rt_priority
 from oipp_est.data.formats import ekf_config, plane_height
 from oipp_est.outputs import write_json
 
+PEER_WAIT = 10.0
+"""Longest wait for the catcher's readers to match the replay's writers before the first throw, s."""
+
 
 def register(subparsers) -> None:
     """Add the ``replay`` command."""
@@ -236,6 +239,8 @@ def run_replay(args) -> int:
     probes = stall_probes(args.stall_probe) if args.stall_probe is not None else contextlib.nullcontext()
     try:
         with probes as stalls, realtime_scheduling(args.priority), open_source(transport_config(args)) as endpoint:
+            if not endpoint.wait_for_peer(PEER_WAIT):  # ROS 2 delivers only what is written after matching
+                raise SystemExit(f"replay: the catcher did not subscribe to every topic within {PEER_WAIT:g} s")
             t0, faults0 = time.perf_counter(), resource.getrusage(resource.RUSAGE_SELF).ru_majflt
             names = [tr.object_name for tr in trajs] if args.adapt is not None else None
             runs = replay(endpoint, trajs, cases, starts, robot, rate=args.rate, faults=faults, seed=args.seed,
