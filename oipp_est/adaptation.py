@@ -284,6 +284,11 @@ class ObjectMemory:
         """Landed throws of ``obj`` in memory."""
         return len(self._throws.get(obj, ()))
 
+    @property
+    def objects(self) -> dict[str, int]:
+        """Landed throws in memory per object, sorted by name."""
+        return {o: len(ts) for o, ts in sorted(self._throws.items())}
+
     def throw_means(self, obj: str) -> list[dict[int, np.ndarray]]:
         """``obj``'s landed throws in memory, oldest first: each its mean error ``(3,)`` per lead bin
         it had queries in."""

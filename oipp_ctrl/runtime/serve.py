@@ -105,6 +105,7 @@ class ServeStats:
         ms = np.asarray(self.handling_ms) if self.handling_ms else np.zeros(1)
         return {"samples": self.samples, "overruns": self.overruns, "missed_frames": self.missed_frames,
                 "object_names": list(self.object_names),
+                "memory": None if catcher.memory is None else catcher.memory.objects,
                 "major_faults": self.major_faults, "throws": catcher.throws,
                 "events": dict(sorted(catcher.events.items())),
                 "handling_ms": {"median": float(np.median(ms)), "p99": float(np.percentile(ms, 99)),

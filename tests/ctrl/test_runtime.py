@@ -741,4 +741,6 @@ def test_serve_applies_an_object_name_from_the_next_throw_on():
     memory = catcher.memory
     assert (memory.n_throws("a"), memory.n_throws("b"), memory.n_throws("c")) == (2, 1, 0)
     assert catcher.object_name == "b"
+    report = stats.to_dict(catcher)
+    assert report["object_names"] == ["a", "c", "b"] and report["memory"] == {"a": 2, "b": 1}
 
