@@ -82,8 +82,10 @@ Faults and fallbacks follow the point MPC: a non-finite state, target or time to
 solved (the previous plan of the most probable scenario shifted by one tick, or a safe stop;
 counted in ``faults`` and ``fallbacks``); an invalid covariance or mixture (non-finite, not
 positive semi-definite, negative or zero weights) counts a fault and is planned as absent; a
-solve that does not converge falls back to the shifted plan (the first tick of a trial to the
-unconverged iterate, projected), a non-finite iterate sets OSQP up afresh; a Ctrl-C caught by
+solve stopped at the iteration limit gives its iterate, as the point MPC's does (``inexact``;
+with ``accept_max_iter`` False it falls back like any other unconverged solve); a solve that
+does not converge falls back to the shifted plan (the first tick of a trial to the unconverged
+iterate, projected), a non-finite iterate sets OSQP up afresh; a Ctrl-C caught by
 OSQP is re-raised. A mixture with more points than the QP holds raises ValueError.
 """
 
@@ -131,11 +133,14 @@ class HedgeConfig(MPCConfig):
     huber_sides: int = 8
     """Vertices of the polygon whose gauge stands in for the norm in the Huber term's linear part
     (even, so the gauge is symmetric, a norm)."""
-    max_iter: int = 1000
-    """OSQP iteration limit: the scenario QP, five plans in one, converges in more iterations
-    than the point MPC's (its catches were measured with this limit)."""
-    accept_max_iter: bool = False
-    """A solve stopped at ``max_iter`` falls back to the shifted plan (as measured)."""
+    max_iter: int = 100
+    """OSQP iteration limit, which bounds the tick time (about 40 us per ADMM iteration on the
+    quadruped's scenario QP, five plans in one): about half of its solves stop here; each
+    trial's next solve goes on from the iterate, so the plan keeps converging from tick to tick."""
+    accept_max_iter: bool = True
+    """Use the last iterate of a solve stopped at ``max_iter`` (counted in ``inexact``): the same
+    catches as solving to the tolerance with a limit of 1000, within the binomial noise;
+    False: such a solve falls back to the shifted plan."""
 
     def __post_init__(self) -> None:
         super().__post_init__()

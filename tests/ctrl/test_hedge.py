@@ -247,7 +247,7 @@ def test_a_short_mixture_fills_the_slots_without_changing_it():
 @pytest.mark.parametrize("failure", ["max_iter", "nan"])
 @pytest.mark.parametrize("has_plan", [False, True])
 def test_solver_failure_gives_a_finite_safe_command_and_is_counted(failure, has_plan):
-    ctrl = HedgeController(HedgeConfig(), QUADRUPED)
+    ctrl = HedgeController(HedgeConfig(max_iter=1000, accept_max_iter=False), QUADRUPED)
     robot = Robot(QUADRUPED, np.zeros((1, 2)))
     ctrl.reset(1)
     target, cov = np.array([0.5, 0.3]), np.diag([0.04, 0.01])[None]
@@ -275,6 +275,39 @@ def test_solver_failure_gives_a_finite_safe_command_and_is_counted(failure, has_
     assert ctrl.fallbacks == 1 and np.isfinite(u).all()
 
 
+def test_a_solve_stopped_at_the_iteration_limit_gives_its_iterate():
+    """A solve at ``max_iter`` is the plan (counted inexact, no fallback), within the limits,
+    and the base moves on the iterates."""
+    assert HedgeConfig().accept_max_iter and HedgeConfig().max_iter == 100
+    ctrl = HedgeController(HedgeConfig(max_iter=5, check_termination=1), QUADRUPED)
+    robot = Robot(QUADRUPED, np.zeros((1, 2)))
+    ctrl.reset(1)
+    target, cov = np.array([0.7, -0.3]), np.diag([0.02, 0.005])[None]
+    for k in range(30):
+        v0 = robot.preview_velocities()[-1, 0]
+        u = ctrl.command(_inp(robot, target, 0.9 - k * QUADRUPED.dt, cov))
+        assert ctrl.last_info.status_val == osqp.SolverStatus.OSQP_MAX_ITER_REACHED
+        assert np.linalg.norm(u[0] - v0) <= QUADRUPED.max_dv * (1 + 1e-12)
+        assert np.linalg.norm(u[0]) <= QUADRUPED.max_speed * (1 + 1e-12)
+        np.testing.assert_array_equal(ctrl.plan(0), ctrl._scenario_plan(ctrl._x[0], 0))  # the iterate
+        robot.step(u)
+    assert (ctrl.inexact, ctrl.fallbacks, ctrl.solves) == (30, 0, 30)
+    assert np.linalg.norm(robot.position[0] - target) < np.linalg.norm(target) - 0.05  # on its way to the point
+
+
+def test_the_default_iteration_limit_still_ends_at_the_point():
+    """With the default limit some solves stop there; each trial's next solve goes on from the
+    iterate, and a static approach still ends at the point, with no fallback."""
+    ctrl = HedgeController(HedgeConfig(), QUADRUPED)
+    robot = Robot(QUADRUPED, np.zeros((1, 2)))
+    ctrl.reset(1)
+    target, cov, t_go = np.array([0.6, -0.2]), np.diag([1e-4, 4e-4])[None], 0.75
+    for k in range(int(round(t_go / QUADRUPED.dt))):
+        robot.step(ctrl.command(_inp(robot, target, t_go - k * QUADRUPED.dt, cov)))
+    assert ctrl.inexact > 0 and ctrl.fallbacks == 0
+    assert np.linalg.norm(robot.position[0] - target) < 0.03  # measured 17 mm (7 mm solved to the tolerance)
+
+
 @pytest.mark.parametrize("field", ["target", "time_to_go", "position", "pending"])
 def test_non_finite_state_is_a_counted_fault_with_a_safe_command(field):
     ctrl = HedgeController(HedgeConfig(), QUADRUPED)
@@ -292,7 +325,7 @@ def test_non_finite_state_is_a_counted_fault_with_a_safe_command(field):
             np.testing.assert_array_equal(u, 0.0)  # no plan yet: a safe stop from rest
         robot.step(u)
     assert ctrl.faults == 2 and ctrl.fallbacks == 2
-    assert np.linalg.norm(robot.position[0] - target) < 0.01  # and the catch still lands
+    assert np.linalg.norm(robot.position[0] - target) < 0.02  # and the catch still lands (14 mm)
 
 
 @pytest.mark.parametrize("kind", ["cov_nan", "cov_indefinite", "mixture_nan", "mixture_negative_weight",
