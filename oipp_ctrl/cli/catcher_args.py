@@ -19,7 +19,8 @@ def add_catcher_flags(p: argparse.ArgumentParser) -> None:
     p.add_argument("--predictor", default="ekf-physics", help="predictor name (default: %(default)s)")
     p.add_argument("--checkpoint", action="append", default=[], metavar="NAME=PATH",
                    help="checkpoint of a learned predictor (repeatable)")
-    p.add_argument("--controller", default="mpc", help="pid | pid-paper | p | mpc (default: %(default)s)")
+    p.add_argument("--controller", default="mpc",
+                   help="pid | pid-paper | p | mpc | mpc-hedge, or a registered name (default: %(default)s)")
     p.add_argument("--format", default=DEFAULT_FORMAT, choices=FORMATS,
                    help="data format: sets the filter preset and the plane (default: %(default)s)")
     p.add_argument("--data", default=None,
