@@ -29,7 +29,10 @@ Choices the papers leave open (all in :class:`SVRConfig`):
 A fit can be saved (:meth:`SVRPredictor.save`, JSON, exact to the bit) and named in
 :data:`KNOWN_FITS`: :meth:`SVRPredictor.fit` then reads it instead of fitting again when the key
 of its inputs (:func:`fit_key`: the throws, the settings and the filter) is that file's. The
-commands name the shipped fit of the built-in simulated dataset this way.
+commands name the shipped fit of the built-in simulated dataset this way. A file may also list
+``equivalent_keys``: the keys of the same throws made on other processors, whose bits differ
+from the fit's own inputs at round-off (each one added only after a fresh fit on them was
+checked to answer as the file does).
 """
 
 from __future__ import annotations
@@ -109,7 +112,8 @@ def fit_key(train: Dataset, val: Dataset | None, config: SVRConfig, ekf: EKFConf
 
 
 def _known_fit(key: str) -> dict | None:
-    """The saved fit of :data:`KNOWN_FITS` whose key is ``key`` (files are read once)."""
+    """The saved fit of :data:`KNOWN_FITS` whose key, or one of its ``equivalent_keys``, is ``key``
+    (files are read once)."""
     for path in KNOWN_FITS:
         path = Path(path)
         try:
@@ -118,8 +122,9 @@ def _known_fit(key: str) -> dict | None:
             continue
         if stamp not in _read_fits:
             _read_fits[stamp] = json.loads(path.read_text())
-        if _read_fits[stamp].get("key") == key:
-            return _read_fits[stamp]
+        fit = _read_fits[stamp]
+        if key == fit.get("key") or key in fit.get("equivalent_keys", ()):
+            return fit
     return None
 
 

@@ -152,13 +152,20 @@ def _main_job_svr_inputs():
 
 
 def test_the_shipped_svr_fit_is_the_one_of_the_main_job():
-    """Its key is the one of the training throws of ``oipp catch/evaluate --format sim`` (seed 0):
-    the SVR of those commands is read from it, not fitted."""
+    """Its key, or one of its equivalent keys (the same simulated throws made on another
+    processor, at round-off), is the one of the training throws of ``oipp catch/evaluate
+    --format sim`` (seed 0) on this machine: the SVR of those commands is read from it, not
+    fitted. A processor whose throws have yet another key fails here: check the slow test below
+    there, then add the key to the file's ``equivalent_keys``."""
+    import json
+
     from oipp_est.baselines import svr
 
     train, val, ekf = _main_job_svr_inputs()
-    shipped = svr.SVRPredictor.load(catch_table.shipped_svr_fit())
-    assert shipped.key == svr.fit_key(train, val, svr.SVRConfig(seed=0), ekf)
+    path = catch_table.shipped_svr_fit()
+    shipped = svr.SVRPredictor.load(path)
+    keys = [shipped.key, *json.loads(path.read_text()).get("equivalent_keys", [])]
+    assert svr.fit_key(train, val, svr.SVRConfig(seed=0), ekf) in keys
     assert shipped.config == svr.SVRConfig(seed=0)
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import replace
 
 import numpy as np
@@ -172,6 +173,30 @@ def test_a_saved_fit_is_the_fit_to_the_bit(rng, tmp_path):
     states = np.concatenate([observe(tr).states[:, :6] for tr in val])
     assert np.array_equal(back.acceleration(states), model.acceleration(states))
     assert np.array_equal(back.x_scaler.transform(states), model.x_scaler.transform(states))
+
+
+def test_a_known_fit_is_read_for_its_equivalent_keys_too(rng, tmp_path, monkeypatch):
+    """Throws listed as equivalent (the same throws made on another processor) read the file;
+    others are fitted."""
+    from oipp_est.baselines import svr
+
+    train, val = _fit_data(rng)
+    model = svr.SVRPredictor.fit(train, val, SMALL)
+    other = Dataset(tuple(tr if i else replace(tr, p=tr.p + 1e-12) for i, tr in enumerate(train)))
+    third = Dataset(tuple(tr if i else replace(tr, p=tr.p - 1e-12) for i, tr in enumerate(train)))
+    saved = model.to_dict() | {"equivalent_keys": [svr.fit_key(other, val, SMALL, None)]}
+    path = tmp_path / "fit.json"
+    path.write_text(json.dumps(saved))
+    monkeypatch.setattr(svr, "KNOWN_FITS", [path])
+
+    def no_fit(*args, **kwargs):
+        raise AssertionError("fitted although the fit is known")
+
+    monkeypatch.setattr(svr.SVR, "fit", no_fit)
+    again = svr.SVRPredictor.fit(other, val, SMALL)
+    assert again.key == model.key and np.array_equal(again.field.alpha, model.field.alpha)
+    with pytest.raises(AssertionError, match="fitted although"):
+        svr.SVRPredictor.fit(third, val, SMALL)
 
 
 def test_a_known_fit_is_read_instead_of_fitted_only_for_its_own_inputs(rng, tmp_path, monkeypatch):
