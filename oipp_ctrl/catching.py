@@ -37,7 +37,7 @@ import numpy as np
 
 from oipp_ctrl.interface import ControlInput, Controller
 from oipp_ctrl.robot import Robot, RobotConfig, reachable
-from oipp_est.adaptation import AdaptationPrior, ObjectMemory, throw_numbers, track_errors
+from oipp_est.adaptation import AdaptationPrior, ObjectMemory, throw_numbers
 from oipp_est.data.formats import PAPER_PLANE_HEIGHT
 from oipp_est.drift import track_frame
 from oipp_est.impact import trajectory_impact
@@ -289,10 +289,8 @@ def tick_posteriors(prior: AdaptationPrior, cases: Sequence[ThrowCase], preds: S
         case, pred = cases[i], preds[i]
         out[case.label] = memory.posterior(case.object_name)[:2]
         v = pred.valid
-        frame = track_frame(observations[i].states[case.ticks[v], 3:6])
-        landed = np.broadcast_to(case.landed, (int(v.sum()), 2))
-        errors = track_errors(pred.points[v], pred.time_to_go[v], landed, case.t_landed - case.t_ticks[v], frame)
-        memory.record(case.object_name, errors, pred.time_to_go[v])
+        memory.record_answers(case.object_name, pred.points[v], pred.time_to_go[v],
+                              observations[i].states[case.ticks[v], 3:6], case.landed, case.t_landed - case.t_ticks[v])
     return out
 
 

@@ -56,6 +56,7 @@ from oipp_est.calibration import (
     chi2_quantile_2d,
     mahalanobis2,
 )
+from oipp_est.drift import track_frame
 
 ERROR_DIM = 3
 """Components of an adaptation error: along-track (m), cross-track to the left (m), time to impact (s)."""
@@ -312,6 +313,16 @@ class ObjectMemory:
         throws.append(means)
         if self.window and len(throws) > self.window:
             del throws[: len(throws) - self.window]
+
+    def record_answers(self, obj: str, points: np.ndarray, tti: np.ndarray, velocity: np.ndarray,
+                       landed: np.ndarray, to_landed: np.ndarray) -> None:
+        """:meth:`record` one landed throw of ``obj`` from its answers: predicted points ``(Q, >=2)``
+        m and times to impact ``(Q,)`` s, the filter's velocities at the answers ``(Q, 3)`` m/s
+        (their track frames), the point measured at the plane (shaped like one of ``points``) m,
+        and the time from each answer to that crossing ``(Q,)`` s."""
+        points = np.asarray(points, dtype=float)
+        errors = track_errors(points, tti, np.broadcast_to(landed, points.shape), to_landed, track_frame(velocity))
+        self.record(obj, errors, tti)
 
     def posterior(self, obj: str) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """:meth:`AdaptationPrior.posterior` of ``obj``'s throws in memory (the prior for a new object)."""

@@ -67,7 +67,7 @@ import numpy as np
 
 from oipp_ctrl.interface import ControlInput, Controller
 from oipp_ctrl.robot import Robot, RobotConfig, next_velocity, saturate_norm
-from oipp_est.adaptation import ObjectMemory, track_errors
+from oipp_est.adaptation import ObjectMemory
 from oipp_est.data.formats import PAPER_PLANE_HEIGHT
 from oipp_est.drift import track_frame
 from oipp_est.ekf import EKFConfig
@@ -409,9 +409,7 @@ class Catcher:
         w = (z0[2] - self.config.plane_height) / (z0[2] - z[2])
         point, instant = z0 + w * (z - z0), t0 + w * (t - t0)
         ts, points, ttis, velocities = (np.array(c, dtype=float) for c in zip(*self._log, strict=True))
-        errors = track_errors(points, ttis, np.broadcast_to(point, points.shape), instant - ts,
-                              track_frame(velocities))
-        self.memory.record(self._throw_object, errors, ttis)
+        self.memory.record_answers(self._throw_object, points, ttis, velocities, point, instant - ts)
 
     def _late_update(self, t: float, z: np.ndarray, events: list[str]) -> None:
         """The late sample of the frame last commanded as missed, as that frame's measurement,
