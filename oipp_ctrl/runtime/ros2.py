@@ -66,6 +66,7 @@ from oipp_ctrl.runtime.transport import (
     check_name,
     check_timeout,
     frozen_vector,
+    received_name,
 )
 
 LOOPBACK_XML = (
@@ -489,10 +490,7 @@ def _odometry_to_base(msg: Odometry, received: float) -> BaseState:
 
 
 def _string_to_name(msg: String, received: float) -> ObjectName | None:
-    try:
-        return ObjectName(check_name(msg.data), received)
-    except ValueError:
-        return None
+    return received_name(msg.data, received)
 
 
 def _command_to_msg(msg: TwistStamped | Twist, received: float) -> CommandMsg:

@@ -106,6 +106,15 @@ def check_name(name: object) -> str:
     return name
 
 
+def received_name(text: str, received: float) -> ObjectName | None:
+    """The :class:`ObjectName` of a name read off a transport, or None where :func:`check_name`
+    refuses it (the endpoint counts it malformed)."""
+    try:
+        return ObjectName(check_name(text), received)
+    except ValueError:
+        return None
+
+
 @dataclass(frozen=True)
 class CommandMsg:
     """One base velocity command, the catcher's answer to one :class:`Sample`."""

@@ -60,6 +60,7 @@ from oipp_ctrl.runtime.transport import (
     check_name,
     check_timeout,
     frozen_vector,
+    received_name,
 )
 
 MAGIC = b"OIPP"
@@ -113,9 +114,10 @@ def _decode_name(data: bytes, received: float) -> ObjectName | None:
     if not NAME.size <= len(data) <= NAME.size + MAX_NAME_BYTES:
         return None
     try:
-        return ObjectName(check_name(data[NAME.size:].decode("utf-8")), received)
-    except (UnicodeDecodeError, ValueError):
+        text = data[NAME.size:].decode("utf-8")
+    except UnicodeDecodeError:
         return None
+    return received_name(text, received)
 
 
 def decode(data: bytes, received: float) -> Sample | BaseState | CommandMsg | ImpactMsg | ObjectName | None:
