@@ -449,6 +449,12 @@ def run_controller(cases: Sequence[ThrowCase], predictions: Sequence[ThrowPredic
             "solves": int(getattr(controller, "solves", 0))}
 
 
+def radius_rates(misses: np.ndarray, radii: Sequence[float]) -> dict[str, float]:
+    """Share of the ``misses (N,)`` m within each radius, ``{"0.05": share, ...}`` (NaN without trials)."""
+    misses = np.asarray(misses, dtype=float)
+    return {f"{r:.2f}": float(np.mean(misses <= r)) if misses.size else math.nan for r in radii}
+
+
 def _success_by(cases: Sequence[ThrowCase], misses: Sequence[np.ndarray], radii: Sequence[float],
                 key: Callable[[ThrowCase], str], names: Sequence[str]) -> dict:
     """Success rate per radius of the trials of each ``name`` of ``key(case)`` (names without trials left out)."""
@@ -457,8 +463,7 @@ def _success_by(cases: Sequence[ThrowCase], misses: Sequence[np.ndarray], radii:
         m = [mi for c, mi in zip(cases, misses, strict=True) if key(c) == name]
         if not m or sum(x.size for x in m) == 0:
             continue
-        allm = np.concatenate(m)
-        out[name] = {f"{r:.2f}": float(np.mean(allm <= r)) for r in radii}
+        out[name] = radius_rates(np.concatenate(m), radii)
     return out
 
 

@@ -362,7 +362,7 @@ def _catch_inputs(trajs, groups, config, ekf, predictor: str, kwargs: Mapping):
 
 def _catch_point(inputs, controller: str, robot, protocol: dict, radii: Sequence[float]) -> dict:
     """Task: one grid point's closed loops and its success per radius (pooled over the throws)."""
-    from oipp_ctrl.catching import run_controller
+    from oipp_ctrl.catching import radius_rates, run_controller
     from oipp_ctrl.registry import make_controller
 
     cases, starts, preds = inputs
@@ -370,7 +370,7 @@ def _catch_point(inputs, controller: str, robot, protocol: dict, radii: Sequence
     out = run_controller(cases, preds, starts, lambda: make_controller(controller, robot, protocol), robot,
                          keep_paths=0)
     miss = np.concatenate(out["miss"]) if out["miss"] else np.zeros(0)
-    detail = {f"{r:.2f}": float(np.mean(miss <= r)) if miss.size else float("nan") for r in radii}
+    detail = radius_rates(miss, radii)
     return {"score": float(np.mean(list(detail.values()))), "detail": detail, "trials": int(miss.size),
             "throws": len(cases), "fallbacks": out["fallbacks"], "seconds": time.perf_counter() - t0}
 

@@ -201,7 +201,7 @@ def _steal_summary(runs, deadline_ms: float) -> dict | None:
 
 def run_replay(args) -> int:
     """The ``replay`` command."""
-    from oipp_ctrl.catching import prepare_case
+    from oipp_ctrl.catching import prepare_case, radius_rates
     from oipp_ctrl.protocol import catch_config, load_protocol, robot_config
     from oipp_ctrl.runtime.realtime import realtime_scheduling
     from oipp_ctrl.runtime.replay import Faults, back_to_back, replay
@@ -258,8 +258,8 @@ def run_replay(args) -> int:
     deadline_ms = robot.dt * 1e3
     result = {
         "throws": len(runs), "trials": len(runs),
-        "success": {f"{r:.2f}": float(np.mean(misses <= r)) for r in config.radii},
-        "offline_success": {f"{r:.2f}": float(np.mean(offline <= r)) for r in config.radii},
+        "success": radius_rates(misses, config.radii),
+        "offline_success": radius_rates(offline, config.radii),
         "miss_m": misses.tolist(), "offline_miss_m": offline.tolist(),
         "same_outcome_as_offline": float(np.mean([np.array_equal(misses <= r, offline <= r) for r in config.radii])),
         "max_miss_difference_m": float(np.max(np.abs(misses - offline))),
@@ -283,7 +283,7 @@ def run_replay(args) -> int:
                    "adapt": args.adapt, "adapt_window": args.adapt_window},
     }
     if unadapted is not None:  # what the adaptation bought: the same trials offline without it
-        result["unadapted_offline_success"] = {f"{r:.2f}": float(np.mean(unadapted <= r)) for r in config.radii}
+        result["unadapted_offline_success"] = radius_rates(unadapted, config.radii)
         result["unadapted_offline_miss_m"] = unadapted.tolist()
     write_json(args.json, result)
     print(json.dumps({k: result[k] for k in ("throws", "success", "offline_success", "latency_ms",
