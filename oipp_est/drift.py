@@ -28,6 +28,7 @@ the filter's rollout unchanged (:class:`oipp_est.baselines.physics.PhysicsConfig
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
@@ -88,6 +89,18 @@ def side_drift_offset(x: np.ndarray, tau: np.ndarray, beta: float) -> np.ndarray
     x = np.asarray(x, dtype=float)
     f = np.nan_to_num(drift_feature(x, tau), nan=0.0, posinf=0.0, neginf=0.0)
     return (float(beta) * f)[:, None] * _left_normal(x[:, dyn.VEL])
+
+
+def side_drift_offset_single(x, tau: float, beta: float) -> tuple[float, float]:
+    """:func:`side_drift_offset` of one state ``x`` (10,) and time ``tau`` s, on Python floats (the
+    online rollout's path: the same arithmetic, without the batch's array passes), m."""
+    px, py, pz, vx, vy, vz, _, c0, c1, c2 = (x.tolist() if isinstance(x, np.ndarray) else list(x))
+    f = math.sqrt(c0 * c0 + c1 * c1 + c2 * c2) * (vx * vx + vy * vy + vz * vz) * (float(tau) * float(tau))
+    speed = math.sqrt(vx * vx + vy * vy)
+    if not (math.isfinite(f) and math.isfinite(speed) and speed > 0):
+        return 0.0, 0.0
+    g = float(beta) * f
+    return g * -(vy / speed), g * (vx / speed)
 
 
 @dataclass(frozen=True)

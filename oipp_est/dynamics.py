@@ -23,11 +23,11 @@ of the RK4 map, obtained by the chain rule through the four stages from the anal
 Jacobian of the continuous dynamics (tests check both against finite differences).
 
 Every function is vectorised: leading batch dimensions ``(...)`` are carried through.
-:func:`rk4_step_jacobian_single`, :func:`rk4_step_single` and :func:`output_state_single` are
-fast paths for one state (the 120 Hz online filter, the online forecast residual): the same
-arithmetic in the same order, on Python floats for the three-vectors and on dense (10, 10)
-numpy arrays for the Jacobian chain, so that their results equal the vectorised functions' to
-round-off (tests hold them to 1e-12).
+:func:`rk4_step_jacobian_single` and :func:`output_state_single` are fast paths for one state
+(the 120 Hz online filter): the same arithmetic in the same order, on Python floats for the
+three-vectors and on dense (10, 10) numpy arrays for the Jacobian chain, so that their results
+equal the vectorised functions' to round-off (tests hold them to 1e-12). The online rollouts
+run compiled (casadi SX) forms of the same step (:mod:`oipp_est.baselines.physics`).
 """
 
 from __future__ import annotations
@@ -222,10 +222,9 @@ _J_OUT[:6, :6] = np.eye(6)
 
 
 def _accel_single(
-    v0: float, v1: float, v2: float, kd: float, c0: float, c1: float, c2: float, jacobian: bool = True
-) -> tuple[float, float, float, list[list[float]] | None]:
-    """:func:`acceleration` and (with ``jacobian``) :func:`acceleration_jacobians` of one state
-    on Python floats.
+    v0: float, v1: float, v2: float, kd: float, c0: float, c1: float, c2: float
+) -> tuple[float, float, float, list[list[float]]]:
+    """:func:`acceleration` and :func:`acceleration_jacobians` of one state on Python floats.
 
     Parameters
     ----------
@@ -240,15 +239,13 @@ def _accel_single(
     -------
     a0, a1, a2 : float
         Acceleration, m/s^2.
-    rows : list of 3 lists of 7 float, or None without ``jacobian``
+    rows : list of 3 lists of 7 float
         ``[da/dv (3) | da/dkd (1) | da/dc (3)]`` per acceleration component.
     """
     s = math.sqrt(v0 * v0 + v1 * v1 + v2 * v2)
     w0, w1, w2 = c1 * v2 - c2 * v1, c2 * v0 - c0 * v2, c0 * v1 - c1 * v0  # c x v
     ks = kd * s
     a0, a1, a2 = _G[0] - ks * v0 + s * w0, _G[1] - ks * v1 + s * w1, _G[2] - ks * v2 + s * w2
-    if not jacobian:
-        return a0, a1, a2, None
     u0, u1, u2 = (v0 / s, v1 / s, v2 / s) if s > 0.0 else (0.0, 0.0, 0.0)
     nk, ns = -kd, -s
     rows = [
@@ -268,28 +265,6 @@ def _stage_single(x: list[float]) -> tuple[list[float], list[list[float]]]:
     _, _, _, v0, v1, v2, kd, c0, c1, c2 = x
     a0, a1, a2, rows = _accel_single(v0, v1, v2, kd, c0, c1, c2)
     return [v0, v1, v2, a0, a1, a2, 0.0, 0.0, 0.0, 0.0], rows
-
-
-def _derivative_single(x: list[float]) -> list[float]:
-    """:func:`derivative` of one augmented state (list of 10) on Python floats."""
-    v0, v1, v2 = x[3], x[4], x[5]
-    a0, a1, a2, _ = _accel_single(v0, v1, v2, x[6], x[7], x[8], x[9], False)
-    return [v0, v1, v2, a0, a1, a2, 0.0, 0.0, 0.0, 0.0]
-
-
-def rk4_step_single(x, dt: float) -> list[float]:
-    """:func:`rk4_step` for one state on Python floats, without the Jacobian (fast path, equal to
-    round-off): ``x`` a (10,) array or a list of 10 floats, returns the next state as a list."""
-    h = float(dt)
-    x0 = x.tolist() if isinstance(x, np.ndarray) else list(x)
-    if len(x0) != AUG_DIM:
-        raise ValueError(f"rk4_step_single: state of length {AUG_DIM} expected, got {len(x0)}")
-    k1 = _derivative_single(x0)
-    k2 = _derivative_single([xi + 0.5 * h * ki for xi, ki in zip(x0, k1, strict=True)])
-    k3 = _derivative_single([xi + 0.5 * h * ki for xi, ki in zip(x0, k2, strict=True)])
-    k4 = _derivative_single([xi + h * ki for xi, ki in zip(x0, k3, strict=True)])
-    sixth = h / 6.0
-    return [xi + sixth * (a + 2.0 * b + 2.0 * c + d) for xi, a, b, c, d in zip(x0, k1, k2, k3, k4, strict=True)]
 
 
 def rk4_step_jacobian_single(x: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:

@@ -183,17 +183,16 @@ class ForecastResidualOnline:
     def residual(self) -> float:
         """The latest sample's forecast residual, m (NaN until the sample ``start + lag``).
 
-        The forecast runs on Python floats (one state, 15 RK4 steps in about 0.1 ms), the same
-        arithmetic as :func:`forecast_residuals` up to round-off."""
+        The forecast is the compiled one-state rollout (:func:`oipp_est.baselines.physics.stamped_positions`,
+        about 20 us for 15 steps), the same arithmetic as :func:`forecast_residuals` up to round-off."""
+        from oipp_est.baselines.physics import stamped_positions  # the physics module reads this one
+
         if self._n - 1 - self.lag < self.start:
             return float("nan")
         samples = list(self._samples)
-        x = samples[0][2].tolist()
-        total, seen = 0.0, 0
-        for (t0, _, _), (t1, z, _) in zip(samples[:-1], samples[1:], strict=True):
-            x = dyn.rk4_step_single(x, t1 - t0)
-            d = (x[0] - z[0]) ** 2 + (x[1] - z[1]) ** 2 + (x[2] - z[2]) ** 2
-            if math.isfinite(d):
-                total, seen = total + d, seen + 1
-        return math.sqrt(total / seen) if seen else float("nan")
-
+        stamps = np.array([s[0] for s in samples])
+        measured = np.array([s[1] for s in samples[1:]])
+        with np.errstate(invalid="ignore", over="ignore"):
+            sq = np.sum((stamped_positions(samples[0][2], np.diff(stamps)) - measured) ** 2, axis=1)
+        seen = np.isfinite(sq)
+        return math.sqrt(float(sq[seen].sum()) / int(seen.sum())) if seen.any() else float("nan")

@@ -13,7 +13,7 @@ batch filters agree to 1e-9).
   history (Newton's window of measurements, the learned models' windows of states) and any
   user predictor that has no online form of its own;
 - :class:`PhysicsOnline` rolls the filter's current augmented posterior ``[p, v, k_d, c]``
-  and its covariance forward to the plane (EKF-physics);
+  and (unless told not to) its covariance forward to the plane (EKF-physics);
 - :class:`SVROnline` integrates the learned acceleration field from the current ``[p, v]``.
 
 Each form also has ``revise(t, z, post)``, which replaces the last sample by another (a late
@@ -145,12 +145,23 @@ class HistoryOnline:
 
 
 class PhysicsOnline:
-    """EKF-physics from the online filter's current posterior (no re-filtering)."""
+    """EKF-physics from the online filter's current posterior (no re-filtering).
 
-    def __init__(self, predictor: PhysicsPredictor) -> None:
+    Parameters
+    ----------
+    predictor : PhysicsPredictor
+    covariance : bool
+        Roll the posterior's covariance forward to the impact too (the estimate's ``cov``);
+        False: the point and the time only (``cov`` None), for a caller that reads no covariance
+        of its own from this form, such as the fused predictor (the covariance pass is most of
+        the rollout's cost).
+    """
+
+    def __init__(self, predictor: PhysicsPredictor, covariance: bool = True) -> None:
         self.predictor = predictor
         self.name = predictor.name
         self.filter_config = predictor.config.ekf
+        self.covariance = covariance
         self._post: Posterior | None = None
 
     def reset(self) -> None:
@@ -167,7 +178,9 @@ class PhysicsOnline:
         """Roll the posterior ``[p, v, k_d, c]`` and its covariance forward to the plane."""
         if self._post is None:
             raise RuntimeError("ekf-physics online: predict before the first update")
-        point, tti, cov = rollout_single(self._post.x, self._post.P, plane_height, self.predictor.config)
+        post = self._post
+        point, tti, cov = rollout_single(post.x, post.P if self.covariance else None, plane_height,
+                                         self.predictor.config)
         return ImpactEstimate(point, tti, None, cov)
 
 

@@ -48,6 +48,7 @@ A checkpoint of this model is a normal checkpoint of its network whose ``model``
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -260,6 +261,35 @@ def combine(net: ImpactBatch, phys: ImpactBatch, table: FusionTable, plane_heigh
     return ImpactBatch(points, tti, table.error.covariance(tau, residual), table.error.time_variance(tau, residual))
 
 
+def combine_one(net: ImpactEstimate, phys: ImpactEstimate, table: FusionTable, plane_height: float,
+                residual: float | None = None, centres: np.ndarray | None = None) -> ImpactEstimate:
+    """:func:`combine` of one query, on Python floats (the online form's path: the same
+    arithmetic, without the batch's array passes). ``centres``: ``table.centres()``, computed
+    once by a caller that blends many queries with one table."""
+    c = table.centres() if centres is None else centres
+    (nx, ny), n_tt = np.asarray(net.point, dtype=float)[:2].tolist(), float(net.time_to_impact)
+    (px, py), p_tt = np.asarray(phys.point, dtype=float)[:2].tolist(), float(phys.time_to_impact)
+    net_ok = math.isfinite(nx) and math.isfinite(ny) and math.isfinite(n_tt)
+    phys_ok = math.isfinite(px) and math.isfinite(py) and math.isfinite(p_tt)
+    w_pt = w_tt = 1.0  # without the late member the network answers alone
+    if phys_ok:
+        w_pt = float(np.interp(p_tt, c, table.point_weight)) if net_ok else 0.0
+        w_tt = float(np.interp(p_tt, c, table.tti_weight)) if net_ok else 0.0
+    if not net_ok:
+        nx = ny = n_tt = 0.0
+    if not phys_ok:
+        px = py = p_tt = 0.0
+    point, tti = [math.nan, math.nan, plane_height], math.nan
+    if net_ok or phys_ok:
+        point = [w_pt * nx + (1 - w_pt) * px, w_pt * ny + (1 - w_pt) * py, plane_height]
+        tti = w_tt * n_tt + (1 - w_tt) * p_tt
+    lead = np.array([p_tt if phys_ok else tti])
+    scale = None if residual is None else np.array([residual], dtype=float)
+    var = table.error.time_variance(lead, scale)
+    return ImpactEstimate(np.array(point), tti, None, table.error.covariance(lead, scale)[0],
+                          None if var is None else float(var[0]))
+
+
 class FusionPredictor:
     """The fused predictor behind the ``Predictor`` protocol (see the module docstring).
 
@@ -308,9 +338,12 @@ class FusionPredictor:
 
     def online(self) -> FusionOnline:
         """The online form: both members' online forms fed by the same filter."""
-        from oipp_est.online import online_form
+        from oipp_est.online import PhysicsOnline, online_form
 
-        return FusionOnline(online_form(self.net), online_form(self.physics), self.table, self.filter_config)
+        # the blend reads the late member's point and time only: its own covariance is not rolled out
+        physics = (PhysicsOnline(self.physics, covariance=False) if isinstance(self.physics, PhysicsPredictor)
+                   else online_form(self.physics))
+        return FusionOnline(online_form(self.net), physics, self.table, self.filter_config)
 
 
 class FusionOnline:
@@ -320,6 +353,7 @@ class FusionOnline:
 
     def __init__(self, net, physics, table: FusionTable, filter_config: EKFConfig | None = None) -> None:
         self.net, self.physics, self.table = net, physics, table
+        self._centres = table.centres()
         self.filter_config = EKFConfig() if filter_config is None else filter_config
         error = table.error
         self.forecast = ForecastResidualOnline(error.scale_lag, error.scale_start) if error.scaled else None
@@ -347,10 +381,9 @@ class FusionOnline:
 
     def predict(self, plane_height: float) -> ImpactEstimate:
         """The blend of the members' current estimates."""
-        a, b = self.net.predict(plane_height), self.physics.predict(plane_height)
-        one = [ImpactBatch(np.asarray(e.point, dtype=float)[None], np.array([e.time_to_impact])) for e in (a, b)]
-        residual = None if self.forecast is None else np.array([self.forecast.residual()])
-        return combine(one[0], one[1], self.table, plane_height, residual)[0]
+        residual = None if self.forecast is None else self.forecast.residual()
+        return combine_one(self.net.predict(plane_height), self.physics.predict(plane_height), self.table,
+                           plane_height, residual, self._centres)
 
 
 def fit_queries(trajs: Sequence[Trajectory], observations: Sequence[Observation], plane_height: float,

@@ -41,7 +41,7 @@ import numpy as np
 
 from oipp_est import dynamics as dyn
 from oipp_est.baselines.newton import parabola_impact
-from oipp_est.drift import fit_side_drift, side_drift_offset
+from oipp_est.drift import fit_side_drift, side_drift_offset, side_drift_offset_single
 from oipp_est.ekf import EKFConfig, process_noise
 from oipp_est.ekf_batch import run_filter_batch
 from oipp_est.forecast import FORECAST_LAG, FORECAST_START, forecast_starts, residuals_from_states
@@ -246,8 +246,33 @@ class _SingleRollout:
         return self._adjoint[m]
 
 
+class _StampedRollout:
+    """A compiled RK4 path of one state over L steps of given lengths (:func:`stamped_positions`)."""
+
+    def __init__(self, steps: int) -> None:
+        x, h = ca.SX.sym("x", dyn.AUG_DIM), ca.SX.sym("h")
+        step = ca.Function("rk4_stamped_step", [x, h], [_sx_rk4(x, h)[0]])
+        self.path = _Evaluator(step.mapaccum("rk4_stamped", steps))
+
+
+def stamped_positions(x0: np.ndarray, steps: np.ndarray) -> np.ndarray:
+    """Positions ``(L, 3)`` m of one augmented state ``x0`` (10,) rolled forward with the model, one
+    RK4 step per entry of ``steps`` (L,) s: :func:`oipp_est.forecast.forecast_positions` of one
+    state, compiled (casadi SX, built once per L and thread), equal to round-off."""
+    cache = _THREAD.__dict__.setdefault("stamped", {})
+    n = int(np.shape(steps)[0])
+    if n not in cache:
+        cache[n] = _StampedRollout(n)
+    path = cache[n].path
+    path.args[0][:] = x0
+    path.args[1][:, 0] = steps
+    path()
+    return path.results[0][:, :3].copy()
+
+
 _THREAD = threading.local()
-"""Per-thread cache of :class:`_SingleRollout` by (filter config, step) (~15 ms to build one)."""
+"""Per-thread caches: :class:`_SingleRollout` by (filter config, step) (~15 ms to build one), and
+:class:`_StampedRollout` by its number of steps."""
 
 
 def _single_rollout(config: PhysicsConfig) -> _SingleRollout:
@@ -349,7 +374,9 @@ def _drifted(point: np.ndarray, x: np.ndarray, tti: float, config: PhysicsConfig
     """``point`` (3,) moved by the side drift of the clipped state ``x`` (10,) and time ``tti`` s
     (the arithmetic of :func:`rollout_to_plane`'s)."""
     if config.side_drift:
-        point[:2] += side_drift_offset(x[None], np.array([tti]), config.side_drift)[0]
+        dx, dy = side_drift_offset_single(x, tti, config.side_drift)
+        point[0] += dx
+        point[1] += dy
     return point
 
 

@@ -14,7 +14,13 @@ from oipp_est.baselines.physics import (
     rollout_single,
     rollout_to_plane,
 )
-from oipp_est.drift import drift_feature, fit_side_drift, forecast_deviations, side_drift_offset
+from oipp_est.drift import (
+    drift_feature,
+    fit_side_drift,
+    forecast_deviations,
+    side_drift_offset,
+    side_drift_offset_single,
+)
 from oipp_est.ekf import EKFConfig, observe_many
 from oipp_est.impact import trajectory_impact
 from oipp_est.types import DT, GRAVITY, Dataset, Trajectory
@@ -40,6 +46,20 @@ def _states(rng, n=6):
     x[:, 6] = rng.uniform(0.0, 0.3, n)
     x[:, 7:10] = rng.normal(0.0, 0.1, (n, 3))
     return x
+
+
+def test_the_single_state_offset_is_the_batch_one_to_the_bit():
+    rng = np.random.default_rng(5)
+    x = rng.normal(0.0, 2.0, (200, 10))
+    tau = rng.uniform(0.0, 1.0, 200)
+    x[:10, 3:5] = 0.0  # no heading: no offset
+    x[10:15, 3] = np.nan
+    x[15:20, 7] = np.inf
+    tau[20:25] = (np.nan, np.inf, -np.inf, 0.0, -0.2)
+    batch = side_drift_offset(x, tau, 0.37)
+    for i in range(200):
+        assert side_drift_offset_single(x[i], tau[i], 0.37) == tuple(batch[i].tolist())
+    assert side_drift_offset_single(x[0].tolist(), 0.5, 0.37) == (0.0, 0.0)
 
 
 def test_the_rollouts_move_the_point_by_the_offset_and_agree():

@@ -106,15 +106,12 @@ def test_single_state_dynamics_fast_paths_equal_the_vectorised_ones(rng):
             nxt, F = dyn.rk4_step_jacobian(x, h)
             nxt1, F1 = dyn.rk4_step_jacobian_single(x, h)
             assert np.allclose(nxt1, nxt, atol=1e-12, rtol=1e-12)
-            assert np.allclose(dyn.rk4_step_single(x, h), dyn.rk4_step(x, h), atol=1e-12, rtol=1e-12)
             assert np.allclose(F1, F, atol=1e-12, rtol=1e-12)
         s, J = dyn.output_state(x)
         s1, J1 = dyn.output_state_single(x)
         assert np.allclose(s1, s, atol=1e-12, rtol=1e-12) and np.allclose(J1, J, atol=1e-12, rtol=1e-12)
     with pytest.raises(ValueError, match="length 10"):
         dyn.rk4_step_jacobian_single(np.zeros(9), DT)
-    with pytest.raises(ValueError, match="length 10"):
-        dyn.rk4_step_single(np.zeros(9), DT)
 
 
 def test_bad_input_raises():

@@ -7,17 +7,18 @@ import numpy as np
 import pytest
 
 from oipp_est import dynamics as dyn
-from oipp_est.baselines.physics import PhysicsPredictor
+from oipp_est.baselines.physics import PhysicsPredictor, stamped_positions
 from oipp_est.ekf import EKFConfig, observe_many
 from oipp_est.ekf_online import OnlineEKF
 from oipp_est.forecast import (
     FORECAST_LAG,
     FORECAST_START,
     ForecastResidualOnline,
+    forecast_positions,
     forecast_residuals,
     query_residuals,
 )
-from oipp_est.types import DT, Trajectory
+from oipp_est.types import DT, GRAVITY, Trajectory
 
 
 def model_flight(n: int = 80, x0=(0.0, 0.0, 1.6, 4.0, 0.3, 3.0, 0.08, 0.0, 0.0, 0.05)) -> np.ndarray:
@@ -90,6 +91,20 @@ def test_query_residuals_are_the_causal_filters_forecast():
     assert np.all(res[[3, 4, 8, 9, 13, 14]] < 0.03) and np.all(res[[2, 7, 12]] > 0.1)
     held = query_residuals(queries, EKFConfig(), start=15)
     assert np.isnan(held[[2, 7, 12]]).all() and np.array_equal(held[[3, 8, 13]], res[[3, 8, 13]])
+
+
+def test_the_compiled_one_state_forecast_is_the_vectorised_one():
+    rng = np.random.default_rng(2)
+    for lag in (1, 15, 40):
+        for _ in range(5):
+            x = np.r_[rng.normal(0, 1, 3), rng.normal(0, 4, 3), rng.uniform(0, 0.3), rng.normal(0, 0.2, 3)]
+            steps = rng.uniform(0.2, 3.0, lag) * DT  # timing glitches: uneven steps
+            stamps = np.r_[0.0, np.cumsum(steps)]
+            reference = forecast_positions(x[None], stamps[None])[0]
+            np.testing.assert_allclose(stamped_positions(x, np.diff(stamps)), reference, rtol=1e-12, atol=1e-12)
+    at_rest = np.zeros(10)
+    np.testing.assert_allclose(stamped_positions(at_rest, np.full(3, DT))[:, 2],
+                               0.5 * GRAVITY[2] * (DT * np.arange(1, 4)) ** 2, rtol=1e-12)
 
 
 def test_online_residual_equals_the_offline_one():

@@ -19,6 +19,7 @@ from oipp_learn.fusion import (
     FusionTable,
     blend_weight,
     combine,
+    combine_one,
     fit_table,
     inner_groups,
     inner_split,
@@ -82,6 +83,36 @@ def test_combine_blends_and_falls_back_to_the_member_that_answered():
     mid = combine(ImpactBatch(np.array([[1.0, 0, 0]]), np.array([0.3])),
                   ImpactBatch(np.array([[0.0, 0, 0]]), np.array([0.3])), table, 0.63)
     np.testing.assert_allclose(mid.points[0, 0], 0.5)  # tau 0.3 = centre of the middle bin
+
+
+def test_combine_one_is_combine_to_the_bit():
+    """The online form's single-query blend: every row of a batch with NaN members, times on and
+    between the bin centres, beyond them, NaN and infinite, with a residual-scaled error model."""
+    edges = (0.0, 0.2, 0.4, float("inf"))
+    cov = np.stack([np.array([[s, 0.3 * s], [0.3 * s, 2 * s]]) for s in (0.01, 0.04, 0.09)])
+    error = ErrorModel(edges, cov, (5, 5, 5), np.array([1e-4, 4e-4, 9e-4]), 1.5, 0.02, 2.0)
+    table = FusionTable(edges, np.array([0.1, 0.45, 0.8]), np.array([0.2, 0.5, 0.7]), error, (5, 5, 5))
+    rng = np.random.default_rng(3)
+    q = 64
+    net_pts, phys_pts = rng.normal(0, 1, (q, 3)), rng.normal(0, 1, (q, 3))
+    net_tt, phys_tt = rng.uniform(-0.1, 0.9, q), rng.uniform(-0.1, 0.9, q)
+    phys_tt[:6] = (0.1, 0.3, 0.5, 0.7, np.nan, np.inf)
+    net_pts[8:12, rng.integers(0, 2, 4)] = np.nan
+    phys_pts[12:16, 1] = np.nan
+    net_pts[16:18, 0], phys_pts[16:18, 0] = np.nan, np.nan  # neither answers
+    net_tt[18] = np.nan
+    residual = rng.uniform(0.0, 0.08, q)
+    residual[20:24] = np.nan
+    for scale in (residual, None):
+        batch = combine(ImpactBatch(net_pts, net_tt), ImpactBatch(phys_pts, phys_tt), table, 0.63, scale)
+        for i in range(q):
+            one = combine_one(ImpactBatch(net_pts, net_tt)[i], ImpactBatch(phys_pts, phys_tt)[i], table, 0.63,
+                              None if scale is None else float(scale[i]), table.centres())
+            np.testing.assert_array_equal(one.point, batch.points[i])
+            np.testing.assert_array_equal(one.cov, batch.cov[i])
+            assert one.time_to_impact == batch.time_to_impact[i] or np.isnan(batch.time_to_impact[i])
+            assert np.isnan(one.time_to_impact) == np.isnan(batch.time_to_impact[i])
+            assert one.tti_var == batch.tti_var[i]
 
 
 def test_fit_table_trusts_each_member_where_it_is_better():
