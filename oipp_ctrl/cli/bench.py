@@ -72,6 +72,7 @@ def run_bench_tick(args) -> int:
     from oipp_ctrl.registry import make_controller, make_predictor, needs_training
     from oipp_ctrl.runtime.bench import bench_predictor, machine
     from oipp_ctrl.runtime.catcher import CatcherConfig
+    from oipp_ctrl.runtime.realtime import one_math_thread
     from oipp_est.data.split import make_split, subset
 
     torch.set_num_threads(1)
@@ -92,8 +93,9 @@ def run_bench_tick(args) -> int:
             train, val = training_throws(ds, split, args.seed)
         pred = make_predictor(name, train=train, val=val, checkpoints=parse_checkpoints(args.checkpoint),
                               seed=args.seed, ekf=ekf)
-        stats = bench_predictor(name, pred, lambda: make_controller(args.controller, robot, protocol), robot, config,
-                                throws, args.naive_throws, args.seed)
+        with one_math_thread():  # as `oipp serve` runs the catcher
+            stats = bench_predictor(name, pred, lambda: make_controller(args.controller, robot, protocol), robot,
+                                    config, throws, args.naive_throws, args.seed)
         results[name] = dataclasses.asdict(stats)
         print(f"{name:12s} tick median {stats.median_ms:7.3f} ms  p99 {stats.p99_ms:7.3f} ms  "
               f"(filter {stats.filter_ms:.3f}, predict {stats.predict_ms:.3f}, control {stats.control_ms:.3f})  "

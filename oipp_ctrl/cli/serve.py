@@ -47,22 +47,24 @@ def register(subparsers) -> None:
 
 def run_serve(args) -> int:
     """The ``serve`` command."""
-    from oipp_ctrl.runtime.realtime import make_realtime
+    from oipp_ctrl.runtime.realtime import make_realtime, one_math_thread
     from oipp_ctrl.runtime.serve import serve
     from oipp_ctrl.runtime.transport import open_catcher
 
     catcher = build_catcher(args)
-    catcher.warm_up()
-    make_realtime(args.priority, args.cpu)
-    stopping = []
-    signal.signal(signal.SIGTERM, lambda *_: stopping.append(True))
-    with open_catcher(transport_config(args)) as endpoint:
-        print(f"ready: {args.predictor} + {args.controller}, {args.protocol} protocol, {args.transport}", flush=True)
-        try:
-            stats = serve(catcher, endpoint, measured_base=not args.sim_base, frame_timeout=args.frame_timeout,
-                          duration=args.duration, idle_exit=args.idle_exit, stop=lambda: bool(stopping))
-        except KeyboardInterrupt:
-            stats = None
+    with one_math_thread():  # a tick's matrices are too small for a second math thread (realtime.py)
+        catcher.warm_up()
+        make_realtime(args.priority, args.cpu)
+        stopping = []
+        signal.signal(signal.SIGTERM, lambda *_: stopping.append(True))
+        with open_catcher(transport_config(args)) as endpoint:
+            print(f"ready: {args.predictor} + {args.controller}, {args.protocol} protocol, {args.transport}",
+                  flush=True)
+            try:
+                stats = serve(catcher, endpoint, measured_base=not args.sim_base, frame_timeout=args.frame_timeout,
+                              duration=args.duration, idle_exit=args.idle_exit, stop=lambda: bool(stopping))
+            except KeyboardInterrupt:
+                stats = None
     if stats is not None and args.stats:
         write_json(args.stats, stats.to_dict(catcher))
     if args.adapt_memory and catcher.memory is not None:

@@ -14,12 +14,18 @@ Memory is not locked with ``mlockall``, which real-time setups often do: on 100 
 with faults (the catcher in one process at this priority, pausing 4 ms after each tick),
 locking the future mappings too (``MCL_FUTURE``: every allocation is populated and locked as it
 is made) gave a tick of 53 ms, locking the current ones only a tick of 14 ms, no lock at most 7 ms.
+
+:func:`one_math_thread` keeps numpy's BLAS (and torch) to one thread while a catcher runs: a
+tick's matrices are small (the learned models' 15 x 129 by 129 x 512 input products), and a
+second BLAS thread only contends for the cores; measured here, that product took 66 us on one
+thread and 143 us on two with the other core busy.
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
+import sys
 from collections.abc import Iterator
 
 
@@ -40,6 +46,24 @@ def realtime_scheduling(priority: int | None = None, cpu: int | None = None) -> 
             os.sched_setscheduler(0, policy, param)
         if cpu is not None:
             os.sched_setaffinity(0, cores)
+
+
+@contextlib.contextmanager
+def one_math_thread() -> Iterator[None]:
+    """One thread for numpy's BLAS and OpenMP pools (``threadpoolctl``) and for torch (where it is
+    loaded) for the duration of a ``with`` block; their thread counts of before are restored after."""
+    from threadpoolctl import threadpool_limits
+
+    torch = sys.modules.get("torch")
+    threads = torch.get_num_threads() if torch is not None else None
+    try:
+        with threadpool_limits(1):
+            if torch is not None:
+                torch.set_num_threads(1)
+            yield
+    finally:
+        if torch is not None:
+            torch.set_num_threads(threads)
 
 
 def make_realtime(priority: int | None = None, cpu: int | None = None) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import subprocess
 import sys
@@ -73,3 +74,37 @@ def test_host_steal_is_the_steal_column_of_proc_stat(tmp_path):
     assert realtime.host_steal_seconds(str(tmp_path / "none")) is None
     here = realtime.host_steal_seconds()
     assert here is None or here >= 0
+
+
+def test_one_math_thread_inside_the_block_and_the_pools_of_before_after():
+    import numpy as np
+    import torch
+    from threadpoolctl import threadpool_info, threadpool_limits
+
+    from oipp_ctrl.runtime.realtime import one_math_thread
+
+    np.ones((2, 2)) @ np.ones((2, 2))  # numpy's BLAS loaded
+
+    def blas() -> list[int]:
+        return [info["num_threads"] for info in threadpool_info() if info["user_api"] == "blas"]
+
+    with threadpool_limits(2), torch_threads(torch, 2):  # two threads before, whatever the machine
+        before = blas()
+        with one_math_thread():
+            assert set(blas()) == {1} and torch.get_num_threads() == 1
+        assert blas() == before and torch.get_num_threads() == 2
+        with pytest.raises(KeyError), one_math_thread():  # restored after an error too
+            raise KeyError("x")
+        assert blas() == before and torch.get_num_threads() == 2
+
+
+
+@contextlib.contextmanager
+def torch_threads(torch, n: int):
+    """torch's intra-op threads set to n inside the block, restored after."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
