@@ -94,7 +94,7 @@ def side_drift_offset(x: np.ndarray, tau: np.ndarray, beta: float) -> np.ndarray
 def side_drift_offset_single(x, tau: float, beta: float) -> tuple[float, float]:
     """:func:`side_drift_offset` of one state ``x`` (10,) and time ``tau`` s, on Python floats (the
     online rollout's path: the same arithmetic, without the batch's array passes), m."""
-    px, py, pz, vx, vy, vz, _, c0, c1, c2 = (x.tolist() if isinstance(x, np.ndarray) else list(x))
+    _, _, _, vx, vy, vz, _, c0, c1, c2 = (x.tolist() if isinstance(x, np.ndarray) else list(x))
     f = math.sqrt(c0 * c0 + c1 * c1 + c2 * c2) * (vx * vx + vy * vy + vz * vz) * (float(tau) * float(tau))
     speed = math.sqrt(vx * vx + vy * vy)
     if not (math.isfinite(f) and math.isfinite(speed) and speed > 0):

@@ -175,7 +175,7 @@ class PhysicsOnline:
     revise = update  # only the latest posterior is kept: replacing the last sample is an update
 
     def predict(self, plane_height: float) -> ImpactEstimate:
-        """Roll the posterior ``[p, v, k_d, c]`` and its covariance forward to the plane."""
+        """Roll the posterior ``[p, v, k_d, c]`` (and its covariance, with ``covariance``) forward to the plane."""
         if self._post is None:
             raise RuntimeError("ekf-physics online: predict before the first update")
         post = self._post

@@ -195,3 +195,21 @@ def test_predict_state_equals_predict(rng):
     assert pred.predict_state(x[0], None, PLANE).cov is None
     with pytest.raises(ValueError):
         rollout_single(np.zeros(6), None, PLANE, pred.config)
+
+
+def test_the_online_form_without_covariance_gives_the_same_point_and_time():
+    from oipp_est.baselines.physics import PhysicsPredictor
+    from oipp_est.ekf_online import OnlineEKF
+    from oipp_est.online import PhysicsOnline
+
+    pred = PhysicsPredictor()
+    flight = drag_throw(0.05, lift=np.array([0.0, 0.04, 0.02]))
+    with_cov, point_only = PhysicsOnline(pred), PhysicsOnline(pred, covariance=False)
+    ekf = OnlineEKF(pred.config.ekf)
+    for ti, z in zip(flight.t, flight.p, strict=True):
+        post = ekf.step(ti, z)
+        with_cov.update(ti, z, post)
+        point_only.update(ti, z, post)
+        a, b = with_cov.predict(PLANE), point_only.predict(PLANE)
+        np.testing.assert_array_equal(a.point, b.point)
+        assert a.time_to_impact == b.time_to_impact and a.cov is not None and b.cov is None

@@ -246,6 +246,7 @@ def test_train_load_and_online(flights, tmp_path, monkeypatch):
     assert np.all(np.isfinite(batch.points)) and batch.cov.shape == (len(queries), 2, 2)
     assert np.all(np.linalg.eigvalsh(batch.cov) > 0)
     online = pred.online()
+    assert online.physics.covariance is False  # the blend reads only the late member's point and time
     ekf = OnlineEKF(online.filter_config)
     for i in range(60):
         post = ekf.step(obs.t[i], obs.p[i])
