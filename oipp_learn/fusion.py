@@ -262,11 +262,10 @@ def combine(net: ImpactBatch, phys: ImpactBatch, table: FusionTable, plane_heigh
 
 
 def combine_one(net: ImpactEstimate, phys: ImpactEstimate, table: FusionTable, plane_height: float,
-                residual: float | None = None, centres: np.ndarray | None = None) -> ImpactEstimate:
+                residual: float | None = None) -> ImpactEstimate:
     """:func:`combine` of one query, on Python floats (the online form's path: the same
-    arithmetic, without the batch's array passes). ``centres``: ``table.centres()``, computed
-    once by a caller that blends many queries with one table."""
-    c = table.centres() if centres is None else centres
+    arithmetic, without the batch's array passes)."""
+    c = table.centres()
     (nx, ny), n_tt = np.asarray(net.point, dtype=float)[:2].tolist(), float(net.time_to_impact)
     (px, py), p_tt = np.asarray(phys.point, dtype=float)[:2].tolist(), float(phys.time_to_impact)
     net_ok = math.isfinite(nx) and math.isfinite(ny) and math.isfinite(n_tt)
@@ -353,7 +352,6 @@ class FusionOnline:
 
     def __init__(self, net, physics, table: FusionTable, filter_config: EKFConfig | None = None) -> None:
         self.net, self.physics, self.table = net, physics, table
-        self._centres = table.centres()
         self.filter_config = EKFConfig() if filter_config is None else filter_config
         error = table.error
         self.forecast = ForecastResidualOnline(error.scale_lag, error.scale_start) if error.scaled else None
@@ -383,7 +381,7 @@ class FusionOnline:
         """The blend of the members' current estimates."""
         residual = None if self.forecast is None else self.forecast.residual()
         return combine_one(self.net.predict(plane_height), self.physics.predict(plane_height), self.table,
-                           plane_height, residual, self._centres)
+                           plane_height, residual)
 
 
 def fit_queries(trajs: Sequence[Trajectory], observations: Sequence[Observation], plane_height: float,

@@ -107,7 +107,7 @@ def test_combine_one_is_combine_to_the_bit():
         batch = combine(ImpactBatch(net_pts, net_tt), ImpactBatch(phys_pts, phys_tt), table, 0.63, scale)
         for i in range(q):
             one = combine_one(ImpactBatch(net_pts, net_tt)[i], ImpactBatch(phys_pts, phys_tt)[i], table, 0.63,
-                              None if scale is None else float(scale[i]), table.centres())
+                              None if scale is None else float(scale[i]))
             np.testing.assert_array_equal(one.point, batch.points[i])
             np.testing.assert_array_equal(one.cov, batch.cov[i])
             assert one.time_to_impact == batch.time_to_impact[i] or np.isnan(batch.time_to_impact[i])
