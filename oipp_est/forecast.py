@@ -26,7 +26,6 @@ scaled ellipses' mean negative log-likelihood at k >= 31 was 1.50, with 0 it is 
 
 from __future__ import annotations
 
-import math
 from collections import deque
 from collections.abc import Sequence
 
@@ -82,8 +81,14 @@ def forecast_residuals(x0: np.ndarray, t: np.ndarray, z: np.ndarray) -> np.ndarr
     if x.ndim != 2 or x.shape[1] != dyn.AUG_DIM or t.shape != (x.shape[0], z.shape[1] + 1) or z.shape[2:] != (3,):
         raise ValueError(f"forecast_residuals: shapes x0 {x.shape}, t {t.shape}, z {z.shape} do not match "
                          "(B, 10), (B, L + 1), (B, L, 3)")
+    return _rms_distance(forecast_positions(x, t), z)
+
+
+def _rms_distance(forecast: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """RMS distance (B,) m between forecast and measured positions ``(B, L, 3)`` over the samples
+    where both are finite; NaN for a row without one."""
     with np.errstate(invalid="ignore", over="ignore"):
-        sq = np.sum((forecast_positions(x, t) - z) ** 2, axis=2)
+        sq = np.sum((forecast - z) ** 2, axis=2)
     seen = np.isfinite(sq)
     n = seen.sum(axis=1)
     total = np.where(seen, sq, 0.0).sum(axis=1)
@@ -192,7 +197,5 @@ class ForecastResidualOnline:
         samples = list(self._samples)
         stamps = np.array([s[0] for s in samples])
         measured = np.array([s[1] for s in samples[1:]])
-        with np.errstate(invalid="ignore", over="ignore"):
-            sq = np.sum((stamped_positions(samples[0][2], np.diff(stamps)) - measured) ** 2, axis=1)
-        seen = np.isfinite(sq)
-        return math.sqrt(float(sq[seen].sum()) / int(seen.sum())) if seen.any() else float("nan")
+        forecast = stamped_positions(samples[0][2], np.diff(stamps))
+        return float(_rms_distance(forecast[None], measured[None])[0])
