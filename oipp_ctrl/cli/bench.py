@@ -64,8 +64,6 @@ def run_bench_stalls(args) -> int:
 
 def run_bench_tick(args) -> int:
     """The ``bench tick`` command."""
-    import torch
-
     from oipp_ctrl.catch_table import training_throws
     from oipp_ctrl.cli.common import parse_checkpoints
     from oipp_ctrl.protocol import catch_config, robot_config
@@ -75,7 +73,6 @@ def run_bench_tick(args) -> int:
     from oipp_ctrl.runtime.realtime import one_math_thread
     from oipp_est.data.split import make_split, subset
 
-    torch.set_num_threads(1)
     protocol = catcher_protocol(args)
     robot = robot_config(protocol)
     h = plane_height(args.format, args.plane_height)
